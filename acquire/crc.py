@@ -1,0 +1,59 @@
+"""CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no xor-out), scalar and vectorised.
+
+Written by hand because neither the stdlib (binascii.crc_hqx has no vectorised form) nor numpy
+offers a CRC over many equal-length rows at once; the vectorised form processes 16 bits per
+step with a 65536-entry table.
+"""
+from __future__ import annotations
+
+import binascii
+
+import numpy as np
+
+POLY = 0x1021
+INIT = 0xFFFF
+
+
+def _table8() -> np.ndarray:
+    t = np.zeros(256, dtype=np.uint32)
+    for i in range(256):
+        c = i << 8
+        for _ in range(8):
+            c = ((c << 1) ^ POLY) if c & 0x8000 else (c << 1)
+        t[i] = c & 0xFFFF
+    return t
+
+
+TABLE8 = _table8()
+
+
+def _table16() -> np.ndarray:
+    # T16[v] = register after shifting the 16 bits of v through a zero register.
+    hi = np.arange(65536, dtype=np.uint32) >> 8
+    lo = np.arange(65536, dtype=np.uint32) & 0xFF
+    c = TABLE8[hi]  # after the high byte
+    c = ((c << 8) & 0xFFFF) ^ TABLE8[((c >> 8) ^ lo) & 0xFF]
+    return c.astype(np.uint32)
+
+
+TABLE16 = _table16()
+
+
+def crc16(data: bytes) -> int:
+    """CRC of one byte string. binascii.crc_hqx is CRC-16/XMODEM; with init 0xFFFF it is CCITT-FALSE."""
+    return binascii.crc_hqx(data, INIT)
+
+
+def crc16_rows(rows: np.ndarray) -> np.ndarray:
+    """CRC of each row of a (n, k) uint8 array, as uint16."""
+    rows = np.ascontiguousarray(rows, dtype=np.uint8)
+    n, k = rows.shape
+    c = np.full(n, INIT, dtype=np.uint32)
+    j = 0
+    while j + 1 < k:
+        word = (rows[:, j].astype(np.uint32) << 8) | rows[:, j + 1]
+        c = TABLE16[c ^ word]
+        j += 2
+    if j < k:
+        c = ((c << 8) & 0xFFFF) ^ TABLE8[((c >> 8) ^ rows[:, j]) & 0xFF]
+    return c.astype(np.uint16)

@@ -1,0 +1,368 @@
+"""Decoder for gyromag wire format v1 (docs/frame-format.md): bytes in, sample table out.
+
+One vectorised core, ``_scan_and_decode``, serves both paths:
+- ``FrameDecoder.feed(chunk, host_time_s)`` is the incremental path: it keeps the few bytes of a
+  frame cut by the end of a chunk (at most 68) and the per-sensor unwrap state between calls;
+- ``decode_bytes(data, ...)`` is the whole-file fast path: one call over the whole buffer.
+Both give identical samples and counters for any chunking (tests/test_acquire_decoder.py proves it
+with hypothesis).
+
+Resync rule (spec): scan for ``AA 55``; a candidate whose N is out of range [8, 64] or whose CRC
+fails is rejected and the search goes on from the byte after its first sync byte. A valid frame
+is consumed whole, so sync pairs inside it are never examined. Vectorised, this is: check every
+candidate, then keep the greedy chain of non-overlapping valid candidates (``_greedy_chain``).
+
+Sequence and clock: per sensor, the u16 seq and u32 device time are unwrapped with the signed
+modular difference to the previous sample frame of that sensor (a step of more than half the
+range backwards counts as out of order). A frame with the same seq as the previous frame of its
+sensor is a duplicate: it is counted and dropped. Gaps count frames lost: sum of (step - 1) over
+forward steps. Info frames do not take part in seq unwrapping (their seq may be 0).
+
+A frame of type 0x01 whose N is not 26, or of type 0x02 whose N is not 20, is counted as
+``unknown_type`` (it is CRC-valid, so it is skipped whole).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Callable
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+from .crc import crc16_rows
+from .samples import SAMPLE_DTYPE
+from .wire import (
+    DEFAULT_SCALES,
+    INFO_FRAME_BYTES,
+    N_INFO,
+    N_MAX,
+    N_MIN,
+    N_SAMPLE,
+    SAMPLE_FRAME_BYTES,
+    TYPE_INFO,
+    TYPE_SAMPLE,
+    DeviceInfo,
+    Scales,
+)
+
+_SAMPLE_FRAME = np.dtype(
+    [("sync", "<u2"), ("n", "u1"), ("type", "u1"), ("id", "u1"), ("seq", "<u2"), ("time", "<u4"),
+     ("acc", "<i2", 3), ("gyro", "<i2", 3), ("mag", "<i2", 3), ("crc", "<u2")]
+)
+_INFO_FRAME = np.dtype(
+    [("sync", "<u2"), ("n", "u1"), ("type", "u1"), ("id", "u1"), ("seq", "<u2"), ("time", "<u4"),
+     ("rate", "<u2"), ("acc_lsb", "<u2"), ("gyro_lsb10", "<u2"), ("mag_nt", "<u2"), ("fw", "u1", 3),
+     ("reserved", "u1"), ("crc", "<u2")]
+)
+assert _SAMPLE_FRAME.itemsize == SAMPLE_FRAME_BYTES and _INFO_FRAME.itemsize == INFO_FRAME_BYTES
+
+_CRC_BLOCK = 1 << 20  # candidates per CRC block: bounds the temporary (block, N+1) byte copy
+
+
+@dataclass
+class SensorCounters:
+    """Counters of one sensor id on one port."""
+
+    ok: int = 0  #: CRC-valid frames of a known type (samples + info)
+    samples: int = 0  #: samples output (duplicates excluded)
+    info: int = 0  #: info frames
+    unknown_type: int = 0
+    gaps: int = 0  #: frames lost, from seq steps (modulo 65536)
+    duplicates: int = 0
+    out_of_order: int = 0
+
+    def as_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class PortCounters(SensorCounters):
+    """Counters of one port (a byte stream): the sums over its sensors plus byte-level ones."""
+
+    crc_fail: int = 0  #: candidates with a valid sync and N whose CRC failed
+    bytes_skipped: int = 0  #: bytes not part of any CRC-valid frame (includes a truncated tail at finish)
+    bytes_in: int = 0
+
+
+@dataclass
+class _SensorState:
+    """Unwrap state of one sensor, carried across chunks."""
+
+    seq_raw: int = -1  # -1: no sample yet
+    seq: int = 0
+    time_raw: int = 0
+    time_us: int = 0
+    scales: Scales = DEFAULT_SCALES
+
+
+def _signed_step(d: np.ndarray, modulus: int) -> np.ndarray:
+    half = modulus // 2
+    return (d + half) % modulus - half
+
+
+def _greedy_chain(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Mask of the candidates the sequential scan accepts: each valid candidate that does not start
+    inside an earlier accepted one. Fixed-point iteration; overlaps are rare, so it ends in 1-3 passes."""
+    n = starts.shape[0]
+    if n < 2 or np.all(starts[1:] >= ends[:-1]):
+        return np.ones(n, dtype=bool)
+    acc = np.ones(n, dtype=bool)
+    while True:
+        reach = np.maximum.accumulate(np.where(acc, ends, 0))
+        prev_reach = np.concatenate(([0], reach[:-1]))
+        new = starts >= prev_reach
+        if np.array_equal(new, acc):
+            return acc
+        acc = new
+
+
+def _rows(buf: np.ndarray, starts: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """The frames starting at ``starts`` as a structured array of ``dtype``."""
+    k = dtype.itemsize
+    if starts.size == 0:
+        return np.zeros(0, dtype)
+    return sliding_window_view(buf, k)[starts].copy().view(dtype)[:, 0]
+
+
+def _crc_ok(buf: np.ndarray, cand: np.ndarray, nlen: np.ndarray) -> np.ndarray:
+    """CRC check of complete candidates (grouped by N so each group is one (k, N+1) row block)."""
+    ok = np.zeros(cand.shape[0], dtype=bool)
+    for n in np.unique(nlen):
+        sel = np.flatnonzero(nlen == n)
+        n = int(n)
+        win = sliding_window_view(buf, n + 3)
+        for b in range(0, sel.shape[0], _CRC_BLOCK):
+            s = sel[b:b + _CRC_BLOCK]
+            rows = win[cand[s] + 2]  # bytes 2 .. 2+N (length byte to end of payload) plus the CRC
+            got = rows[:, n + 1].astype(np.uint16) | (rows[:, n + 2].astype(np.uint16) << 8)
+            ok[s] = crc16_rows(rows[:, : n + 1]) == got
+    return ok
+
+
+def _scan(buf: np.ndarray, final: bool):
+    """Find the frames in ``buf``.
+
+    Returns (starts, lens, consumed, crc_fail): accepted frame starts and lengths, the number of
+    bytes consumed (the rest must be kept for the next chunk), and the CRC failures examined.
+    """
+    L = buf.shape[0]
+    if L < 2:
+        keep = L == 1 and buf[0] == 0xAA and not final
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0 if keep else L, 0
+    cand = np.flatnonzero((buf[:-1] == 0xAA) & (buf[1:] == 0x55)).astype(np.int64)
+    incomplete = []  # candidates that need more bytes to be judged
+    if not final and buf[-1] == 0xAA:
+        incomplete.append(L - 1)
+    has_n = cand + 2 < L
+    if not final and not has_n.all():
+        incomplete.extend(cand[~has_n].tolist())
+    cand = cand[has_n]
+    nlen = buf[cand + 2].astype(np.int64)
+    in_range = (nlen >= N_MIN) & (nlen <= N_MAX)
+    cand, nlen = cand[in_range], nlen[in_range]
+    ends = cand + nlen + 5
+    complete = ends <= L
+    if not final:
+        incomplete.extend(cand[~complete].tolist())
+    cand, nlen, ends = cand[complete], nlen[complete], ends[complete]
+    ok = _crc_ok(buf, cand, nlen)
+    starts, fends = cand[ok], ends[ok]
+    chain = _greedy_chain(starts, fends)
+    starts, fends = starts[chain], fends[chain]
+
+    consumed = L
+    if incomplete:
+        for q in sorted(incomplete):
+            i = np.searchsorted(starts, q, side="right") - 1
+            if i < 0 or fends[i] <= q:  # not inside an accepted frame: the scan stops here
+                consumed = q
+                break
+        keep = starts < consumed
+        starts, fends = starts[keep], fends[keep]
+
+    bad = cand[~ok]
+    bad = bad[bad < consumed]
+    if bad.size and starts.size:
+        i = np.searchsorted(starts, bad, side="right") - 1
+        covered = (i >= 0) & (fends[np.maximum(i, 0)] > bad)
+        bad = bad[~covered]
+    return starts, fends - starts, consumed, int(bad.size)
+
+
+class _Core:
+    """State shared by both paths: per-sensor unwrap state, info, counters."""
+
+    def __init__(self) -> None:
+        self.counters = PortCounters()
+        self.sensor_counters: dict[int, SensorCounters] = {}
+        self.info: dict[int, DeviceInfo] = {}
+        self.on_info: Callable[[int, DeviceInfo], None] | None = None
+        self._state: dict[int, _SensorState] = {}
+
+    def _decode(self, buf: np.ndarray, chunk_ends: np.ndarray, chunk_times: np.ndarray, final: bool):
+        """Decode the frames in buf; returns (samples, consumed)."""
+        starts, lens, consumed, crc_fail = _scan(buf, final)
+        c = self.counters
+        c.crc_fail += crc_fail
+        c.bytes_skipped += consumed - int(lens.sum())
+        if starts.size == 0:
+            return np.zeros(0, SAMPLE_DTYPE), consumed
+        ftype = buf[starts + 3]
+        sid = buf[starts + 4]
+        is_sample = (ftype == TYPE_SAMPLE) & (lens == SAMPLE_FRAME_BYTES)
+        is_info = (ftype == TYPE_INFO) & (lens == INFO_FRAME_BYTES)
+        unknown = ~(is_sample | is_info)
+        host = chunk_times[np.searchsorted(chunk_ends, starts + lens - 1, side="right")]
+
+        if unknown.any():
+            ids, cnt = np.unique(sid[unknown], return_counts=True)
+            for i, k in zip(ids.tolist(), cnt.tolist()):
+                self._sc(i).unknown_type += k
+                c.unknown_type += k
+
+        sf = _rows(buf, starts[is_sample], _SAMPLE_FRAME)
+        inf = _rows(buf, starts[is_info], _INFO_FRAME)
+        s_pos, i_pos = np.flatnonzero(is_sample), np.flatnonzero(is_info)
+
+        out = np.zeros(sf.shape[0], SAMPLE_DTYPE)
+        keep = np.ones(sf.shape[0], dtype=bool)
+        out["sensor_id"] = sf["id"]
+        out["host_time_s"] = host[is_sample]
+        for s in np.unique(sid[is_sample | is_info]).tolist():
+            st, sc = self._st(s), self._sc(s)
+            rows = np.flatnonzero(sf["id"] == s)
+            irows = np.flatnonzero(inf["id"] == s)
+            # Scales: each sample uses the latest info frame of its sensor before it.
+            scale_tab = [st.scales]
+            for r in irows.tolist():
+                f = inf[r]
+                info = DeviceInfo(
+                    sample_rate_hz=int(f["rate"]),
+                    scales=Scales(int(f["acc_lsb"]) or DEFAULT_SCALES.acc_lsb_per_g,
+                                  int(f["gyro_lsb10"]) or DEFAULT_SCALES.gyro_lsb_per_dps_x10,
+                                  int(f["mag_nt"]) or DEFAULT_SCALES.mag_nT_per_lsb),
+                    firmware=tuple(int(v) for v in f["fw"]),
+                )
+                scale_tab.append(info.scales)
+                self.info[s] = info
+                if self.on_info is not None:
+                    self.on_info(s, info)
+            sc.info += irows.size
+            c.info += irows.size
+            if irows.size:
+                st.scales = scale_tab[-1]
+            if rows.size == 0:
+                continue
+            # index (into scale_tab) of the info frame in force at each sample
+            which = np.searchsorted(i_pos[irows], s_pos[rows], side="right")
+            tab = np.array([[x.acc_g_per_lsb, x.gyro_dps_per_lsb, x.mag_uT_per_lsb] for x in scale_tab])
+            k = tab[which]
+            out["acc_g"][rows] = sf["acc"][rows] * k[:, 0:1]
+            out["gyro_dps"][rows] = sf["gyro"][rows] * k[:, 1:2]
+            out["mag_uT"][rows] = sf["mag"][rows] * k[:, 2:3]
+            # Unwrap seq and time against the previous sample frame of this sensor.
+            seq_raw = sf["seq"][rows].astype(np.int64)
+            t_raw = sf["time"][rows].astype(np.int64)
+            if st.seq_raw < 0:
+                st.seq_raw, st.seq, st.time_raw, st.time_us = int(seq_raw[0]), int(seq_raw[0]), int(t_raw[0]), int(t_raw[0])
+                first_is_new = True
+            else:
+                first_is_new = False
+            dseq = _signed_step(np.diff(seq_raw, prepend=st.seq_raw), 1 << 16)
+            dt = _signed_step(np.diff(t_raw, prepend=st.time_raw), 1 << 32)
+            if first_is_new:
+                dseq[0], dt[0] = 0, 0
+            out["seq"][rows] = st.seq + np.cumsum(dseq)
+            out["device_time_us"][rows] = st.time_us + np.cumsum(dt)
+            dup = dseq == 0
+            if first_is_new:
+                dup[0] = False
+            keep[rows[dup]] = False
+            n_dup = int(dup.sum())
+            gaps = int(np.clip(dseq - 1, 0, None).sum())
+            ooo = int((dseq < 0).sum())
+            st.seq_raw, st.time_raw = int(seq_raw[-1]), int(t_raw[-1])
+            st.seq, st.time_us = int(out["seq"][rows[-1]]), int(out["device_time_us"][rows[-1]])
+            sc.duplicates += n_dup
+            sc.gaps += gaps
+            sc.out_of_order += ooo
+            sc.samples += rows.size - n_dup
+            c.duplicates += n_dup
+            c.gaps += gaps
+            c.out_of_order += ooo
+            c.samples += rows.size - n_dup
+        ok_ids, ok_cnt = np.unique(sid[is_sample | is_info], return_counts=True)
+        c.ok += int(ok_cnt.sum())
+        for i, k in zip(ok_ids.tolist(), ok_cnt.tolist()):
+            self._sc(i).ok += k
+        out = out[keep]
+        out["device_time_s"] = out["device_time_us"] * 1e-6
+        return out, consumed
+
+    def _st(self, s: int) -> _SensorState:
+        return self._state.setdefault(s, _SensorState())
+
+    def _sc(self, s: int) -> SensorCounters:
+        return self.sensor_counters.setdefault(s, SensorCounters())
+
+
+class FrameDecoder(_Core):
+    """Incremental decoder for one port. Call ``feed`` for every chunk as it arrives, ``finish``
+    once at the end of the stream (it judges a cut-off tail)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._buf = bytearray()
+        self._ends: list[int] = []  # chunk end offsets within _buf
+        self._times: list[float] = []
+
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes held back because they may start a frame that the next chunk completes."""
+        return len(self._buf)
+
+    def feed(self, chunk: bytes, host_time_s: float = float("nan")) -> np.ndarray:
+        """Called with each received chunk (any size); returns the samples it completed."""
+        if not chunk:
+            return np.zeros(0, SAMPLE_DTYPE)
+        self.counters.bytes_in += len(chunk)
+        self._buf += chunk
+        self._ends.append(len(self._buf))
+        self._times.append(host_time_s)
+        return self._run(final=False)
+
+    def finish(self) -> np.ndarray:
+        """Called once at the end of the stream: frames still pending are judged as they are."""
+        return self._run(final=True)
+
+    def _run(self, final: bool) -> np.ndarray:
+        if not self._buf:
+            return np.zeros(0, SAMPLE_DTYPE)
+        buf = np.frombuffer(bytes(self._buf), dtype=np.uint8)
+        out, consumed = self._decode(buf, np.asarray(self._ends), np.asarray(self._times, dtype=np.float64), final)
+        del self._buf[:consumed]
+        ends = [e - consumed for e in self._ends]
+        first = next(i for i, e in enumerate(ends) if e > 0) if self._buf else len(ends)
+        self._ends, self._times = ends[first:], self._times[first:]
+        return out
+
+
+def decode_bytes(
+    data: bytes | np.ndarray,
+    chunk_ends: np.ndarray | None = None,
+    chunk_host_times_s: np.ndarray | None = None,
+) -> tuple[np.ndarray, FrameDecoder]:
+    """Decode a whole byte stream at once (the vectorised fast path).
+
+    ``chunk_ends`` (cumulative end offsets of the chunks as received) and ``chunk_host_times_s``
+    give each sample the receive time of the chunk that completed its frame; without them
+    host_time_s is NaN. Returns the samples and the decoder, whose counters/info describe the stream.
+    """
+    dec = FrameDecoder()
+    buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.astype(np.uint8, copy=False)
+    dec.counters.bytes_in = int(buf.shape[0])
+    if chunk_ends is None:
+        chunk_ends = np.array([buf.shape[0]], dtype=np.int64)
+        chunk_host_times_s = np.array([np.nan])
+    out, _ = dec._decode(buf, np.asarray(chunk_ends, dtype=np.int64), np.asarray(chunk_host_times_s, dtype=np.float64), final=True)
+    return out, dec

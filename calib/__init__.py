@@ -1,0 +1,1 @@
+"""calib: the seed's magnetometer EKF (faithful), the production calibrator, batch fits, calibration files."""

@@ -1,0 +1,1 @@
+"""fusion: orientation filter, clock alignment, sensor-to-segment alignment, knee angle."""

@@ -1,0 +1,1 @@
+"""viz: rerun logging and blueprint, the live pipeline thread, progress/status, and the CLI."""

@@ -1,0 +1,72 @@
+"""The ``gyromag`` command line. It only parses arguments and wires the packages together.
+
+Each package owns its subcommands in ``<package>/commands.py`` with a ``register(subparsers)``
+function; a handler returns an exit code. ``UserError`` becomes one line on stderr and exit 2.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from acquire.errors import UserError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (usage line + message), exit 2."""
+
+    def error(self, message: str) -> None:  # called by argparse on bad arguments
+        self.print_usage(sys.stderr)
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from acquire import commands as acquire_commands
+    from calib import commands as calib_commands
+    from fusion import commands as fusion_commands
+    from viz import commands as viz_commands
+
+    p = _Parser(prog="gyromag", description="IMU acquisition, online magnetometer calibration and knee angle.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for mod in (acquire_commands, calib_commands, fusion_commands, viz_commands):
+        mod.register(sub)
+    rp = sub.add_parser("reproduce", help="reproduce the paper's experiments on synthetic data",
+                        description="Reproduce experiment 1 (calibration on the jig) or 2 (knee angle while walking).")
+    rp.add_argument("experiment", choices=["exp1", "exp2"])
+    rp.add_argument("--out", default="out/reproduce", help="output directory (default: out/reproduce)")
+    rp.add_argument("--quick", action="store_true", help="shorter scenarios (for smoke tests)")
+    rp.set_defaults(func=_reproduce)
+    return p
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    if args.experiment == "exp1":
+        from calib import exp1
+
+        return exp1.main(args)
+    from fusion import exp2
+
+    return exp2.main(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_usage(sys.stderr)
+        sys.stderr.write("gyromag: error: a command is required (see gyromag --help)\n")
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except UserError as e:
+        sys.stderr.write(f"gyromag: error: {e}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("gyromag: interrupted\n")
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

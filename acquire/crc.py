@@ -37,6 +37,8 @@ def _table16() -> np.ndarray:
 
 
 TABLE16 = _table16()
+TABLE16_U16 = TABLE16.astype(np.uint16)
+TABLE8_U16 = TABLE8.astype(np.uint16)
 
 
 def crc16(data: bytes) -> int:
@@ -45,15 +47,13 @@ def crc16(data: bytes) -> int:
 
 
 def crc16_rows(rows: np.ndarray) -> np.ndarray:
-    """CRC of each row of a (n, k) uint8 array, as uint16."""
+    """CRC of each row of a (n, k) uint8 array, as uint16 (16 bits per step, columns made contiguous)."""
     rows = np.ascontiguousarray(rows, dtype=np.uint8)
     n, k = rows.shape
-    c = np.full(n, INIT, dtype=np.uint32)
-    j = 0
-    while j + 1 < k:
-        word = (rows[:, j].astype(np.uint32) << 8) | rows[:, j + 1]
-        c = TABLE16[c ^ word]
-        j += 2
-    if j < k:
-        c = ((c << 8) & 0xFFFF) ^ TABLE8[((c >> 8) ^ rows[:, j]) & 0xFF]
-    return c.astype(np.uint16)
+    words = np.ascontiguousarray(np.ascontiguousarray(rows[:, : k - k % 2]).view(">u2").T)
+    c = np.full(n, INIT, dtype=np.uint16)
+    for w in words:
+        c = np.take(TABLE16_U16, c ^ w)
+    if k % 2:
+        c = (c << 8) ^ np.take(TABLE8_U16, (c >> 8) ^ rows[:, k - 1])
+    return c

@@ -100,6 +100,16 @@ def _signed_step(d: np.ndarray, modulus: int) -> np.ndarray:
     return (d + half) % modulus - half
 
 
+def _sync_positions(buf: np.ndarray) -> np.ndarray:
+    """Offsets p with buf[p:p+2] == AA 55, ascending (compared as u16 words at even and odd offsets)."""
+    L = buf.shape[0]
+    even = buf[: L - L % 2].view("<u2")
+    odd = buf[1: 1 + (L - 1) - (L - 1) % 2].view("<u2") if L > 1 else even[:0]
+    p = np.concatenate([np.flatnonzero(even == 0x55AA) * 2, np.flatnonzero(odd == 0x55AA) * 2 + 1])
+    p.sort()
+    return p.astype(np.int64)
+
+
 def _greedy_chain(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Mask of the candidates the sequential scan accepts: each valid candidate that does not start
     inside an earlier accepted one. Fixed-point iteration; overlaps are rare, so it ends in 1-3 passes."""
@@ -114,6 +124,23 @@ def _greedy_chain(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
         if np.array_equal(new, acc):
             return acc
         acc = new
+
+
+def _id_counts(ids: np.ndarray) -> list[tuple[int, int]]:
+    """(sensor id, count) pairs in id order."""
+    cnt = np.bincount(ids, minlength=256)
+    return [(int(i), int(cnt[i])) for i in np.flatnonzero(cnt)]
+
+
+def _info_of(f) -> DeviceInfo:
+    """DeviceInfo from one parsed info frame (a zero scale keeps the default, never divides by zero)."""
+    d = DEFAULT_SCALES
+    return DeviceInfo(
+        sample_rate_hz=int(f["rate"]),
+        scales=Scales(int(f["acc_lsb"]) or d.acc_lsb_per_g, int(f["gyro_lsb10"]) or d.gyro_lsb_per_dps_x10,
+                      int(f["mag_nt"]) or d.mag_nT_per_lsb),
+        firmware=tuple(int(v) for v in f["fw"]),
+    )
 
 
 def _rows(buf: np.ndarray, starts: np.ndarray, dtype: np.dtype) -> np.ndarray:
@@ -149,7 +176,7 @@ def _scan(buf: np.ndarray, final: bool):
     if L < 2:
         keep = L == 1 and buf[0] == 0xAA and not final
         return np.zeros(0, np.int64), np.zeros(0, np.int64), 0 if keep else L, 0
-    cand = np.flatnonzero((buf[:-1] == 0xAA) & (buf[1:] == 0x55)).astype(np.int64)
+    cand = _sync_positions(buf)
     incomplete = []  # candidates that need more bytes to be judged
     if not final and buf[-1] == 0xAA:
         incomplete.append(L - 1)
@@ -215,88 +242,80 @@ class _Core:
         host = chunk_times[np.searchsorted(chunk_ends, starts + lens - 1, side="right")]
 
         if unknown.any():
-            ids, cnt = np.unique(sid[unknown], return_counts=True)
-            for i, k in zip(ids.tolist(), cnt.tolist()):
+            for i, k in _id_counts(sid[unknown]):
                 self._sc(i).unknown_type += k
                 c.unknown_type += k
+        for i, k in _id_counts(sid[is_sample | is_info]):
+            self._sc(i).ok += k
+            c.ok += k
 
         sf = _rows(buf, starts[is_sample], _SAMPLE_FRAME)
         inf = _rows(buf, starts[is_info], _INFO_FRAME)
         s_pos, i_pos = np.flatnonzero(is_sample), np.flatnonzero(is_info)
-
-        out = np.zeros(sf.shape[0], SAMPLE_DTYPE)
-        keep = np.ones(sf.shape[0], dtype=bool)
-        out["sensor_id"] = sf["id"]
-        out["host_time_s"] = host[is_sample]
-        for s in np.unique(sid[is_sample | is_info]).tolist():
+        ids = sf["id"]
+        n = ids.shape[0]
+        seq = np.empty(n, np.int64)
+        t_us = np.empty(n, np.int64)
+        k = np.empty((n, 3))  # per-sample scale: acc g/LSB, gyro dps/LSB, mag uT/LSB
+        keep = np.ones(n, dtype=bool)
+        sensors = [i for i, _ in _id_counts(sid[is_sample | is_info])]
+        for s in sensors:
             st, sc = self._st(s), self._sc(s)
-            rows = np.flatnonzero(sf["id"] == s)
+            rows = np.flatnonzero(ids == s) if len(sensors) > 1 else np.arange(n)
             irows = np.flatnonzero(inf["id"] == s)
             # Scales: each sample uses the latest info frame of its sensor before it.
             scale_tab = [st.scales]
             for r in irows.tolist():
-                f = inf[r]
-                info = DeviceInfo(
-                    sample_rate_hz=int(f["rate"]),
-                    scales=Scales(int(f["acc_lsb"]) or DEFAULT_SCALES.acc_lsb_per_g,
-                                  int(f["gyro_lsb10"]) or DEFAULT_SCALES.gyro_lsb_per_dps_x10,
-                                  int(f["mag_nt"]) or DEFAULT_SCALES.mag_nT_per_lsb),
-                    firmware=tuple(int(v) for v in f["fw"]),
-                )
+                info = _info_of(inf[r])
                 scale_tab.append(info.scales)
                 self.info[s] = info
                 if self.on_info is not None:
                     self.on_info(s, info)
             sc.info += irows.size
             c.info += irows.size
-            if irows.size:
-                st.scales = scale_tab[-1]
+            st.scales = scale_tab[-1]
             if rows.size == 0:
                 continue
-            # index (into scale_tab) of the info frame in force at each sample
-            which = np.searchsorted(i_pos[irows], s_pos[rows], side="right")
             tab = np.array([[x.acc_g_per_lsb, x.gyro_dps_per_lsb, x.mag_uT_per_lsb] for x in scale_tab])
-            k = tab[which]
-            out["acc_g"][rows] = sf["acc"][rows] * k[:, 0:1]
-            out["gyro_dps"][rows] = sf["gyro"][rows] * k[:, 1:2]
-            out["mag_uT"][rows] = sf["mag"][rows] * k[:, 2:3]
+            k[rows] = tab[np.searchsorted(i_pos[irows], s_pos[rows], side="right")] if irows.size else tab[0]
             # Unwrap seq and time against the previous sample frame of this sensor.
             seq_raw = sf["seq"][rows].astype(np.int64)
             t_raw = sf["time"][rows].astype(np.int64)
-            if st.seq_raw < 0:
+            first_is_new = st.seq_raw < 0
+            if first_is_new:
                 st.seq_raw, st.seq, st.time_raw, st.time_us = int(seq_raw[0]), int(seq_raw[0]), int(t_raw[0]), int(t_raw[0])
-                first_is_new = True
-            else:
-                first_is_new = False
             dseq = _signed_step(np.diff(seq_raw, prepend=st.seq_raw), 1 << 16)
             dt = _signed_step(np.diff(t_raw, prepend=st.time_raw), 1 << 32)
-            if first_is_new:
-                dseq[0], dt[0] = 0, 0
-            out["seq"][rows] = st.seq + np.cumsum(dseq)
-            out["device_time_us"][rows] = st.time_us + np.cumsum(dt)
             dup = dseq == 0
             if first_is_new:
                 dup[0] = False
-            keep[rows[dup]] = False
+            seq_s = st.seq + np.cumsum(dseq)
+            t_s = st.time_us + np.cumsum(dt)
+            seq[rows], t_us[rows] = seq_s, t_s
             n_dup = int(dup.sum())
+            if n_dup:
+                keep[rows[dup]] = False
             gaps = int(np.clip(dseq - 1, 0, None).sum())
             ooo = int((dseq < 0).sum())
-            st.seq_raw, st.time_raw = int(seq_raw[-1]), int(t_raw[-1])
-            st.seq, st.time_us = int(out["seq"][rows[-1]]), int(out["device_time_us"][rows[-1]])
-            sc.duplicates += n_dup
-            sc.gaps += gaps
-            sc.out_of_order += ooo
-            sc.samples += rows.size - n_dup
-            c.duplicates += n_dup
-            c.gaps += gaps
-            c.out_of_order += ooo
-            c.samples += rows.size - n_dup
-        ok_ids, ok_cnt = np.unique(sid[is_sample | is_info], return_counts=True)
-        c.ok += int(ok_cnt.sum())
-        for i, k in zip(ok_ids.tolist(), ok_cnt.tolist()):
-            self._sc(i).ok += k
-        out = out[keep]
-        out["device_time_s"] = out["device_time_us"] * 1e-6
+            st.seq_raw, st.time_raw, st.seq, st.time_us = int(seq_raw[-1]), int(t_raw[-1]), int(seq_s[-1]), int(t_s[-1])
+            for cc in (sc, c):
+                cc.duplicates += n_dup
+                cc.gaps += gaps
+                cc.out_of_order += ooo
+                cc.samples += rows.size - n_dup
+        if not keep.all():
+            sf, k, seq, t_us, host_s = sf[keep], k[keep], seq[keep], t_us[keep], host[is_sample][keep]
+        else:
+            host_s = host[is_sample]
+        out = np.empty(sf.shape[0], SAMPLE_DTYPE)
+        out["sensor_id"] = sf["id"]
+        out["seq"] = seq
+        out["device_time_us"] = t_us
+        out["device_time_s"] = t_us * 1e-6
+        out["host_time_s"] = host_s
+        uniform = k.shape[0] > 0 and bool((k == k[0]).all())
+        for j, (src, dst) in enumerate((("acc", "acc_g"), ("gyro", "gyro_dps"), ("mag", "mag_uT"))):
+            np.multiply(sf[src], k[0, j] if uniform else k[:, j: j + 1], out=out[dst])
         return out, consumed
 
     def _st(self, s: int) -> _SensorState:

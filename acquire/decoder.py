@@ -256,7 +256,7 @@ class _Core:
         n = ids.shape[0]
         seq = np.empty(n, np.int64)
         t_us = np.empty(n, np.int64)
-        k = np.empty((n, 3))  # per-sample scale: acc g/LSB, gyro dps/LSB, mag uT/LSB
+        k = np.empty((n, 3))  # per-sample scale fields: acc LSB per g, gyro LSB per (dps) x 10, mag nT per LSB
         keep = np.ones(n, dtype=bool)
         sensors = [i for i, _ in _id_counts(sid[is_sample | is_info])]
         for s in sensors:
@@ -276,7 +276,7 @@ class _Core:
             st.scales = scale_tab[-1]
             if rows.size == 0:
                 continue
-            tab = np.array([[x.acc_g_per_lsb, x.gyro_dps_per_lsb, x.mag_uT_per_lsb] for x in scale_tab])
+            tab = np.array([[x.acc_lsb_per_g, x.gyro_lsb_per_dps_x10, x.mag_nT_per_lsb] for x in scale_tab], dtype=float)
             k[rows] = tab[np.searchsorted(i_pos[irows], s_pos[rows], side="right")] if irows.size else tab[0]
             # Unwrap seq and time against the previous sample frame of this sensor.
             seq_raw = sf["seq"][rows].astype(np.int64)
@@ -313,9 +313,12 @@ class _Core:
         out["device_time_us"] = t_us
         out["device_time_s"] = t_us * 1e-6
         out["host_time_s"] = host_s
-        uniform = k.shape[0] > 0 and bool((k == k[0]).all())
-        for j, (src, dst) in enumerate((("acc", "acc_g"), ("gyro", "gyro_dps"), ("mag", "mag_uT"))):
-            np.multiply(sf[src], k[0, j] if uniform else k[:, j: j + 1], out=out[dst])
+        # Exact integer scale fields, so 3 mag counts give 3 * 150 / 1000 = 0.45 uT (counts * 0.15 would
+        # give 0.44999999999999996): acc = counts / LSB_per_g, gyro = counts * 10 / LSB_x10, mag = counts * nT / 1000.
+        kk = k[:1] if k.shape[0] and bool((k == k[0]).all()) else k
+        np.divide(sf["acc"], kk[:, 0:1], out=out["acc_g"])
+        np.divide(np.multiply(sf["gyro"], 10.0), kk[:, 1:2], out=out["gyro_dps"])
+        np.divide(np.multiply(sf["mag"], kk[:, 2:3]), 1000.0, out=out["mag_uT"])
         return out, consumed
 
     def _st(self, s: int) -> _SensorState:

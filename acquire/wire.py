@@ -30,6 +30,16 @@ class Scales:
     gyro_lsb_per_dps_x10: int = 164  # 16.4 LSB per deg/s
     mag_nT_per_lsb: int = 150  # 0.15 uT per LSB
 
+    # counts -> physical values; the decoder uses exactly these formulas (integer scale fields, one rounding)
+    def acc_g(self, counts):
+        return np.divide(counts, self.acc_lsb_per_g)
+
+    def gyro_dps(self, counts):
+        return np.divide(np.multiply(counts, 10.0), self.gyro_lsb_per_dps_x10)
+
+    def mag_uT(self, counts):
+        return np.divide(np.multiply(counts, float(self.mag_nT_per_lsb)), 1000.0)
+
     @property
     def acc_g_per_lsb(self) -> float:
         return 1.0 / self.acc_lsb_per_g

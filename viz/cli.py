@@ -22,13 +22,14 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     from acquire import commands as acquire_commands
+    from acquire.sim import cli as sim_commands
     from calib import commands as calib_commands
     from fusion import commands as fusion_commands
     from viz import commands as viz_commands
 
     p = _Parser(prog="gyromag", description="IMU acquisition, online magnetometer calibration and knee angle.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for mod in (acquire_commands, calib_commands, fusion_commands, viz_commands):
+    for mod in (acquire_commands, sim_commands, calib_commands, fusion_commands, viz_commands):
         mod.register(sub)
     rp = sub.add_parser("reproduce", help="reproduce the paper's experiments on synthetic data",
                         description="Reproduce experiment 1 (calibration on the jig) or 2 (knee angle while walking).")

@@ -1,0 +1,275 @@
+"""Subcommands owned by acquire/ (registered into the gyromag CLI by viz/cli.py).
+
+IO's block: ``record``, ``export``, ``ports``. (``simulate`` is registered from acquire/sim/cli.py.)
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import sys
+import time
+
+import numpy as np
+
+from .errors import UserError
+
+
+def register(sub) -> None:
+    """Called once by viz.cli.build_parser to add this package's subcommands."""
+    _register_record(sub)
+    _register_export(sub)
+    _register_ports(sub)
+
+
+# --- record -------------------------------------------------------------------------------
+def _register_record(sub) -> None:
+    p = sub.add_parser(
+        "record",
+        help="record one or two serial ports to a crash-safe session log",
+        description="Record the raw bytes of one or two ports (each with its host receive time) to a session "
+        "log. Ctrl-C or the end of --duration closes the file cleanly. A port missing at start is an error "
+        "(exit 2) unless --wait; a port lost during recording is reopened with backoff until it is back.",
+    )
+    p.add_argument("--port", action="append", required=True, metavar="P",
+                   help="serial port: device path, pty path, loop:// or socket://host:port (repeat for a 2nd port)")
+    p.add_argument("--baud", type=int, default=921600, help="baud rate (default 921600)")
+    p.add_argument("--out", required=True, help="session log to create (never overwritten unless --overwrite)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--wait", action="store_true", help="if a port is missing at start, wait for it instead of failing")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.set_defaults(func=cmd_record)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    """gyromag record: readers -> session log, with a status line on a TTY and a summary at the end."""
+    from .decoder import FrameDecoder
+    from .reader import DecodingProtocol, ReaderThread
+    from .sessionlog import SessionLogWriter
+    from .status import StatusLine
+
+    if len(args.port) > 2:
+        raise UserError("at most two --port options (one per sensor receiver)")
+    if len(set(args.port)) != len(args.port):
+        raise UserError("the same --port was given twice")
+    if args.duration is not None and not args.duration > 0:
+        raise UserError("--duration must be > 0 seconds")
+    if args.baud <= 0:
+        raise UserError("--baud must be > 0")
+    if os.path.exists(args.out) and not args.overwrite:
+        raise UserError(f"{args.out} already exists: choose another --out (or pass --overwrite)")
+    out_dir = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(out_dir):
+        raise UserError(f"directory {out_dir} does not exist (create it first)")
+
+    t0 = time.monotonic()
+    decoders = [FrameDecoder() for _ in args.port]
+    protocols = [DecodingProtocol(d, None, None, port_index=i) for i, d in enumerate(decoders)]
+    readers = [
+        ReaderThread(url, proto, baudrate=args.baud, t0_monotonic_s=t0, wait_for_port=args.wait)
+        for url, proto in zip(args.port, protocols)
+    ]
+    opened = []
+    try:
+        for r in readers:  # fail before creating the file: a missing port leaves nothing behind
+            try:
+                r.open()
+                opened.append(r)
+            except UserError as e:
+                if not args.wait:
+                    raise
+                sys.stderr.write(f"gyromag: {e}; waiting for it (Ctrl-C to stop)\n")
+        writer = SessionLogWriter(args.out, list(args.port), t0_monotonic_s=t0, overwrite=args.overwrite,
+                                  extra_header={"baudrate": args.baud})
+    except BaseException:
+        for r in opened:
+            r._close()
+        raise
+    for proto in protocols:
+        proto.log_writer = writer
+
+    status = StatusLine(decoders, readers, stream=sys.stderr, t0_monotonic_s=t0)
+    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
+    interrupted = False
+    fatal = None
+    try:
+        for r in readers:
+            r.start()
+        while True:
+            elapsed = time.monotonic() - t0
+            if args.duration is not None and elapsed >= args.duration:
+                break
+            dead = [r for r in readers if r.fatal_error is not None]
+            if dead:
+                fatal = f"recording stopped: port {dead[0].url}: {dead[0].fatal_error}"
+                break
+            status.update()
+            wait = 0.5 if args.duration is None else min(0.5, max(0.0, args.duration - elapsed))
+            time.sleep(wait)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the close
+        try:
+            for r in readers:
+                r.stop()
+            summary = _summary(decoders, readers, time.monotonic() - t0)
+            try:
+                writer.close(summary)
+            except OSError as e:
+                fatal = fatal or f"cannot finish {args.out}: {e.strerror} (the data synced so far is readable)"
+        finally:
+            signal.signal(signal.SIGINT, old_int)
+            signal.signal(signal.SIGTERM, old_term)
+        status.clear()
+    _print_summary(args.out, writer.bytes_written, summary, interrupted)
+    if fatal:
+        raise UserError(fatal)
+    return 0
+
+
+def _raise_interrupt(signum, frame):  # SIGTERM ends a recording like Ctrl-C
+    raise KeyboardInterrupt
+
+
+def _summary(decoders, readers, elapsed_s: float) -> dict:
+    sensors = {}
+    for p, d in enumerate(decoders):
+        for sid, sc in d.sensor_counters.items():
+            sensors[f"{p}/{sid}"] = sc.as_dict()
+    return {
+        "duration_s": round(elapsed_s, 6),
+        "ports": [
+            {"port": r.url, "bytes": r.bytes_read, "chunks": r.chunks, "reconnects": r.reconnects,
+             "open_failures": r.open_failures, **d.counters.as_dict()}
+            for r, d in zip(readers, decoders)
+        ],
+        "sensors": sensors,
+    }
+
+
+def _print_summary(out: str, nbytes: int, summary: dict, interrupted: bool) -> None:
+    dur = summary["duration_s"]
+    lines = [f"recorded {dur:.1f} s to {out} ({nbytes / 1e6:.2f} MB){' (stopped by user)' if interrupted else ''}"]
+    for key, sc in summary["sensors"].items():
+        p, sid = key.split("/")
+        rate = sc["samples"] / dur if dur > 0 else 0.0
+        lines.append(f"  port {p} sensor {sid}: {sc['samples']} samples ({rate:.1f} Hz), gaps {sc['gaps']}, "
+                     f"duplicates {sc['duplicates']}")
+    for i, p in enumerate(summary["ports"]):
+        lines.append(f"  port {i} {p['port']}: {p['bytes']} bytes, crc errors {p['crc_fail']}, "
+                     f"bytes skipped {p['bytes_skipped']}, reconnects {p['reconnects']}")
+    if not summary["sensors"]:
+        lines.append("  no frames were received (is the device sending? is --baud right?)")
+    print("\n".join(lines), flush=True)
+
+
+# --- export -------------------------------------------------------------------------------
+def _register_export(sub) -> None:
+    p = sub.add_parser(
+        "export",
+        help="export a session log, .bin or vendor CSV to the sample CSV",
+        description="Write the sample table of INPUT (session log, raw .bin frame dump or vendor CSV) as CSV with "
+        "columns sensor_id,seq,device_time_s,host_time_s,ax_g,...,mz_uT. Values round-trip exactly; "
+        "host_time_s is seconds since the session start, empty where the input has none.",
+    )
+    p.add_argument("input", metavar="INPUT", help="session log, .bin or vendor CSV")
+    p.add_argument("--out", required=True, help="CSV file to write ('-' for stdout)")
+    p.add_argument("--column-map", default=None, metavar="FILE",
+                   help="vendor CSV only: JSON or TOML column map (see docs/vendor-csv-import.md)")
+    p.add_argument("--sensor-id", type=int, default=None, help="vendor CSV only: sensor id to assign (default 1)")
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """gyromag export: any input -> samples CSV; notes (truncation, CRC errors) as one line on stderr."""
+    from .importers import load
+    from .vendor_csv import load_column_map
+
+    cm = None
+    if args.column_map is not None or args.sensor_id is not None:
+        cm = load_column_map(args.column_map)
+        if args.sensor_id is not None:
+            if not 0 <= args.sensor_id <= 255:
+                raise UserError("--sensor-id must be 0..255")
+            cm["sensor_id"] = args.sensor_id
+    rec = load(args.input, column_map=cm)
+    if args.out == "-":
+        write_samples_csv(sys.stdout, rec.samples)
+        sys.stdout.flush()
+    else:
+        try:
+            with open(args.out, "w", newline="") as f:
+                write_samples_csv(f, rec.samples)
+        except OSError as e:
+            raise UserError(f"cannot write {args.out}: {e.strerror}") from None
+    if rec.notes:
+        sys.stderr.write(f"gyromag: note: {args.input}: {'; '.join(rec.notes)}\n")
+    if args.out != "-":
+        print(f"wrote {rec.samples.shape[0]} samples ({rec.kind}) to {args.out}")
+    return 0
+
+
+def _fmt(col: np.ndarray, empty_nan: bool = False) -> list[str]:
+    # repr() of a Python float is the shortest string that round-trips exactly (str == repr in py3)
+    vals = col.tolist()
+    if empty_nan:
+        return ["" if math.isnan(v) else repr(v) for v in vals]
+    return list(map(repr, vals))
+
+
+def write_samples_csv(f, samples: np.ndarray, block_rows: int = 200_000) -> None:
+    """Write samples with exactly samples.CSV_COLUMNS; floats with repr() so they round-trip exactly."""
+    from .samples import CSV_COLUMNS
+
+    f.write(",".join(CSV_COLUMNS) + "\n")
+    for b in range(0, samples.shape[0], block_rows):
+        s = samples[b:b + block_rows]
+        cols = [
+            list(map(str, s["sensor_id"].tolist())),
+            list(map(str, s["seq"].tolist())),
+            _fmt(s["device_time_s"]),
+            _fmt(s["host_time_s"], empty_nan=True),
+        ]
+        for field in ("acc_g", "gyro_dps", "mag_uT"):
+            for a in range(3):
+                cols.append(_fmt(s[field][:, a]))
+        f.write("\n".join(map(",".join, zip(*cols))))
+        f.write("\n")
+
+
+def read_samples_csv(path: str) -> np.ndarray:
+    """Read a CSV written by ``write_samples_csv`` back into a sample table (tests, round-trip checks)."""
+    from .samples import CSV_COLUMNS, empty
+
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+        if header != CSV_COLUMNS:
+            raise UserError(f"{path}: not a gyromag samples CSV (columns differ)")
+        rows = [line.rstrip("\n").split(",") for line in f if line.strip()]
+    s = empty(len(rows))
+    if not rows:
+        return s
+    cols = list(zip(*rows))
+    s["sensor_id"] = np.array(cols[0], dtype=np.int64)
+    s["seq"] = np.array(cols[1], dtype=np.int64)
+    s["device_time_s"] = np.array(cols[2], dtype=np.float64)
+    s["device_time_us"] = np.rint(s["device_time_s"] * 1e6).astype(np.int64)
+    s["host_time_s"] = np.array([float(v) if v else np.nan for v in cols[3]])
+    for k, field in enumerate(("acc_g", "gyro_dps", "mag_uT")):
+        s[field] = np.array(cols[4 + 3 * k: 7 + 3 * k], dtype=np.float64).T
+    return s
+
+
+# --- ports --------------------------------------------------------------------------------
+def _register_ports(sub) -> None:
+    p = sub.add_parser("ports", help="list serial ports", description="List the serial ports this machine has.")
+    p.set_defaults(func=cmd_ports)
+
+
+def cmd_ports(args: argparse.Namespace) -> int:
+    from .ports import format_ports, list_ports
+
+    print(format_ports(list_ports()))
+    return 0

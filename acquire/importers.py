@@ -1,0 +1,160 @@
+"""Every input file becomes the same sample table: session log, raw .bin frame dump, vendor CSV.
+
+Detection is by content first (session-log magic, vendor CSV header, frame sync) and then by the
+file extension. ``load`` is what export, replay and process call.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .decoder import decode_bytes
+from .errors import UserError
+from .samples import SAMPLE_DTYPE
+from .sessionlog import MAGIC, is_session_log, read_session_log
+from .vendor_csv import looks_like_vendor_csv, read_vendor_csv
+
+KINDS = ("session-log", "bin", "vendor-csv")
+
+
+@dataclass
+class Recording:
+    """An imported input.
+
+    samples: SAMPLE_DTYPE table in arrival order (ports merged by host receive time).
+    kind: "session-log", "bin" or "vendor-csv".
+    counters: decoder counters summed over ports (dict), or CSV row counts.
+    meta: ports, start time, device info, per-port/per-sensor counters, events, notes (list of str).
+    chunks: session logs only: the (port, host_time_s, bytes) chunks as received, for replay.
+    """
+
+    samples: np.ndarray
+    kind: str
+    counters: dict
+    meta: dict = field(default_factory=dict)
+    chunks: list[tuple[int, float, bytes]] | None = None
+
+    @property
+    def notes(self) -> list[str]:
+        return list(self.meta.get("notes", []))
+
+
+def detect_kind(path: str) -> str:
+    """"session-log", "bin" or "vendor-csv" from the content, then the extension; UserError if neither."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise UserError(f"{path} is a directory; give a session log, .bin or vendor CSV file") from None
+    except OSError as e:
+        raise UserError(f"cannot read {path}: {e.strerror}") from None
+    if not head:
+        raise UserError(f"{path} is empty: nothing to import")
+    if is_session_log(head[: len(MAGIC)]):
+        return "session-log"
+    if looks_like_vendor_csv(head):
+        return "vendor-csv"
+    if head[:2] == b"\xaa\x55":
+        return "bin"
+    ext = os.path.splitext(path)[1].lower()
+    if ext in (".bin", ".raw", ".dat"):
+        return "bin"
+    if ext == ".csv":
+        return "vendor-csv"
+    if ext == ".log":
+        raise UserError(f"{path} is not a gyromag session log (wrong magic bytes); record one with `gyromag record`")
+    if b"\xaa\x55" in head:  # a frame dump that starts mid-frame
+        return "bin"
+    raise UserError(f"{path}: not a session log, frame dump (.bin) or vendor CSV; cannot import it")
+
+
+def _counters_dict(c) -> dict:
+    return c.as_dict()
+
+
+def _sum_counters(dicts: list[dict]) -> dict:
+    out: dict = {}
+    for d in dicts:
+        for k, v in d.items():
+            out[k] = out.get(k, 0) + v
+    return out
+
+
+def load_session_log(path: str) -> Recording:
+    """Decode each port's bytes of a session log with the receive time of each chunk."""
+    sess = read_session_log(path)
+    ports = sess.ports
+    n_ports = max([len(ports)] + [p + 1 for p, _, _ in sess.chunks])
+    tables, port_counters, sensor_counters, info = [], [], {}, {}
+    for p in range(n_ports):
+        chunks = [(t, b) for q, t, b in sess.chunks if q == p]
+        data = b"".join(b for _, b in chunks)
+        ends = np.cumsum([len(b) for _, b in chunks], dtype=np.int64) if chunks else np.zeros(0, np.int64)
+        times = np.array([t for t, _ in chunks], dtype=np.float64)
+        if chunks:
+            s, dec = decode_bytes(data, ends, times)
+        else:
+            s, dec = decode_bytes(b"")
+        tables.append(s)
+        port_counters.append(_counters_dict(dec.counters))
+        for sid, sc in dec.sensor_counters.items():
+            sensor_counters.setdefault(sid, []).append(sc.as_dict())
+        for sid, inf in dec.info.items():
+            info[sid] = inf.to_json()
+    samples = np.concatenate(tables) if tables else np.zeros(0, SAMPLE_DTYPE)
+    if len(tables) > 1:
+        # host times are non-decreasing within a port, so a stable sort keeps each port's order
+        samples = samples[np.argsort(samples["host_time_s"], kind="stable")]
+    notes = [sess.note] if sess.note else []
+    meta = {
+        "file": path,
+        "ports": ports,
+        "start_time_utc": sess.header.get("start_time_utc"),
+        "header": sess.header,
+        "device_info": info,
+        "port_counters": port_counters,
+        "sensor_counters": {sid: _sum_counters(v) for sid, v in sensor_counters.items()},
+        "events": sess.events,
+        "complete": sess.complete,
+        "end": sess.end,
+        "notes": notes,
+    }
+    return Recording(samples, "session-log", _sum_counters(port_counters), meta, sess.chunks)
+
+
+def load_bin(path: str) -> Recording:
+    """Decode a raw frame dump (no host times: host_time_s is NaN)."""
+    data = open(path, "rb").read()
+    samples, dec = decode_bytes(data)
+    counters = _counters_dict(dec.counters)
+    if samples.shape[0] == 0 and counters["ok"] == 0:
+        raise UserError(f"{path}: no valid frames found; it is not a gyromag frame dump")
+    notes = []
+    if counters["crc_fail"] or counters["bytes_skipped"]:
+        notes.append(f"{counters['crc_fail']} CRC failure(s), {counters['bytes_skipped']} byte(s) skipped")
+    meta = {
+        "file": path,
+        "ports": [path],
+        "device_info": {sid: inf.to_json() for sid, inf in dec.info.items()},
+        "sensor_counters": {sid: sc.as_dict() for sid, sc in dec.sensor_counters.items()},
+        "notes": notes,
+    }
+    return Recording(samples, "bin", counters, meta, None)
+
+
+def load(path: str | os.PathLike, column_map: dict | str | None = None) -> Recording:
+    """Import any supported input file; UserError (one line) if it is not importable."""
+    path = os.fspath(path)
+    kind = detect_kind(path)
+    if kind == "session-log":
+        return load_session_log(path)
+    if kind == "bin":
+        return load_bin(path)
+    samples, counters, meta = read_vendor_csv(path, column_map)
+    if samples.shape[0] == 0:
+        raise UserError(f"{path}: the vendor CSV has a header but no data rows")
+    return Recording(samples, "vendor-csv", counters, meta, None)

@@ -1,0 +1,309 @@
+"""Serial reader thread, in the shape of pyserial's ``serial.threaded``.
+
+``ReaderThread`` owns one port and the read loop; a ``Protocol`` receives the raw chunks and never
+knows where they came from. ``DecodingProtocol`` is gyromag's: raw bytes to the session log first,
+then decoded samples into the rings. Replay feeds the same decoder from the log, so live and
+replay share all the code after the bytes.
+
+Unplugging: when the port vanishes or a read raises, the thread reports ``connection_lost(exc)``
+and reopens the port with backoff (0.1 s doubling to 2 s) until it is back or ``stop()`` is called.
+"""
+from __future__ import annotations
+
+import errno
+import math
+import threading
+import time
+from typing import Callable
+
+import serial
+
+from .errors import UserError
+
+
+class PortError(UserError):
+    """A port could not be opened (missing, permission denied, not a serial port)."""
+
+
+def describe_open_error(url: str, exc: BaseException) -> str:
+    """One line saying why ``url`` could not be opened and what to do."""
+    code = getattr(exc, "errno", None)
+    text = str(exc)
+    if code is None and exc.args and isinstance(exc.args[0], int):
+        code = exc.args[0]
+    if code in (errno.ENOENT, errno.ENODEV, errno.ENXIO) or "No such file" in text or "[Errno 2]" in text:
+        return f"serial port {url} not found (is the sensor plugged in? list ports with `gyromag ports`)"
+    if code in (errno.EACCES, errno.EPERM) or "Permission denied" in text or "[Errno 13]" in text:
+        return f"permission denied opening {url} (add your user to the 'dialout' group, then log in again)"
+    if code == errno.ENOTTY or "Inappropriate ioctl" in text:
+        return f"{url} is not a serial port"
+    if code == errno.EBUSY or "[Errno 16]" in text:
+        return f"serial port {url} is busy (another program has it open)"
+    if isinstance(exc, ValueError):
+        return f"cannot open {url}: {text}"
+    return f"cannot open serial port {url}: {text}"
+
+
+def open_port(url: str, baudrate: int = 921600, read_timeout_s: float = 0.05) -> serial.SerialBase:
+    """Open any URL pyserial accepts (device path, pty path, loop://, socket://); PortError on failure."""
+    try:
+        return serial.serial_for_url(url, baudrate=baudrate, timeout=read_timeout_s)
+    except (serial.SerialException, OSError, ValueError) as e:
+        raise PortError(describe_open_error(url, e)) from None
+
+
+class Protocol:
+    """Receives what a ``ReaderThread`` reads. All methods run in the reader thread."""
+
+    def connection_made(self, transport: "ReaderThread") -> None:
+        """Called each time the port is (re)opened, before any data of that connection."""
+
+    def data_received(self, data: bytes, host_time_s: float) -> None:
+        """Called with each chunk read, stamped with the host monotonic time (s since session t0)."""
+
+    def tick(self, host_time_s: float) -> None:
+        """Called on every loop iteration, data or not (at least every read timeout): periodic work."""
+
+    def connection_lost(self, exc: BaseException | None) -> None:
+        """Called when the connection ends: ``exc`` is the error, or None on ``stop()``."""
+
+
+class ReaderThread(threading.Thread):
+    """One port, one thread. ``start()`` opens the port in the caller's thread (PortError if it cannot)
+    unless ``wait_for_port``; then the thread reads until ``stop()``.
+
+    Counters (read from any thread): ``reconnects``, ``open_failures``, ``bytes_read``, ``chunks``,
+    ``connected`` (bool).
+    """
+
+    def __init__(
+        self,
+        url: str,
+        protocol: Protocol,
+        baudrate: int = 921600,
+        read_timeout_s: float = 0.05,
+        reconnect: bool = True,
+        backoff_initial_s: float = 0.1,
+        backoff_max_s: float = 2.0,
+        t0_monotonic_s: float | None = None,
+        wait_for_port: bool = False,
+        max_chunk_bytes: int = 1 << 16,
+        coalesce_s: float = 0.02,
+    ) -> None:
+        """
+        url: anything ``serial.serial_for_url`` accepts.
+        read_timeout_s: longest a read waits for the first byte (s); bounds stop() latency and tick rate.
+        reconnect: reopen after a disconnect (True) or end the thread (False).
+        backoff_initial_s, backoff_max_s: delay between reopen attempts, doubling (s).
+        t0_monotonic_s: session start on the time.monotonic() clock; chunk times are relative to it.
+        wait_for_port: if the port is missing at start, keep retrying instead of raising PortError.
+        max_chunk_bytes: largest single read (bytes).
+        coalesce_s: after a read that returned data, wait this long so the next read gets a bigger
+            chunk (s, default 0.02). Each decoder call has a fixed cost (~1 ms), so this bounds the
+            reader to <= 50 chunks/s (benchmarks/bench_live_reader.py: 2 x 1 kHz at ~7 % of a core
+            instead of ~36 % at 0). It is also the resolution of host_time_s. The OS buffers the
+            waiting bytes (20 ms at 921600 baud = 1.8 kB, well under a tty buffer).
+        """
+        super().__init__(name=f"gyromag-reader[{url}]", daemon=True)
+        self.url = url
+        self.protocol = protocol
+        self.baudrate = int(baudrate)
+        self.read_timeout_s = float(read_timeout_s)
+        self.reconnect = reconnect
+        self.backoff_initial_s = float(backoff_initial_s)
+        self.backoff_max_s = float(backoff_max_s)
+        self.t0_monotonic_s = time.monotonic() if t0_monotonic_s is None else float(t0_monotonic_s)
+        self.wait_for_port = wait_for_port
+        self.max_chunk_bytes = int(max_chunk_bytes)
+        self.coalesce_s = float(coalesce_s)
+        self.serial: serial.SerialBase | None = None
+        self._stop_event = threading.Event()
+        self.reconnects = 0
+        self.open_failures = 0
+        self.bytes_read = 0
+        self.chunks = 0
+        self.connections = 0
+        self.connected = False
+        self.last_error: str | None = None
+        self.thread_cpu_s = 0.0  #: CPU time used by this thread (s), updated each loop iteration
+        self.fatal_error: BaseException | None = None  #: set if the protocol raised and the thread ended
+
+    def now_s(self) -> float:
+        return time.monotonic() - self.t0_monotonic_s
+
+    def open(self) -> None:
+        """Open the port now, in the caller's thread (PortError if it cannot). Optional before start()."""
+        if self.serial is None:
+            self.serial = open_port(self.url, self.baudrate, self.read_timeout_s)
+
+    def start(self) -> None:
+        if not self.wait_for_port:
+            self.open()
+        super().start()
+
+    def stop(self, timeout_s: float | None = 2.0) -> None:
+        """Ask the thread to end (it closes the port) and wait for it."""
+        self._stop_event.set()
+        s = self.serial
+        if s is not None and hasattr(s, "cancel_read"):
+            try:
+                s.cancel_read()
+            except Exception:  # the port may be half-closed already
+                pass
+        if self.is_alive() and threading.current_thread() is not self:
+            self.join(timeout_s)
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop_event.is_set()
+
+    def _close(self) -> None:
+        s, self.serial = self.serial, None
+        self.connected = False
+        if s is not None:
+            try:
+                s.close()
+            except Exception:  # closing a vanished port may raise; it is gone either way
+                pass
+
+    def _try_open(self) -> bool:
+        try:
+            self.open()
+            return True
+        except PortError as e:
+            self.open_failures += 1
+            self.last_error = str(e)
+            return False
+
+    def run(self) -> None:
+        """The read loop. An exception raised by the protocol (e.g. the disk is full) ends the thread:
+        it is kept in ``fatal_error`` and passed to ``connection_lost``."""
+        try:
+            self._loop()
+        except Exception as e:  # a protocol failure: the owner decides (record stops with one line)
+            self.fatal_error = e
+            self._close()
+            try:
+                self.protocol.connection_lost(e)
+            except Exception:  # the protocol is already broken; fatal_error says why
+                pass
+            return
+        was_connected = self.connected
+        self._close()
+        if was_connected:
+            self.protocol.connection_lost(None)
+
+    def _loop(self) -> None:
+        backoff = self.backoff_initial_s
+        ever_connected = False
+        while not self._stop_event.is_set():
+            if self.serial is None:
+                if not self._try_open():
+                    if ever_connected and not self.reconnect:
+                        break
+                    self._stop_event.wait(backoff)
+                    backoff = min(backoff * 2, self.backoff_max_s)
+                    self.protocol.tick(self.now_s())
+                    continue
+            if not self.connected:
+                backoff = self.backoff_initial_s
+                if ever_connected:
+                    self.reconnects += 1
+                ever_connected = True
+                self.connected = True
+                self.connections += 1
+                self.protocol.connection_made(self)
+            try:
+                n = self.serial.in_waiting
+                data = self.serial.read(min(max(1, n), self.max_chunk_bytes))
+            except (serial.SerialException, OSError, TypeError, AttributeError) as e:
+                # TypeError/AttributeError: pyserial internals after the fd vanished under us
+                self.last_error = str(e)
+                self._close()
+                self.protocol.connection_lost(e)
+                if not self.reconnect:
+                    break
+                continue
+            t = self.now_s()
+            if data:
+                self.protocol.data_received(data, t)
+                self.bytes_read += len(data)  # counted once the protocol has handled the chunk
+                self.chunks += 1
+            self.protocol.tick(t)
+            self.thread_cpu_s = time.thread_time()
+            if self.coalesce_s > 0 and data:
+                self._stop_event.wait(self.coalesce_s)
+
+
+class DecodingProtocol(Protocol):
+    """gyromag's protocol: each chunk goes to the session log first, then to the decoder and rings.
+
+    Writing the raw chunk before decoding means neither a slow consumer (the rings overwrite, they
+    never block) nor a decoder problem can make the log miss data. Status events (connected,
+    disconnected, reconnected, device-info) go to the log and to ``on_event(dict)``.
+    """
+
+    def __init__(self, decoder, rings=None, log_writer=None, port_index: int = 0,
+                 on_event: Callable[[dict], None] | None = None) -> None:
+        self.decoder = decoder
+        self.rings = rings
+        self.log_writer = log_writer
+        self.port_index = port_index
+        self.on_event = on_event
+        self.transport: ReaderThread | None = None
+        self._t = math.nan
+        self._lost_at: float | None = None
+        self.events: list[dict] = []
+        self._last_info: dict = {}
+        self.decode_errors = 0  #: chunks the decoder raised on (logged anyway; first one reported)
+        decoder.on_info = self._info
+
+    def _event(self, name: str, host_time_s: float, **fields) -> None:
+        ev = {"event": name, "port_index": self.port_index, "host_time_s": host_time_s, **fields}
+        self.events.append(ev)
+        if self.log_writer is not None:
+            self.log_writer.write_event(self.port_index, host_time_s, name, **fields)
+        if self.on_event is not None:
+            self.on_event(ev)
+
+    def connection_made(self, transport: ReaderThread) -> None:
+        self.transport = transport
+        t = transport.now_s()
+        if transport.connections <= 1:
+            self._event("connected", t, port=transport.url)
+        else:
+            down = None if self._lost_at is None else round(t - self._lost_at, 6)
+            self._event("reconnected", t, port=transport.url, reconnects=transport.reconnects,
+                        open_failures=transport.open_failures, down_s=down)
+
+    def data_received(self, data: bytes, host_time_s: float) -> None:
+        if self.log_writer is not None:
+            self.log_writer.write_chunk(self.port_index, host_time_s, data)
+        self._t = host_time_s
+        try:
+            samples = self.decoder.feed(data, host_time_s)
+        except Exception as e:  # a decoder bug must not stop the recording: the bytes are logged
+            self.decode_errors += 1
+            if self.decode_errors == 1:
+                self._event("decoder-error", host_time_s, error=f"{type(e).__name__}: {e}")
+            return
+        if self.rings is not None and samples.shape[0]:
+            self.rings.push(samples)
+
+    def tick(self, host_time_s: float) -> None:
+        if self.log_writer is not None:
+            self.log_writer.maybe_flush()
+
+    def connection_lost(self, exc: BaseException | None) -> None:
+        t = self.transport.now_s() if self.transport is not None else math.nan
+        if exc is None:
+            self._event("closed", t, port=getattr(self.transport, "url", None))
+        else:
+            self._lost_at = t
+            self._event("disconnected", t, port=getattr(self.transport, "url", None), error=str(exc))
+
+    def _info(self, sensor_id: int, info) -> None:
+        # The device repeats its info every 5 s; the log keeps the first and any change.
+        if self._last_info.get(sensor_id) != info:
+            self._last_info[sensor_id] = info
+            self._event("device-info", self._t, sensor_id=int(sensor_id), **info.to_json())

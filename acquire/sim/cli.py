@@ -1,0 +1,89 @@
+"""``gyromag simulate``: stream a synthetic scenario on a pty, or write its bytes to a file.
+
+The lead wires ``register`` into the CLI (acquire/commands.py or viz/cli.py).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from ..errors import UserError
+
+
+def register(sub) -> None:
+    """Called once while the gyromag parser is built: adds the ``simulate`` subcommand."""
+    from .names import SCENARIOS
+
+    p = sub.add_parser(
+        "simulate", help="synthetic IMU device on a pty (or --speed max --out file.bin)",
+        description="Stream a physically consistent synthetic scenario in wire format v1. Without --out it "
+                    "prints the port path to open (one line) and streams until done or Ctrl-C.")
+    p.add_argument("scenario", metavar="SCENARIO", help=f"one of: {', '.join(SCENARIOS)}")
+    p.add_argument("--speed", default="1", help="1 = real time, N = N times faster, max = as fast as possible "
+                                                "(requires --out) (default: 1)")
+    p.add_argument("--out", help="write the byte stream to this file instead of a pty")
+    p.add_argument("--truth", help="write the ground truth (.npz) to this file")
+    p.add_argument("--duration", type=float, help="scenario duration, s (default: per scenario)")
+    p.add_argument("--rate", type=float, help="sample rate per sensor, Hz (default: 100)")
+    p.add_argument("--seed", type=int, default=0, help="scenario seed (default: 0)")
+    p.add_argument("--faults", default="", help="e.g. garbage=0.01,bitflip=0.001,drop=0.001,disconnect=20+3,seed=1")
+    p.add_argument("--soft-iron", action="store_true", help="full soft-iron matrix instead of a diagonal gain")
+    p.set_defaults(func=run)
+
+
+def _speed(text: str) -> float | None:
+    if text == "max":
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not v > 0:
+        raise UserError(f"--speed {text!r} is not valid; use a positive number or max")
+    return v
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of ``gyromag simulate``."""
+    from . import scenarios
+    from .device import DeviceSettings, SyntheticDevice
+    from .faults import parse_faults
+    from .stream import build_stream
+
+    speed = _speed(args.speed)
+    if speed is None and not args.out:
+        raise UserError("--speed max needs --out FILE (a pty cannot be read at unlimited speed)")
+    if args.duration is not None and not args.duration > 0:
+        raise UserError(f"--duration {args.duration} must be positive (seconds)")
+    faults = parse_faults(args.faults)
+    overrides = {"soft_iron": True} if args.soft_iron else {}
+    sim = scenarios.generate(args.scenario, seed=args.seed, fs_hz=args.rate, duration_s=args.duration, **overrides)
+    if args.truth:
+        try:
+            scenarios.save_truth(args.truth, sim)
+        except OSError as e:
+            raise UserError(f"cannot write truth file {args.truth}: {e.strerror}") from None
+    stream = build_stream(sim, faults)
+    if args.out:
+        try:
+            with open(args.out, "wb") as fh:
+                fh.write(stream.data)
+        except OSError as e:
+            raise UserError(f"cannot write {args.out}: {e.strerror}") from None
+        r = stream.report
+        sys.stderr.write(f"wrote {len(stream.data)} bytes ({r.sample_frames_in} samples, {stream.info_frames} info "
+                         f"frames, {sim.duration_s:g} s of {sim.name}) to {args.out}\n")
+        return 0
+    dev = SyntheticDevice(stream, settings=DeviceSettings(speed=speed))
+    dev.start()
+    try:
+        print(dev.port_path, flush=True)
+        while not dev.wait(0.2):
+            pass
+        time.sleep(0.5)  # let a reader drain the kernel buffer before the pty goes away
+    except KeyboardInterrupt:
+        pass
+    finally:
+        dev.stop()
+    return 0

@@ -1,0 +1,85 @@
+"""Decoder throughput on a 1-hour, 2-sensor, 1 kHz stream (7.2 M frames): prints frames/s.
+
+Target (issue 2): >= 2 M frames/s on one core with the vectorised path (``decode_bytes``).
+Also times the incremental ``FrameDecoder`` fed 4 KiB chunks, as the live reader does.
+
+    .venv/bin/python benchmarks/bench_decode.py [--seconds 3600] [--chunk 4096]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from acquire.decoder import FrameDecoder, decode_bytes
+from acquire.wire import DeviceInfo, encode_info, encode_samples
+
+
+def make_stream(seconds: float, fs_hz: float = 1000.0, seed: int = 0) -> tuple[bytes, int]:
+    """Two sensors interleaved, info frames every 5 s, seq and device clock wrapping as real ones do."""
+    n = int(seconds * fs_hz)
+    rng = np.random.default_rng(seed)
+    parts = []
+    block = 600_000
+    for b in range(0, n, block):
+        k = np.arange(b, min(n, b + block))
+        m = k.shape[0]
+        sid = np.where(np.arange(2 * m) % 2 == 0, 1, 2)
+        seq = np.repeat(k, 2)
+        t_us = np.repeat(k * int(1e6 / fs_hz), 2) + (sid == 2) * 137
+        acc = rng.normal(0, 1, (2 * m, 3)).astype(np.float32)
+        gyro = rng.normal(0, 200, (2 * m, 3)).astype(np.float32)
+        mag = rng.normal(0, 40, (2 * m, 3)).astype(np.float32)
+        fr = encode_samples(sid, seq, t_us, acc, gyro, mag)
+        # an info frame per sensor every 5 s (as the device sends them)
+        step = int(5 * fs_hz) * 2
+        for i in range(0, 2 * m, step):
+            parts.append(fr[i:i + step].tobytes())
+            parts.append(encode_info(1, 0, int(t_us[min(i + step, 2 * m) - 1]), DeviceInfo(int(fs_hz))))
+            parts.append(encode_info(2, 0, int(t_us[min(i + step, 2 * m) - 1]), DeviceInfo(int(fs_hz))))
+    return b"".join(parts), 2 * n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=3600.0, help="stream length in seconds (default 3600)")
+    ap.add_argument("--chunk", type=int, default=4096, help="incremental chunk size in bytes (default 4096)")
+    ap.add_argument("--incremental-seconds", type=float, default=None,
+                    help="stream length for the incremental path (default: same as --seconds)")
+    args = ap.parse_args()
+
+    t = time.perf_counter()
+    data, n_frames = make_stream(args.seconds)
+    print(f"stream: {n_frames / 1e6:.2f} M sample frames, {len(data) / 1e6:.1f} MB (encoded in {time.perf_counter() - t:.1f} s)")
+
+    t = time.perf_counter()
+    c0 = time.process_time()
+    samples, dec = decode_bytes(data)
+    wall = time.perf_counter() - t
+    cpu = time.process_time() - c0
+    assert samples.shape[0] == n_frames and dec.counters.crc_fail == 0 and dec.counters.gaps == 0
+    print(f"decode_bytes (vectorised): {wall:.2f} s wall, {cpu:.2f} s CPU -> {n_frames / wall / 1e6:.2f} M frames/s "
+          f"(target >= 2 M frames/s)")
+    del samples
+
+    inc_data, inc_n = (data, n_frames)
+    if args.incremental_seconds is not None and args.incremental_seconds < args.seconds:
+        cut = int(args.incremental_seconds / args.seconds * len(data))
+        inc_data, inc_n = data[:cut], None
+    mv = memoryview(inc_data)
+    d = FrameDecoder()
+    got = 0
+    t = time.perf_counter()
+    for i in range(0, len(inc_data), args.chunk):
+        got += d.feed(mv[i:i + args.chunk], 0.0).shape[0]
+    got += d.finish().shape[0]
+    wall = time.perf_counter() - t
+    if inc_n is not None:
+        assert got == inc_n, (got, inc_n)
+    print(f"FrameDecoder.feed ({args.chunk} B chunks): {wall:.2f} s -> {got / wall / 1e6:.2f} M frames/s "
+          f"({len(inc_data) / args.chunk / wall:.0f} chunks/s, {wall / (len(inc_data) / args.chunk) * 1e6:.0f} us/chunk)")
+
+
+if __name__ == "__main__":
+    main()

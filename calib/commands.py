@@ -1,0 +1,103 @@
+"""Subcommands owned by calib/ (registered into the gyromag CLI by viz/cli.py): ``calibrate``."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from acquire.errors import UserError
+
+METHODS = ("ekf", "ekf-prior", "ekf-seed", "ellipsoid", "circle")
+
+
+def register(sub) -> None:
+    """Called once by viz.cli.build_parser to add this package's subcommands."""
+    p = sub.add_parser("calibrate", help="estimate magnetometer calibration from a recording",
+                       description="Estimate hard/soft-iron calibration of every sensor in INPUT "
+                                   "(session log, .bin frame dump or vendor CSV).")
+    p.add_argument("input", metavar="INPUT", help="recording to calibrate from")
+    p.add_argument("--method", choices=METHODS, default="ekf",
+                   help="ekf: production filter (default); ekf-prior: paper EKF from --prior; "
+                        "ekf-seed: paper EKF from arbitrary init; ellipsoid / circle: batch fits")
+    p.add_argument("--prior", metavar="calibration.json", help="prior calibration (needed by ekf-prior; optional for ekf)")
+    p.add_argument("--model", choices=("diag", "full"), default="diag", help="soft-iron model of --method ekf (default diag)")
+    p.add_argument("--json", action="store_true", help="print only the JSON result on stdout")
+    p.add_argument("--out", metavar="calibration.json", help="write the calibration file here")
+    p.set_defaults(func=run_calibrate)
+
+
+def _load_samples(path: str) -> np.ndarray:
+    try:
+        from acquire.importers import load
+    except ImportError:  # before acquire.importers existed: raw frame dumps only
+        from pathlib import Path
+
+        from acquire.decoder import decode_bytes
+
+        try:
+            data = Path(path).read_bytes()
+        except OSError as e:
+            raise UserError(f"cannot read {path}: {e.strerror}") from None
+        return decode_bytes(data)[0]
+    return load(path).samples
+
+
+def estimate_fs_hz(t_s: np.ndarray) -> float:
+    """Sample rate from the median time step (Hz); 100 Hz when it cannot be told."""
+    d = np.diff(np.asarray(t_s, dtype=np.float64))
+    d = d[np.isfinite(d) & (d > 0)]
+    return float(1.0 / np.median(d)) if len(d) else 100.0
+
+
+def calibrate_sensor(method: str, t_s, gyro_dps, mag_uT, prior=None, model: str = "diag"):
+    """Run one method over one sensor's whole recording -> CalibrationResult (values at the end)."""
+    from . import batch_fit, make_calibrator
+    from .settings import CalibratorSettings
+
+    if method == "ellipsoid":
+        return batch_fit.fit_ellipsoid_full(mag_uT, t_s) if model == "full" else batch_fit.fit_ellipsoid_aligned(mag_uT, t_s)
+    if method == "circle":
+        return batch_fit.fit_circles(mag_uT, gyro_dps, t_s)
+    settings = CalibratorSettings(model=model) if method == "ekf" else None
+    cal = make_calibrator(method, estimate_fs_hz(t_s), prior=prior, settings=settings)
+    cal.update(t_s, gyro_dps, mag_uT)
+    return cal.result()
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    """Handler of ``gyromag calibrate``."""
+    from acquire.samples import by_sensor
+
+    from .storage import json_output, load_calibration, save_calibration
+
+    if args.method == "ekf-prior" and not args.prior:
+        raise UserError("--method ekf-prior needs --prior calibration.json (e.g. from `gyromag calibrate INPUT --method ellipsoid --out calibration.json`)")
+    priors = load_calibration(args.prior) if args.prior else {}
+    samples = _load_samples(args.input)
+    if len(samples) == 0:
+        raise UserError(f"{args.input}: no samples decoded; is it a gyromag recording?")
+    results = {}
+    for sid, rows in by_sensor(samples).items():
+        prior = None
+        if args.prior:
+            if sid not in priors:
+                raise UserError(f"{args.prior} has no calibration for sensor {sid} (it has {sorted(priors)})")
+            prior = priors[sid]
+        results[sid] = calibrate_sensor(args.method, rows["device_time_s"], rows["gyro_dps"], rows["mag_uT"],
+                                        prior=prior, model=args.model)
+    if args.out:
+        save_calibration(args.out, results)
+    if args.json:
+        sys.stdout.write(json_output(results) + "\n")
+        return 0
+    for sid, r in sorted(results.items()):
+        state = f"converged at {r.converged_at_s:.1f} s" if r.converged and r.converged_at_s is not None else (
+            "fitted" if r.converged else f"NOT converged: {r.reason}")
+        print(f"sensor {sid} [{r.method}]: {state}")
+        print(f"  gain uT   {np.array2string(r.gain, precision=2)}")
+        print(f"  offset uT {np.array2string(r.offset, precision=2)}")
+        print(f"  |m| residual RMS {r.residual_norm_rms:.4f}, coverage {100 * r.coverage:.0f}%, rejected {r.n_rejected}")
+    if args.out:
+        print(f"wrote {args.out}")
+    return 0

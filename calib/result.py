@@ -1,0 +1,76 @@
+"""The calibration result every calibrator returns, and how it is applied to raw samples.
+
+Model (stated once, here): the raw field is ``M_uT = A m + offset_uT`` with ``m`` the unit
+geomagnetic direction in the sensor frame. The corrected unit field is
+``m = matrix @ (M_uT - offset_uT)`` with ``matrix = inv(A)``. For the paper's diagonal model
+``A = diag(gain)`` (the paper's G, in uT, i.e. relative gain x |F|) and ``matrix = diag(1/gain)``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class CalibrationResult:
+    """Calibration of one sensor at time ``t_s`` (the last sample the calibrator saw).
+
+    ``cov`` is the covariance of the parameter vector ``p``: for ``model == "diag"`` it is
+    ``p = [gain(3) uT, offset(3) uT]`` (6x6, uT^2); for ``model == "full"`` it is
+    ``p = [A row-major (9) uT, offset(3) uT]`` (12x12). ``sigma`` is ``sqrt(diag(cov))``.
+    """
+
+    gain: np.ndarray  # (3,) uT: diag of A (the paper's G); for "full" the diag of A
+    offset: np.ndarray  # (3,) uT: hard-iron offset B
+    matrix: np.ndarray  # (3,3) 1/uT: inv(A); corrected m = matrix @ (M - offset)
+    converged: bool = False
+    converged_at_s: float | None = None  # t_s of the sample at which convergence was first declared
+    residual_norm_rms: float = float("nan")  # RMS of (|m| - 1) over the accepted samples (unitless)
+    coverage: float = 0.0  # fraction of equal-area sphere cells the field direction visited (0..1)
+    reason: str | None = None  # why not converged (None when converged)
+    cov: np.ndarray | None = None  # parameter covariance (see class docstring)
+    field_norm_uT: float = float("nan")  # |F| estimate: cube root of |det A| (uT)
+    method: str = ""  # ekf | ekf-prior | ekf-seed | ellipsoid | ellipsoid-full | circle
+    t_s: float = float("nan")  # time of the last sample used (s, the input's time axis)
+    model: str = "diag"  # "diag" (paper's G) or "full" (3x3 soft iron)
+    n_samples: int = 0  # samples seen
+    n_rejected: int = 0  # samples rejected by the innovation gate (disturbances)
+    gyro_bias_dps: np.ndarray | None = None  # (3,) estimated gyro bias (deg/s) when estimated
+    extra: dict = field(default_factory=dict)  # method-specific diagnostics (JSON-safe values)
+
+    @property
+    def A(self) -> np.ndarray:
+        """The distortion matrix A (uT): inverse of ``matrix``."""
+        return np.linalg.inv(self.matrix)
+
+    @property
+    def sigma(self) -> np.ndarray | None:
+        """Parameter 1-sigma (same order and units as ``cov``)."""
+        return None if self.cov is None else np.sqrt(np.clip(np.diag(self.cov), 0.0, None))
+
+
+def from_diag(gain, offset, **kw) -> CalibrationResult:
+    """A diagonal-model result from the paper's G (uT) and B (uT)."""
+    gain = np.asarray(gain, dtype=np.float64).copy()
+    return CalibrationResult(gain=gain, offset=np.asarray(offset, dtype=np.float64).copy(),
+                             matrix=np.diag(1.0 / gain), field_norm_uT=float(np.cbrt(abs(np.prod(gain)))),
+                             model="diag", **kw)
+
+
+def from_matrix(A, offset, **kw) -> CalibrationResult:
+    """A full-model result from A (uT, 3x3) and B (uT)."""
+    A = np.asarray(A, dtype=np.float64).copy()
+    return CalibrationResult(gain=np.diag(A).copy(), offset=np.asarray(offset, dtype=np.float64).copy(),
+                             matrix=np.linalg.inv(A), field_norm_uT=float(np.cbrt(abs(np.linalg.det(A)))),
+                             model="full", **kw)
+
+
+def apply_calibration(res: CalibrationResult, mag_uT: np.ndarray, normalize: bool = True) -> np.ndarray:
+    """Raw field (n,3) uT -> corrected field m = matrix @ (M - offset); unit length if ``normalize``."""
+    M = np.atleast_2d(np.asarray(mag_uT, dtype=np.float64))
+    m = (M - res.offset) @ np.asarray(res.matrix).T
+    if normalize:
+        n = np.linalg.norm(m, axis=1, keepdims=True)
+        m = m / np.where(n > 0, n, 1.0)
+    return m

@@ -1,0 +1,118 @@
+"""Settings of the production calibrator: every tuning number lives here, with its unit and default."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class CalibratorSettings:
+    """Production calibrator settings (``calib.production``). Defaults suit an ICM-20948-class IMU.
+
+    Noise covariances are derived from these fields (see ``docs/calibration.md``):
+    R_mag = mag_noise_uT^2 + mag_lsb_uT^2/12 + model_error_uT^2 max(1, fs/param_rate_hz) (uT^2, per axis;
+    the model error is time-correlated, so oversampling it adds no information);
+    Q_m per step = (gyro_noise_density^2 dt + (gyro_lsb/sqrt 12 * dt)^2 + (gyro_scale_error |w| dt)^2) I (rad^2);
+    Q_bias per step = gyro_bias_rw^2 dt I ((rad/s)^2); Q_B per step = offset_rw^2 dt I (uT^2).
+    """
+
+    # --- model -------------------------------------------------------------------------------
+    #: "diag": the paper's M = diag(G) m + B (default). "full": M = A m + B with a full 3x3 A.
+    model: str = "diag"
+    # --- arbitrary initial constants (data-independent) ----------------------------------------
+    #: G before the first fit (uT per axis; a typical |F|). Default 50 uT.
+    init_gain_uT: float = 50.0
+    #: B before the first fit (uT per axis). Default 0 uT.
+    init_offset_uT: float = 0.0
+    #: initial gyro-bias 1-sigma (deg/s per axis); the bias state starts at 0. Default 2 deg/s.
+    gyro_bias_sigma_dps: float = 2.0
+    # --- sensor noise (measurement and process covariances) ------------------------------------
+    #: magnetometer white noise 1-sigma per axis (uT). Default 0.4 uT.
+    mag_noise_uT: float = 0.4
+    #: magnetometer quantisation step (uT per LSB); contributes LSB^2/12. Default 0.15 uT.
+    mag_lsb_uT: float = 0.15
+    #: unmodelled field error 1-sigma per axis (uT): residual soft iron, slow field change, indoor disturbances. Default 1.5 uT.
+    model_error_uT: float = 1.5
+    #: gyro rate noise density (deg/s/sqrt(Hz)). Default 0.015.
+    gyro_noise_density_dps_rthz: float = 0.015
+    #: gyro quantisation step (deg/s per LSB); contributes LSB^2/12 per sample. Default 1/16.4.
+    gyro_lsb_dps: float = 1.0 / 16.4
+    #: gyro scale-factor/misalignment error 1-sigma (unitless fraction of the rate). Default 0.01.
+    gyro_scale_error: float = 0.01
+    #: gyro bias random walk (deg/s/sqrt(s)). Default 0.003.
+    gyro_bias_rw_dps_rts: float = 0.003
+    #: hard-iron random walk (uT/sqrt(s)): lets B follow slow drift indoors. Default 0.02.
+    offset_rw_uT_rts: float = 0.02
+    #: 1-sigma of the |m|^2 = 1 pseudo-measurement (unitless). Default 0.02.
+    norm_sigma: float = 0.02
+    # --- disturbance rejection ------------------------------------------------------------------
+    #: chi-square gate on the 3-dof magnetometer innovation (y' S^-1 y); 16.27 = p 0.001. Default 16.27.
+    gate_chi2: float = 16.27
+    #: after this long of continuous rejection m is re-initialised from the magnetometer (s). Default 5 s.
+    recovery_s: float = 5.0
+    #: a time step longer than this is a gap: m re-initialised, no gyro propagation (s). Default 0.5 s.
+    max_gap_s: float = 0.5
+    # --- bounds (states are clipped to these) ---------------------------------------------------
+    #: smallest / largest allowed G (uT). Defaults 5 uT / 500 uT.
+    gain_min_uT: float = 5.0
+    gain_max_uT: float = 500.0
+    #: largest allowed |B| per axis (uT). Default 2000 uT.
+    offset_max_uT: float = 2000.0
+    #: largest allowed |gyro bias| per axis (deg/s). Default 10 deg/s.
+    gyro_bias_max_dps: float = 10.0
+    # --- coarse fit (online algebraic ellipsoid; each valid solution re-seeds G, B until converged) --
+    #: a sample enters the coarse fit when the raw field moved this much since the last one (uT). Default 1.5 uT.
+    novelty_uT: float = 1.5
+    #: points needed before the coarse fit is tried (count). Default 60.
+    coarse_min_points: int = 60
+    #: the coarse fit is re-tried every this many new points (count). Default 20.
+    coarse_every: int = 20
+    #: required out-of-plane spread: smallest/largest eigenvalue of the raw-field scatter (unitless). Default 0.02.
+    planarity_min: float = 0.02
+    #: the coarse fit hands over only when its own first-order 1-sigma is below these:
+    #: gain fraction (unitless) and offset (uT). Defaults 0.02 and 1.5 uT.
+    coarse_sigma_gain: float = 0.02
+    coarse_sigma_offset_uT: float = 1.5
+    #: ... and when the 2nd-smallest / smallest eigenvalue of its normal matrix is at least this:
+    #: one ellipsoid, not a family of them, fits the points (unitless). Default 10.
+    coarse_eigengap_min: float = 10.0
+    #: largest accepted RMS of (|m| - 1) of the coarse fit (unitless). Default 0.05.
+    coarse_residual_max: float = 0.05
+    #: if the ellipsoid is still not unique after this many coarse points, seed the EKF from a
+    #: sphere fit (one G for all axes) and let the gyro-aided EKF resolve the per-axis gains
+    #: (count; 0 disables). Default 600.
+    sphere_after_points: int = 600
+    #: 1-sigma given to the sphere seed: gain fraction (unitless) and offset (uT). Defaults 0.2, 5 uT.
+    sphere_sigma_gain: float = 0.2
+    sphere_sigma_offset_uT: float = 5.0
+    #: eigenvalue-ratio test of the sphere fit, as coarse_eigengap_min (unitless). Default 3.
+    sphere_eigengap_min: float = 3.0
+    #: floor of the 1-sigma given to the coarse fit at hand-over (the fit's own 1-sigma x 1.5 is used
+    #: when larger): gain fraction (unitless), offset (uT); and m's 1-sigma (unitless).
+    #: Defaults 0.01, 0.5 uT, 0.1.
+    handover_sigma_gain: float = 0.01
+    handover_sigma_offset_uT: float = 0.5
+    handover_sigma_m: float = 0.1
+    # --- excitation awareness and coverage ------------------------------------------------------
+    #: G and B are updated at most at this rate; other samples update m and gyro bias only
+    #: (Hz). Makes the calibration independent of the sample rate. Default 100 Hz.
+    param_rate_hz: float = 100.0
+    #: sphere grid for coverage: bands x sectors of equal area. Defaults 12 x 24 (288 cells).
+    cells_bands: int = 12
+    cells_sectors: int = 24
+    #: seconds of accepted data (at param_rate_hz) per cell allowed to update G and B; after that a cell only
+    #: updates m and gyro bias (Schmidt "consider" update), so static or one-axis motion cannot
+    #: drag G, B (s). Default 1.0 s.
+    cell_cap_s: float = 1.0
+    # --- convergence ----------------------------------------------------------------------------
+    #: converged when every gain 1-sigma/gain is below this (unitless). Default 0.02.
+    conv_gain_frac: float = 0.02
+    #: ... and every offset 1-sigma is below this (uT). Default 1.0 uT.
+    conv_offset_uT: float = 1.0
+    #: ... and the recent RMS of (|m| - 1) is below this (unitless). Default 0.03.
+    conv_residual: float = 0.03
+    #: (also required: two successive coarse solutions agree within conv_gain_frac / conv_offset_uT,
+    #: unless the calibrator started from a prior)
+    #: ... and the direction coverage is at least this (fraction of cells). Default 0.10.
+    conv_coverage: float = 0.10
+    #: time constant of the recent |m| residual RMS (s). Default 2 s.
+    residual_tau_s: float = 2.0

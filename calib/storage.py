@@ -1,0 +1,113 @@
+"""Calibration files: versioned JSON, one entry per sensor id, and the ``calibrate --json`` schema.
+
+File layout (``FORMAT``, ``VERSION`` = 1)::
+
+    {"format": "gyromag-calibration", "version": 1,
+     "sensors": {"<id>": {<the --json fields>, "model": "diag"|"full", "method": str, "t_s": float,
+                          "field_norm_uT": float, "cov": [[...]] | null, "n_samples": int,
+                          "n_rejected": int, "gyro_bias_dps": [3] | null}}}
+
+The ``--json`` output is the same ``sensors`` mapping restricted to the issue's fields.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from acquire.errors import UserError
+
+from .result import CalibrationResult
+
+FORMAT = "gyromag-calibration"
+VERSION = 1
+_JSON_FIELDS = ("gain", "offset", "matrix", "converged", "converged_at_s", "residual_norm_rms", "coverage", "reason")
+
+
+def _num(v):
+    """A float for JSON (NaN/inf become null, since JSON has no NaN)."""
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def to_json_dict(res: CalibrationResult, full: bool = False) -> dict:
+    """The issue's ``--json`` fields of one sensor; ``full`` adds the calibration-file fields."""
+    d = {
+        "gain": [float(v) for v in res.gain],
+        "offset": [float(v) for v in res.offset],
+        "matrix": [[float(v) for v in row] for row in np.asarray(res.matrix)],
+        "converged": bool(res.converged),
+        "converged_at_s": None if res.converged_at_s is None else _num(res.converged_at_s),
+        "residual_norm_rms": _num(res.residual_norm_rms),
+        "coverage": float(res.coverage),
+        "reason": res.reason,
+    }
+    if full:
+        d.update(
+            model=res.model,
+            method=res.method,
+            t_s=_num(res.t_s),
+            field_norm_uT=_num(res.field_norm_uT),
+            cov=None if res.cov is None else [[float(v) for v in row] for row in np.asarray(res.cov)],
+            n_samples=int(res.n_samples),
+            n_rejected=int(res.n_rejected),
+            gyro_bias_dps=None if res.gyro_bias_dps is None else [float(v) for v in res.gyro_bias_dps],
+        )
+    return d
+
+
+def json_output(results: dict[int, CalibrationResult]) -> str:
+    """The exact ``gyromag calibrate --json`` document."""
+    return json.dumps({"sensors": {str(k): to_json_dict(v) for k, v in sorted(results.items())}}, indent=2)
+
+
+def from_json_dict(d: dict) -> CalibrationResult:
+    """Inverse of ``to_json_dict(full=True)`` (missing optional fields take their defaults)."""
+    nan = float("nan")
+    f = lambda k: nan if d.get(k) is None else float(d[k])  # noqa: E731
+    return CalibrationResult(
+        gain=np.asarray(d["gain"], dtype=np.float64),
+        offset=np.asarray(d["offset"], dtype=np.float64),
+        matrix=np.asarray(d["matrix"], dtype=np.float64),
+        converged=bool(d.get("converged", False)),
+        converged_at_s=None if d.get("converged_at_s") is None else float(d["converged_at_s"]),
+        residual_norm_rms=f("residual_norm_rms"),
+        coverage=float(d.get("coverage", 0.0)),
+        reason=d.get("reason"),
+        cov=None if d.get("cov") is None else np.asarray(d["cov"], dtype=np.float64),
+        field_norm_uT=f("field_norm_uT"),
+        method=str(d.get("method", "")),
+        t_s=f("t_s"),
+        model=str(d.get("model", "diag")),
+        n_samples=int(d.get("n_samples", 0)),
+        n_rejected=int(d.get("n_rejected", 0)),
+        gyro_bias_dps=None if d.get("gyro_bias_dps") is None else np.asarray(d["gyro_bias_dps"], dtype=np.float64),
+    )
+
+
+def save_calibration(path, results: dict[int, CalibrationResult]) -> None:
+    """Write ``{sensor_id: result}`` as a versioned calibration file (overwrites)."""
+    doc = {"format": FORMAT, "version": VERSION,
+           "sensors": {str(int(k)): to_json_dict(v, full=True) for k, v in sorted(results.items())}}
+    Path(path).write_text(json.dumps(doc, indent=2) + "\n")
+
+
+def load_calibration(path) -> dict[int, CalibrationResult]:
+    """Read a calibration file; a missing, malformed or newer-version file is a UserError."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise UserError(f"calibration file {p} not found; create one with `gyromag calibrate INPUT --out {p}`") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"cannot read calibration file {p}: {e.__class__.__name__}; pass a file written by `gyromag calibrate --out`") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise UserError(f"{p} is not a gyromag calibration file (no \"format\": \"{FORMAT}\"); pass a file written by `gyromag calibrate --out`")
+    if int(doc.get("version", 0)) > VERSION:
+        raise UserError(f"{p} has calibration format version {doc.get('version')}, newer than {VERSION}; upgrade gyromag")
+    try:
+        return {int(k): from_json_dict(v) for k, v in doc["sensors"].items()}
+    except (KeyError, TypeError, ValueError) as e:
+        raise UserError(f"calibration file {p} is damaged ({e.__class__.__name__}: {e}); recreate it with `gyromag calibrate --out`") from None

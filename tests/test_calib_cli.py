@@ -1,0 +1,55 @@
+"""gyromag calibrate: JSON output, calibration file, and one-line errors on bad input."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from acquire.wire import encode_samples
+from calib import jigsim, load_calibration
+
+CLI = [sys.executable, "-c", "import sys; from viz.cli import main; sys.exit(main())"]
+
+
+def _bin(tmp_path, sim, sid=1):
+    n = len(sim.t_s)
+    frames = encode_samples(sid, np.arange(n), (sim.t_s * 1e6).astype(np.int64), np.zeros((n, 3)),
+                            sim.gyro_dps, sim.mag_uT)
+    p = tmp_path / "jig.bin"
+    p.write_bytes(frames.tobytes())
+    return p
+
+
+def _run(*args):
+    return subprocess.run(CLI + list(args), capture_output=True, text=True, timeout=240)
+
+
+def test_calibrate_json_and_file(tmp_path):
+    p = _bin(tmp_path, jigsim.jig_site("jig-park"))
+    out = tmp_path / "cal.json"
+    r = _run("calibrate", str(p), "--json", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)  # stdout is ONLY the JSON
+    s = doc["sensors"]["1"]
+    assert s["converged"] and len(s["gain"]) == 3 and np.array(s["matrix"]).shape == (3, 3)
+    assert np.allclose(np.array(s["matrix"]), np.diag(1 / np.array(s["gain"])))
+    assert load_calibration(out)[1].method == "ekf"
+    r2 = _run("calibrate", str(p), "--method", "ekf-prior", "--prior", str(out), "--json")
+    assert r2.returncode == 0, r2.stderr
+    assert json.loads(r2.stdout)["sensors"]["1"]["converged"]
+
+
+def test_calibrate_errors_are_one_line(tmp_path):
+    p = _bin(tmp_path, jigsim.jig_site("jig-park", seg_s=2.0))
+    for args in (["calibrate", str(p), "--method", "ekf-prior"],
+                 ["calibrate", str(tmp_path / "missing.bin")],
+                 ["calibrate", str(p), "--method", "ekf-prior", "--prior", str(p)]):
+        r = _run(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+    junk = tmp_path / "junk.bin"
+    junk.write_bytes(b"\x00" * 1000)
+    r = _run("calibrate", str(junk))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr

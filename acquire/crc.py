@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import binascii
 
+import numba
 import numpy as np
 
 POLY = 0x1021
@@ -57,3 +58,21 @@ def crc16_rows(rows: np.ndarray) -> np.ndarray:
     if k % 2:
         c = (c << 8) ^ np.take(TABLE8_U16, (c >> 8) ^ rows[:, k - 1])
     return c
+
+
+@numba.njit(cache=True, nogil=True)
+def _crc_at(buf, starts, nbytes, table8, out):  # pragma: no cover - compiled
+    for i in range(starts.shape[0]):
+        p = starts[i]
+        c = 0xFFFF
+        for j in range(nbytes):
+            c = ((c << 8) & 0xFFFF) ^ table8[((c >> 8) ^ buf[p + j]) & 0xFF]
+        out[i] = c
+
+
+def crc16_at(buf: np.ndarray, starts: np.ndarray, nbytes: int) -> np.ndarray:
+    """CRC of buf[p:p+nbytes] for each p in starts, without copying the rows out (compiled with
+    numba: the numpy form, crc16_rows, needs a gathered copy and 13 passes; tests check both agree)."""
+    out = np.empty(starts.shape[0], dtype=np.uint16)
+    _crc_at(buf, starts.astype(np.int64, copy=False), int(nbytes), TABLE8_U16, out)
+    return out

@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from .crc import crc16_rows
+from .crc import crc16_at
 from .samples import SAMPLE_DTYPE
 from .wire import (
     DEFAULT_SCALES,
@@ -56,7 +56,6 @@ _INFO_FRAME = np.dtype(
 )
 assert _SAMPLE_FRAME.itemsize == SAMPLE_FRAME_BYTES and _INFO_FRAME.itemsize == INFO_FRAME_BYTES
 
-_CRC_BLOCK = 1 << 20  # candidates per CRC block: bounds the temporary (block, N+1) byte copy
 
 
 @dataclass
@@ -152,17 +151,21 @@ def _rows(buf: np.ndarray, starts: np.ndarray, dtype: np.dtype) -> np.ndarray:
 
 
 def _crc_ok(buf: np.ndarray, cand: np.ndarray, nlen: np.ndarray) -> np.ndarray:
-    """CRC check of complete candidates (grouped by N so each group is one (k, N+1) row block)."""
+    """CRC check of complete candidates: CRC over bytes 2 .. 2+N against the stored little-endian CRC."""
+    if cand.size == 0:
+        return np.zeros(0, dtype=bool)
+    got = buf[cand + nlen + 3].astype(np.uint16) | (buf[cand + nlen + 4].astype(np.uint16) << 8)
     ok = np.zeros(cand.shape[0], dtype=bool)
-    for n in np.unique(nlen):
-        sel = np.flatnonzero(nlen == n)
-        n = int(n)
-        win = sliding_window_view(buf, n + 3)
-        for b in range(0, sel.shape[0], _CRC_BLOCK):
-            s = sel[b:b + _CRC_BLOCK]
-            rows = win[cand[s] + 2]  # bytes 2 .. 2+N (length byte to end of payload) plus the CRC
-            got = rows[:, n + 1].astype(np.uint16) | (rows[:, n + 2].astype(np.uint16) << 8)
-            ok[s] = crc16_rows(rows[:, : n + 1]) == got
+    common = nlen == N_SAMPLE  # nearly every candidate: one group without a per-N pass
+    groups = [(N_SAMPLE, np.flatnonzero(common))]
+    rest = np.flatnonzero(~common)
+    if rest.size:
+        order = rest[np.argsort(nlen[rest], kind="stable")]
+        vals, first = np.unique(nlen[order], return_index=True)
+        groups += list(zip(vals.tolist(), np.split(order, first[1:])))
+    for n, sel in groups:
+        if sel.size:
+            ok[sel] = crc16_at(buf, cand[sel] + 2, n + 1) == got[sel]
     return ok
 
 
@@ -307,7 +310,7 @@ class _Core:
             sf, k, seq, t_us, host_s = sf[keep], k[keep], seq[keep], t_us[keep], host[is_sample][keep]
         else:
             host_s = host[is_sample]
-        out = np.empty(sf.shape[0], SAMPLE_DTYPE)
+        out = np.zeros(sf.shape[0], SAMPLE_DTYPE)  # zeros: padding bytes defined, so tables compare bytewise
         out["sensor_id"] = sf["id"]
         out["seq"] = seq
         out["device_time_us"] = t_us

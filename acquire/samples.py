@@ -18,6 +18,7 @@ import numpy as np
 SAMPLE_DTYPE = np.dtype(
     [
         ("sensor_id", np.uint8),
+        ("_pad", np.uint8, (7,)),  # explicit padding: 8-byte aligned floats, and copies keep it defined
         ("seq", np.int64),
         ("device_time_us", np.int64),
         ("device_time_s", np.float64),
@@ -27,6 +28,7 @@ SAMPLE_DTYPE = np.dtype(
         ("mag_uT", np.float64, (3,)),
     ]
 )
+assert SAMPLE_DTYPE.itemsize == 112 and SAMPLE_DTYPE.isalignedstruct is False
 
 #: Column order of ``gyromag export`` and ``DIR/samples.csv``.
 CSV_COLUMNS = (

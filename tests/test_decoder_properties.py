@@ -153,3 +153,14 @@ def test_truncated_tail_is_kept_until_finish():
     assert dec.feed(fr[-1:], 2.0)["host_time_s"].tolist() == [2.0]
     assert dec.feed(fr[:10], 3.0).size == 0
     assert dec.finish().size == 0 and dec.counters.bytes_skipped == 10
+
+
+@settings(max_examples=50, deadline=None)
+@given(rows=st.lists(st.binary(min_size=21, max_size=21), min_size=1, max_size=20))
+def test_compiled_crc_matches_numpy_and_binascii(rows):
+    from acquire.crc import crc16_at, crc16_rows
+
+    arr = np.frombuffer(b"".join(rows), dtype=np.uint8).reshape(len(rows), 21)
+    want = [crc16(r) for r in rows]
+    assert crc16_rows(arr).tolist() == want
+    assert crc16_at(arr.reshape(-1), np.arange(len(rows)) * 21, 21).tolist() == want

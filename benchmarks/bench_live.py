@@ -1,0 +1,125 @@
+"""Live pipeline under load: 2 sensors at 1 kHz over a pty, into rerun (an .rrd file).
+
+Runs ``gyromag live --simulate walk --fs 1000``'s code path (viz.commands.run_live) for N seconds
+and prints: frames lost, ring overruns, latency from byte receipt (host_time_s) to the rerun
+log call (p50/p99/max), CPU of the pipeline as % of one core (process CPU minus the synthetic
+device's own thread, which stands in for the hardware), and RSS over time (bounded memory).
+Targets: 0 frames lost, 0 ring overruns, p99 <= 50 ms, CPU <= 15 %.
+
+    .venv/bin/python benchmarks/bench_live.py [--seconds 60] [--fs 1000] [--flush 0]
+
+``--flush`` is the sink's flush period (s): 0 sends every batch (the live-viewer setting, lowest
+latency); 1 buffers a second per chunk (the setting for --save files).
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import sys
+import tempfile
+import threading
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+CLK = os.sysconf("SC_CLK_TCK")
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def thread_cpu_s(native_id: int) -> float:
+    """CPU time (user + system) of one thread of this process, from /proc."""
+    try:
+        with open(f"/proc/self/task/{native_id}/stat") as f:
+            parts = f.read().rsplit(")", 1)[1].split()
+        return (int(parts[11]) + int(parts[12])) / CLK
+    except (OSError, IndexError):
+        return 0.0
+
+
+class Monitor(threading.Thread):
+    """Samples RSS and CPU every ``period_s``; the device thread's CPU is tracked separately."""
+
+    def __init__(self, period_s: float = 5.0) -> None:
+        super().__init__(name="bench-monitor", daemon=True)
+        self.period_s = period_s
+        self.rows: list[tuple[float, float, float]] = []  # (t_s, rss_MB, process_cpu_s)
+        self.device_cpu_s = 0.0
+        self._stop = threading.Event()
+        self.t0 = time.monotonic()
+        self.cpu0 = time.process_time()
+
+    def _device_cpu(self) -> float:
+        for t in threading.enumerate():
+            if t.name == "gyromag-sim-device" and t.native_id is not None:
+                self.device_cpu_s = max(self.device_cpu_s, thread_cpu_s(t.native_id))
+        return self.device_cpu_s
+
+    def run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self._device_cpu()
+            self.rows.append((time.monotonic() - self.t0, rss_mb(), time.process_time() - self.cpu0))
+
+    def stop(self) -> None:
+        self._device_cpu()
+        self._stop.set()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--fs", type=float, default=1000.0)
+    ap.add_argument("--flush", type=float, default=0.0, help="sink flush period (s); 0 = every batch")
+    ap.add_argument("--keep", default=None, help="directory to keep live.rrd in")
+    args = ap.parse_args()
+
+    from viz.commands import run_live
+    from viz.recording import SinkChoice
+
+    d = args.keep or tempfile.mkdtemp(prefix="gyromag-bench-live-")
+    os.makedirs(d, exist_ok=True)
+    rrd = os.path.join(d, "live.rrd")
+    mon = Monitor()
+    started = {}
+
+    def on_batch(now_s, samples):  # first batch: the session is streaming; start the CPU clock here
+        if not started:
+            started["t"] = time.monotonic()
+            started["cpu"] = time.process_time()
+            started["dev"] = mon._device_cpu()
+            mon.t0, mon.cpu0 = started["t"], started["cpu"]
+            mon.start()
+
+    out = io.StringIO()
+    s = run_live(None, "walk", None, SinkChoice("save", rrd), args.seconds, fs_hz=args.fs, out=out,
+                 on_batch=on_batch, flush_period_s=args.flush)
+    mon.stop()
+    wall = time.monotonic() - started["t"]
+    cpu = time.process_time() - started["cpu"]
+    dev = mon.device_cpu_s - started["dev"]
+    print(out.getvalue().rstrip())
+    print(f"\nbench_live: 2 sensors x {args.fs:g} Hz over a pty for {args.seconds:g} s (sink flush {args.flush:g} s)")
+    print(f"  samples processed    {s.samples}  ({s.samples / max(s.duration_s, 1e-9):.0f}/s)")
+    print(f"  frames lost          {s.frames_lost}   (target 0)")
+    print(f"  ring overruns        {s.ring_overruns}   (target 0)")
+    print(f"  latency p50/p99/max  {s.latency_p50_ms:.1f} / {s.latency_p99_ms:.1f} / {s.latency_max_ms:.1f} ms   (target p99 <= 50 ms)")
+    print(f"  CPU, pipeline        {100 * (cpu - dev) / wall:.1f} % of one core   (target <= 15 %; "
+          f"whole process {100 * cpu / wall:.1f} %, synthetic device thread {100 * dev / wall:.1f} %)")
+    print(f"  of which processing  {100 * s.processing_cpu_s / wall:.1f} % (Processor + rerun sink thread)")
+    if mon.rows:
+        print("  RSS over time        " + ", ".join(f"{t:.0f}s {r:.0f}MB" for t, r, _ in mon.rows))
+        first, last = mon.rows[0][1], mon.rows[-1][1]
+        print(f"  RSS growth           {last - first:+.1f} MB from {mon.rows[0][0]:.0f} s to {mon.rows[-1][0]:.0f} s")
+    print(f"  .rrd                 {rrd} ({os.path.getsize(rrd) / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

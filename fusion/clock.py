@@ -1,0 +1,93 @@
+"""Time alignment: each sensor's device clock against host receive time, one common time axis.
+
+Model: host_time_s = offset_s + (1 + drift) * device_time_s + latency, latency >= 0 (USB/radio
+buffering only ever delays a sample). So the line sits on the *lower envelope* of the points:
+the fit takes the minimum of (host - device) in windows of ``window_s`` and fits a Theil-Sen line
+through those minima (robust to windows whose every sample was delayed). The common time axis
+is the host clock: t_common = offset_s + (1 + drift) * device_time_s. Without host times (.bin,
+vendor CSV) the device clocks are taken as they are (offset 0, drift 0).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class ClockFit:
+    """host = offset_s + (1 + drift) * device, fitted on the lower envelope."""
+
+    offset_s: float = 0.0
+    """host minus device time at device time 0 (s)."""
+    drift: float = 0.0
+    """relative rate error of the device clock (unitless; 1e-6 = 1 ppm)."""
+    residual_s: float = 0.0
+    """RMS of the window minima about the line (s): the alignment residual."""
+    n_windows: int = 0
+    """windows that entered the fit (0: identity, no host times)."""
+
+    def to_common(self, device_time_s: np.ndarray) -> np.ndarray:
+        return self.offset_s + (1.0 + self.drift) * np.asarray(device_time_s, dtype=np.float64)
+
+    def to_device(self, common_s: np.ndarray) -> np.ndarray:
+        return (np.asarray(common_s, dtype=np.float64) - self.offset_s) / (1.0 + self.drift)
+
+
+IDENTITY = ClockFit()
+
+
+def window_minima(device_time_s: np.ndarray, host_time_s: np.ndarray, window_s: float = 1.0):
+    """(window index, device time, host - device) of the minimum of each window (NaN hosts skipped)."""
+    d = np.asarray(device_time_s, dtype=np.float64)
+    h = np.asarray(host_time_s, dtype=np.float64)
+    ok = np.isfinite(h)
+    d, h = d[ok], h[ok]
+    if len(d) == 0:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    lag = h - d
+    w = np.floor(d / window_s).astype(np.int64)
+    order = np.lexsort((lag, w))
+    w, d, lag = w[order], d[order], lag[order]
+    first = np.r_[True, w[1:] != w[:-1]]
+    return w[first], d[first], lag[first]
+
+
+def theil_sen(x: np.ndarray, y: np.ndarray, max_points: int = 400) -> tuple[float, float]:
+    """Median of pairwise slopes, median intercept. Written here because scipy.stats costs ~2 s
+    to import; at most ``max_points`` evenly spaced points keep it O(400^2)."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if len(x) > max_points:
+        sel = np.linspace(0, len(x) - 1, max_points).astype(np.int64)
+        x, y = x[sel], y[sel]
+    i, j = np.triu_indices(len(x), 1)
+    dx = x[j] - x[i]
+    ok = dx != 0
+    slope = float(np.median((y[j] - y[i])[ok] / dx[ok])) if ok.any() else 0.0
+    return slope, float(np.median(y - slope * x))
+
+
+def fit_minima(dev_s: np.ndarray, lag_s: np.ndarray) -> ClockFit:
+    """Theil-Sen line through window minima (lag = host - device) -> ClockFit."""
+    if len(dev_s) == 0:
+        return IDENTITY
+    if len(dev_s) == 1:
+        return ClockFit(float(lag_s[0]), 0.0, 0.0, 1)
+    slope, intercept = theil_sen(dev_s, lag_s)
+    # lower envelope: shift the robust line down to the low quantile of the residuals
+    r = lag_s - (intercept + slope * dev_s)
+    intercept += float(np.quantile(r, 0.1))
+    r = lag_s - (intercept + slope * dev_s)
+    return ClockFit(float(intercept), float(slope), float(np.sqrt(np.mean(r * r))), len(dev_s))
+
+
+def fit_clock(device_time_s: np.ndarray, host_time_s: np.ndarray, window_s: float = 1.0) -> ClockFit:
+    """Fit one sensor's clock; identity when there are no host times."""
+    _, d, lag = window_minima(device_time_s, host_time_s, window_s)
+    return fit_minima(d, lag)
+
+
+def map_times(t_from_device_s: np.ndarray, fit_from: ClockFit, fit_to: ClockFit) -> np.ndarray:
+    """Device times of sensor A -> the device times of sensor B at the same common instant."""
+    return fit_to.to_device(fit_from.to_common(t_from_device_s))

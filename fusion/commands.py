@@ -1,0 +1,168 @@
+"""Subcommands owned by fusion/ (registered into the gyromag CLI by viz/cli.py): ``process``.
+
+Output files (quaternions scalar-first w, x, y, z, sensor-to-ENU; see fusion/orientation.py):
+- DIR/samples.csv: the input's sample table, the columns of ``gyromag export``;
+- DIR/calibration.json: the calibration used per sensor (given, or the online one at the end);
+- DIR/orientation_<id>.csv: device_time_s,qw,qx,qy,qz, one row per sample of that sensor;
+- DIR/knee.csv: time_s,knee_deg on the thigh's device_time_s (only with two sensors); knee_deg is
+  empty until the flexion axis has been estimated (fusion/processor.py).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+from acquire.errors import UserError
+
+
+def register(sub) -> None:
+    """Called once by viz.cli.build_parser to add this package's subcommands."""
+    p = sub.add_parser(
+        "process",
+        help="calibrate, orient and compute the knee angle of a recording",
+        description="Run the online pipeline (calibration, orientation filter, clock alignment, knee angle) over "
+        "INPUT (session log, .bin frame dump or vendor CSV) and write samples.csv, calibration.json, "
+        "orientation_<id>.csv and knee.csv to --out.",
+    )
+    p.add_argument("input", metavar="INPUT", help="session log, .bin or vendor CSV")
+    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument("--calibration", default=None, help="calibration.json to apply (default: calibrate online)")
+    p.add_argument("--thigh", type=int, default=None, help="thigh sensor id (default: lowest id)")
+    p.add_argument("--shank", type=int, default=None, help="shank sensor id (default: second-lowest id)")
+    p.set_defaults(func=cmd_process)
+
+
+def _fs_estimate(t_s: np.ndarray) -> float:
+    """Sample rate from the median device-time step (the calibrator needs it before the data)."""
+    d = np.diff(t_s)
+    d = d[d > 0]
+    return float(1.0 / np.median(d)) if len(d) else 100.0
+
+
+class _Progress:
+    """A one-line progress bar on stderr, only when stderr is a terminal."""
+
+    def __init__(self, total: int):
+        self.total = max(1, total)
+        self.tty = sys.stderr.isatty()
+        self.last = -1
+
+    def show(self, done: int) -> None:
+        if not self.tty:
+            return
+        pct = int(100 * done / self.total)
+        if pct != self.last:
+            self.last = pct
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\rprocessing [{bar:<25}] {pct:3d}%")
+            sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            sys.stderr.write("\n")
+
+
+def _write_rows(path: str, header: str, cols: list[np.ndarray]) -> None:
+    # repr() floats round-trip exactly and match samples.csv's device_time_s strings
+    with open(path, "w", newline="") as f:
+        f.write(header + "\n")
+        if len(cols[0]):
+            strs = [["" if v != v else repr(v) for v in c.tolist()] for c in cols]  # NaN -> empty
+            f.write("\n".join(map(",".join, zip(*strs))))
+            f.write("\n")
+
+
+def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shank_id=None, progress=None):
+    """Run the Processor over a whole sample table in arrival order (batches of ~1 s).
+
+    Returns (per-sensor dict of (device_time_s, q), knee (time_s, knee_deg) or None, calibrations, events).
+    """
+    from acquire.samples import by_sensor
+
+    from .processor import Processor
+
+    per = by_sensor(samples)
+    fs = {sid: _fs_estimate(s["device_time_s"]) for sid, s in per.items()}
+    for sid in (thigh_id, shank_id):
+        if sid is not None and sid not in per:
+            raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, sorted(per)))})")
+    proc = Processor(calibration=calibration, thigh_id=thigh_id, shank_id=shank_id, fs_hz=fs)
+    batch = max(256, int(10 * sum(fs.values())))  # ~10 s per batch; the output does not depend on it
+    qs = {sid: [] for sid in per}
+    kt, kd, events = [], [], []
+    n = len(samples)
+    for i in range(0, n, batch):
+        o = proc.update(samples[i:i + batch])
+        for sid, so in o.sensors.items():
+            qs[sid].append(so.q_world_sensor)
+        if o.knee is not None:
+            kt.append(o.knee.time_s)
+            kd.append(o.knee.knee_deg)
+        events += o.events
+        if progress:
+            progress.show(min(n, i + batch))
+    fin = proc.finish()
+    if fin.knee is not None:
+        kt.append(fin.knee.time_s)
+        kd.append(fin.knee.knee_deg)
+    events += fin.events
+    orient = {sid: (per[sid]["device_time_s"], np.concatenate(qs[sid])) for sid in per}
+    kn = (np.concatenate(kt), np.concatenate(kd)) if len(per) >= 2 and kt else None
+    return orient, kn, proc.calibrations(), events
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    """gyromag process INPUT --out DIR."""
+    from acquire.commands import write_samples_csv
+    from acquire.importers import load
+
+    try:
+        from calib import load_calibration, save_calibration
+    except ImportError:  # calib's exports are being written in parallel
+        from calib.storage import load_calibration, save_calibration
+
+    t0 = time.perf_counter()
+    cal = load_calibration(args.calibration) if args.calibration else None
+    rec = load(args.input)
+    s = rec.samples
+    if len(s) == 0:
+        raise UserError(f"{args.input}: no samples to process")
+    try:
+        os.makedirs(args.out, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot create {args.out}: {e.strerror}") from None
+    if cal is not None:
+        missing = sorted(set(np.unique(s["sensor_id"]).tolist()) - set(cal))
+        if missing:
+            raise UserError(f"{args.calibration} has no calibration for sensor(s) {missing}; "
+                            "process without --calibration to calibrate online")
+    bar = _Progress(len(s))
+    orient, kn, cals, events = process_recording(s, cal, args.thigh, args.shank, bar)
+    bar.close()
+    try:
+        with open(os.path.join(args.out, "samples.csv"), "w", newline="") as f:
+            write_samples_csv(f, s)
+        save_calibration(os.path.join(args.out, "calibration.json"), cals)
+        for sid, (t, q) in orient.items():
+            _write_rows(os.path.join(args.out, f"orientation_{sid}.csv"), "device_time_s,qw,qx,qy,qz",
+                        [t, q[:, 0], q[:, 1], q[:, 2], q[:, 3]])
+        if kn is not None:
+            _write_rows(os.path.join(args.out, "knee.csv"), "time_s,knee_deg", [kn[0], kn[1]])
+    except OSError as e:
+        raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
+    if rec.notes:
+        sys.stderr.write(f"gyromag: note: {args.input}: {'; '.join(rec.notes)}\n")
+    for e in events[:20]:
+        sys.stderr.write(f"gyromag: {e}\n")
+    if len(events) > 20:
+        sys.stderr.write(f"gyromag: ... and {len(events) - 20} more event(s)\n")
+    files = ["samples.csv", "calibration.json"] + [f"orientation_{sid}.csv" for sid in orient]
+    if kn is not None:
+        files.append("knee.csv")
+    print(f"processed {len(s)} samples of sensor(s) {', '.join(map(str, sorted(orient)))} "
+          f"in {time.perf_counter() - t0:.1f} s; wrote {', '.join(files)} to {args.out}")
+    return 0

@@ -1,0 +1,117 @@
+"""Knee angle from the thigh and shank orientations (quaternions scalar-first (w, x, y, z),
+sensor-to-ENU).
+
+Definitions (stated once, here):
+- relative heading: each sensor's filter has its own world frame; they differ by a rotation
+  Rz(delta) about the vertical whenever the headings disagree (6-axis mode, a miscalibrated or
+  locally disturbed field). For a hinge the axis is one vector in the world, R_thigh j1 =
+  R_shank j2, so delta is the horizontal angle from R_shank j2 to R_thigh j1 (the
+  magnitude-weighted circular mean over the gait window; of delta and delta + 180 deg the one
+  with the smaller non-hinge ("swing") rotation is kept). The shank is brought into the thigh's
+  world frame: q_shank' = Rz(delta) q_shank. The standing pose gets its own delta0 from the same
+  axes (the hinge axis is common to both segments at rest too). Without this a relative heading error delta turns
+  the flexion axis by delta and scales the angle by about cos(delta).
+- q_rel = conj(q_thigh) * q_shank': the shank sensor's orientation in the thigh sensor's frame.
+- q_rel0: the same at the standing pose (mean over a rest interval of both sensors): zero.
+- delta = q_rel * conj(q_rel0): the rotation since standing, in the thigh sensor's axes. For a
+  hinge knee it is a rotation about the flexion axis j1 (thigh frame, segment.fit_hinge_axes).
+- knee flexion = the twist of delta about j1 (swing-twist decomposition):
+  2 atan2(delta_xyz . j1, delta_w), in degrees; 0 at the standing pose.
+- sign: the hinge constraint leaves j1's sign open. Flexion is taken positive in the direction
+  in which the knee moves further from the standing pose during gait (the knee flexes ~60 deg
+  in swing and hyperextends only a few degrees): j1 is flipped so that the 99th percentile of
+  the angle exceeds minus its 1st percentile.
+- before an axis is known there is no estimate (NaN, see processor.py); flexion_deg with
+  j1=None gives the total rotation angle since standing, for diagnostics only.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import quat
+
+
+def relative(q_thigh: np.ndarray, q_shank: np.ndarray) -> np.ndarray:
+    """q_rel = conj(q_thigh) * q_shank (shank in thigh axes)."""
+    return quat.mul(quat.conj(q_thigh), q_shank)
+
+
+def rz(delta_rad) -> np.ndarray:
+    """Rotation(s) about the world vertical (z up) by delta (rad)."""
+    d = np.asarray(delta_rad, dtype=np.float64)
+    z = np.zeros(d.shape)
+    return np.stack([np.cos(d / 2), z, z, np.sin(d / 2)], -1)
+
+
+def relative_pair(q1, q2, z1, z2, delta, delta0):
+    """(q_rel, q_rel0) with the shank brought into the thigh's world frame: Rz(delta) during
+    gait, Rz(delta0) at the standing pose."""
+    return relative(q1, quat.mul(rz(delta), q2)), relative(z1, quat.mul(rz(delta0), z2))
+
+
+def swing_deg(q_rel, q_rel0, j1) -> np.ndarray:
+    """Rotation angle left after removing the twist about j1 (0 for a perfect hinge)."""
+    d = quat.mul(q_rel, quat.conj(q_rel0))
+    d = d * np.where(d[:, :1] < 0, -1.0, 1.0)
+    th = 2.0 * np.arctan2(d[:, 1:] @ j1, d[:, 0])
+    tw = quat.from_axis_angle(np.broadcast_to(j1, (len(th), 3)), th)
+    return np.degrees(quat.angle_rad(quat.mul(d, quat.conj(tw))))
+
+
+def _hangle(q1, q2, j1, j2):
+    """Complex sum of (R1 j1)_h * conj((R2 j2)_h): its angle is delta."""
+    a1 = quat.rotate(q1, np.broadcast_to(j1, (len(q1), 3)))
+    a2 = quat.rotate(q2, np.broadcast_to(j2, (len(q2), 3)))
+    return ((a1[:, 0] + 1j * a1[:, 1]) * np.conj(a2[:, 0] + 1j * a2[:, 1])).sum()
+
+
+def _wrap(a):
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
+
+
+def heading_offsets(q1, q2, j1, j2, zero) -> tuple[float, float]:
+    """(delta during gait, delta0 at the standing pose), rad: Rz(delta) R_shank j2 ~ R_thigh j1
+    in the horizontal (module docstring). Both come from the same hinge axes, so the standing
+    zero and the gait samples are put into one frame even when a heading changed in between
+    (e.g. the online calibration converged after the standing pose)."""
+    z = _hangle(q1, q2, j1, j2)
+    z0 = _hangle(zero[0][None], zero[1][None], j1, j2)
+    if len(q1) == 0 or abs(z) == 0:
+        return 0.0, 0.0
+    d, d0 = float(np.angle(z)), float(np.angle(z0)) if abs(z0) > 0 else float(np.angle(z))
+    best, cost = (d, d0), np.inf
+    for cand in ((d, d0), (d + np.pi, d0 + np.pi)):  # j2's sign: both deltas flip together
+        qr, qr0 = relative_pair(q1, q2, zero[0], zero[1], cand[0], cand[1])
+        c = float(np.mean(swing_deg(qr, qr0, j1) ** 2))
+        if c < cost:
+            best, cost = cand, c
+    return _wrap(best[0]), _wrap(best[1])
+
+
+def mean_quat(q: np.ndarray) -> np.ndarray:
+    """Average of nearby unit quaternions (sign-aligned mean, renormalised)."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q * np.where(np.sum(q * q[:1], 1, keepdims=True) < 0, -1.0, 1.0)
+    m = q.mean(0)
+    return m / np.linalg.norm(m)
+
+
+def flexion_deg(q_rel: np.ndarray, q_rel0: np.ndarray, j1: np.ndarray | None) -> np.ndarray:
+    """Knee flexion (deg) about j1 (thigh frame), or the provisional total angle when j1 is None.
+    q_rel0 (4,) or (n,4); j1 (3,) or (n,3)."""
+    d = quat.mul(q_rel, quat.conj(q_rel0))
+    if j1 is None:
+        return np.degrees(quat.angle_rad(d))
+    j1 = np.broadcast_to(np.asarray(j1, dtype=np.float64), d[:, 1:].shape)
+    a = 2.0 * np.arctan2(np.sum(d[:, 1:] * j1, 1), d[:, 0])
+    a = (a + np.pi) % (2 * np.pi) - np.pi
+    return np.degrees(a)
+
+
+def orient_axis(q_rel: np.ndarray, q_rel0: np.ndarray, j1: np.ndarray) -> np.ndarray:
+    """Flip j1 so that flexion is positive (the sign rule in the module docstring)."""
+    a = flexion_deg(q_rel, q_rel0, j1)
+    a = a[np.isfinite(a)]
+    if len(a) and np.percentile(a, 99) < -np.percentile(a, 1):
+        return -np.asarray(j1)
+    return np.asarray(j1)

@@ -1,0 +1,515 @@
+"""The online pipeline after the decoder: calibrate -> orient -> align clocks -> knee.
+
+``gyromag process``, live view and replay all drive this one class, so they show the same
+numbers. Quaternions are scalar-first (w, x, y, z), sensor-to-ENU (see orientation.py).
+
+Determinism: every output value depends only on the samples (in per-sensor order), never on how
+they were split into batches. What makes that so:
+- calibrator and orientation filter are per-sample online loops whose state carries over;
+- the online calibrator's parameters are taken up at fixed chunk boundaries (``calib_chunk_s``
+  of that sensor's samples): each chunk's raw field is corrected with the parameters at the end
+  of the previous chunk once they have converged (the raw field before), and the heading is
+  re-opened where the first converged parameters take over;
+- each sensor's clock fit is refreshed every ``clock_refit_s`` of that sensor's own samples, from
+  its own samples before that point; every sample gets its common time from the fit then in force;
+- the knee at a thigh sample is computed once the shank has reached that common time (or at
+  ``finish``, clamped to the shank's last sample), and the flexion axis is refitted on a schedule
+  in thigh-knee sample counts from the pairs before that point.
+
+Knee before the axis is known: NaN (no estimate) until ``axis_min_motion_s`` of gait has
+accumulated and the first axis fit succeeded; from then on the signed flexion about the estimated
+axis. (A provisional total angle was tried: a heading re-opened by the calibration between the
+standing pose and the first fit makes it meaningless, so none is given.) The zero (standing pose) is the mean
+relative orientation over the first ``zero_rest_s`` in which both sensors are still; until that is
+seen, the first knee sample is the provisional zero.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from acquire.samples import by_sensor
+
+from . import clock, knee, quat, segment
+from .orientation import FLAG_MAG_DISTURBED, OrientationFilter, Settings
+
+
+@dataclass
+class ProcessorSettings:
+    """Pipeline parameters (unit, default). The filter's own are in ``orientation``."""
+
+    orientation: Settings = field(default_factory=Settings)
+    """orientation filter settings (orientation.Settings)."""
+    fs_hz: float = 100.0
+    """nominal sample rate for the calibrator and the first dt (Hz); default 100."""
+    max_dt_s: float = 0.5
+    """a device-time step beyond this (gap, clock jump) is integrated as 1/fs_hz (s); default 0.5."""
+    clock_window_s: float = 1.0
+    """lower-envelope window of the clock fit (s); default 1."""
+    clock_refit_s: float = 5.0
+    """refresh each sensor's clock fit every this many seconds of its samples (s); default 5."""
+    zero_gyro_dps: float = 10.0
+    """standing pose: both |w| below this (deg/s); default 10."""
+    zero_rest_s: float = 0.5
+    """standing pose: for this long (s); default 0.5."""
+    axis_min_motion_s: float = 10.0
+    """first flexion-axis fit after this much gait (|w| > 30 deg/s) has accumulated (s); default 10."""
+    axis_refit_s: float = 30.0
+    """refit the flexion axis every this many seconds of knee samples (s); default 30."""
+    axis_window_s: float = 120.0
+    """pairs kept for the axis fit: the last this many seconds (s); default 120."""
+    align_relative_heading: bool = True
+    """estimate and remove the relative heading of the two sensors from the hinge axes
+    (knee.heading_offsets); False: trust both filters' headings as they are (the knee then depends
+    on both magnetometers' calibration, as in the paper); default True."""
+    heading_refit_s: float = 5.0
+    """re-estimate the relative heading of the two sensors (knee.heading_offsets) every this many
+    seconds of knee samples, from the last this many seconds of gait (s); default 5."""
+    heading_reopen_sigma_deg: float = 60.0
+    """heading std set when the online calibration converges, so the field re-sets it (deg); default 60."""
+    calib_chunk_s: float = 1.0
+    """the online calibrator's parameters are taken up every this many seconds of a sensor's
+    samples (fixed chunks, so batch-independent) (s); default 1."""
+    mag_before_converged: bool = True
+    """before the online calibration has converged, feed the filter the raw field (True), or use
+    the calibrator's field only for the first heading and hold it with the gyro (False); default True."""
+    use_magnetometer: bool = True
+    """False: 6-axis mode, the heading is the gyro's integral (experiment-2 baseline); default True."""
+    disturbance_event_s: float = 1.0
+    """report a magnetic disturbance once the field has been rejected this long (s); default 1."""
+
+
+@dataclass
+class SensorOutput:
+    device_time_s: np.ndarray
+    host_time_s: np.ndarray
+    mag_raw_uT: np.ndarray
+    mag_unit: np.ndarray
+    q_world_sensor: np.ndarray
+    gyro_bias_dps: np.ndarray
+    flags: np.ndarray
+    common_time_s: np.ndarray
+    calib: object = None
+
+
+@dataclass
+class KneeOutput:
+    time_s: np.ndarray
+    knee_deg: np.ndarray
+    axis_known: np.ndarray
+
+
+@dataclass
+class Output:
+    sensors: dict = field(default_factory=dict)
+    knee: KneeOutput | None = None
+    events: list = field(default_factory=list)
+
+
+def _make_calibrator(fs_hz: float):
+    """calib's production calibrator (``make_calibrator("ekf")``)."""
+    try:
+        from calib import make_calibrator
+    except ImportError:  # calib's package exports are being written in parallel
+        from calib.production import ProductionCalibrator
+
+        return ProductionCalibrator(fs_hz)
+    return make_calibrator("ekf", fs_hz=fs_hz, prior=None)
+
+
+def apply_calibration(res, mag_uT, normalize=False):
+    try:
+        from calib import apply_calibration as f
+    except ImportError:
+        from calib.result import apply_calibration as f
+    return f(res, mag_uT, normalize=normalize)
+
+
+class _Sensor:
+    """Per-sensor online state: calibrator, filter, clock fit."""
+
+    def __init__(self, sid: int, fs_hz: float, calibration, ps: ProcessorSettings, factory=None):
+        self.sid, self.fs, self.ps = sid, fs_hz, ps
+        self.fixed_cal = calibration
+        self.cal = None
+        if calibration is None:
+            self.cal = factory(sid, fs_hz) if factory else _make_calibrator(fs_hz)
+        self.chunk = max(1, int(round(ps.calib_chunk_s * fs_hz)))
+        self.n_cal = 0
+        self.cal_params = None  # converged calibration in force for the current chunk
+        self.pending_reopen = False
+        self.filt = OrientationFilter(ps.orientation)
+        self.last_t = None
+        self.n = 0
+        self.refit_n = max(1, int(round(ps.clock_refit_s * fs_hz)))
+        self.minima: dict[int, tuple[float, float]] = {}
+        self.fit = None  # None until the first sample
+        self.rej_s = 0.0
+
+    def calib_result(self):
+        return self.fixed_cal if self.cal is None else self.cal.result()
+
+
+    def _dt(self, t):
+        prev = np.r_[t[0] - 1.0 / self.fs if self.last_t is None else self.last_t, t[:-1]]
+        dt = t - prev
+        bad = ~((dt > 0) & (dt <= self.ps.max_dt_s))
+        dt[bad] = 1.0 / self.fs
+        return dt
+
+    def _clock(self, dev, host):
+        """Common time per sample with the fit in force at that sample (schedule: own sample count)."""
+        out = np.empty(len(dev))
+        i = 0
+        while i < len(dev):
+            if self.fit is None:
+                self.fit = clock.ClockFit(float(host[0] - dev[0]), 0.0, 0.0, 1) if np.isfinite(host[0]) else clock.IDENTITY
+            nxt = (self.n // self.refit_n + 1) * self.refit_n
+            k = min(len(dev), i + (nxt - self.n))
+            out[i:k] = self.fit.to_common(dev[i:k])
+            w, d, lag = clock.window_minima(dev[i:k], host[i:k], self.ps.clock_window_s)
+            for wi, di, li in zip(w.tolist(), d.tolist(), lag.tolist()):
+                old = self.minima.get(wi)
+                if old is None or li < old[1]:
+                    self.minima[wi] = (di, li)
+            self.n += k - i
+            i = k
+            if self.n % self.refit_n == 0 and self.minima:
+                v = np.array([self.minima[w] for w in sorted(self.minima)])
+                self.fit = clock.fit_minima(v[:, 0], v[:, 1])
+        return out
+
+    def _online_field(self, t, gyro, mag, events):
+        """Run the calibrator in fixed chunks of ``calib_chunk_s`` (counted in this sensor's samples,
+        so the boundaries do not depend on the batches). Each chunk's field is corrected with the
+        parameters at the end of the previous chunk once they have converged (the raw field
+        before, see ``mag_before_converged``). Returns (field, indices where the heading re-opens)."""
+        out = np.empty_like(mag)
+        reopen = []
+        i = 0
+        while i < len(t):
+            k = min(len(t), i + self.chunk - self.n_cal % self.chunk)
+            if self.cal_params is not None:
+                out[i:k] = apply_calibration(self.cal_params, mag[i:k], normalize=False)
+            elif self.ps.mag_before_converged or self.n_cal == 0:
+                out[i:k] = mag[i:k]  # first heading (and, by default, the heading until convergence)
+            else:
+                out[i:k] = np.nan
+            self.cal.update(t[i:k], gyro[i:k], mag[i:k])
+            self.n_cal += k - i
+            if self.n_cal % self.chunk == 0:
+                res = self.cal.result()
+                if res.converged:
+                    if self.cal_params is None:
+                        reopen.append(k)
+                        at = res.converged_at_s if res.converged_at_s is not None else float(t[k - 1])
+                        events.append(f"sensor {self.sid}: calibration converged at {at:.1f} s")
+                    self.cal_params = res
+            i = k
+        return out, reopen
+
+    def update(self, s: np.ndarray, events: list) -> SensorOutput:
+        t = s["device_time_s"].astype(np.float64)
+        mag = s["mag_uT"].astype(np.float64)
+        gyro = s["gyro_dps"].astype(np.float64)
+        if self.cal is not None:
+            m_used, reopen = self._online_field(t, gyro, mag, events)
+            res = self.cal.result()
+        else:
+            m_used, reopen = apply_calibration(self.fixed_cal, mag, normalize=False), []
+            res = self.fixed_cal
+        m_unit = m_used / np.linalg.norm(m_used, axis=1, keepdims=True)
+        if not self.ps.use_magnetometer:
+            m_used = np.full_like(mag, np.nan)
+        dt = self._dt(t)
+        if self.pending_reopen:
+            reopen = [0] + reopen
+            self.pending_reopen = False
+        parts = []
+        cuts = [0] + [r for r in reopen if 0 < r < len(t)] + [len(t)]
+        for j, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
+            if j > 0 or (reopen and reopen[0] == 0):
+                self.filt.reopen_heading(self.ps.heading_reopen_sigma_deg)
+            if b > a:
+                parts.append(self.filt.update(s["acc_g"][a:b], gyro[a:b], m_used[a:b], dt[a:b]))
+        if reopen and reopen[-1] == len(t):
+            self.pending_reopen = True
+        q = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 4))
+        bias = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3))
+        flags = np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.uint8)
+        if len(t):
+            self.last_t = float(t[-1])
+        for f, d in zip((flags & FLAG_MAG_DISTURBED) > 0, dt):
+            if f:
+                before = self.rej_s
+                self.rej_s += d
+                if before < self.ps.disturbance_event_s <= self.rej_s:
+                    events.append(f"sensor {self.sid}: magnetic disturbance, field rejected")
+            else:
+                self.rej_s = 0.0
+        host = s["host_time_s"].astype(np.float64)
+        common = self._clock(t, host) if len(t) else np.zeros(0)
+        return SensorOutput(t, host, mag, m_unit, q, bias, flags, common, res)
+
+
+class _Knee:
+    """Thigh/shank pairing, standing zero, axis and relative-heading schedule (see knee.py)."""
+
+    def __init__(self, fs_hz: float, ps: ProcessorSettings):
+        self.ps = ps
+        self.fs = fs_hz
+        self.th = {k: [] for k in ("t", "c", "q", "g")}
+        self.sh = {k: [] for k in ("c", "q", "g")}
+        self.zero = None  # (q_thigh, q_shank) at the standing pose
+        self.zero_final = False
+        self.still_q1 = self.still_q2 = np.zeros((0, 4))  # still samples carried over batches
+        self.j1 = self.j2 = None
+        self.delta = self.delta0 = 0.0  # relative heading of the world frames (rad), knee.heading_offsets
+        self.k = 0  # knee samples emitted
+        self.next_fit = None
+        self.next_delta = -1
+        self.moving = 0
+        self.pairs = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 4)))
+        self.win = max(1, int(round(ps.axis_window_s * fs_hz)))
+
+    def push(self, th: SensorOutput | None, th_g, sh: SensorOutput | None, sh_g):
+        if th is not None and len(th.device_time_s):
+            self.th["t"].append(th.device_time_s); self.th["c"].append(th.common_time_s)
+            self.th["q"].append(th.q_world_sensor); self.th["g"].append(th_g)
+        if sh is not None and len(sh.device_time_s):
+            self.sh["c"].append(sh.common_time_s); self.sh["q"].append(sh.q_world_sensor); self.sh["g"].append(sh_g)
+
+    @staticmethod
+    def _cat(lst, shape):
+        if len(lst) > 1:
+            lst[:] = [np.concatenate(lst)]
+        return lst[0] if lst else np.zeros((0,) + shape)
+
+    def run(self, final: bool, events: list) -> KneeOutput:
+        tt, tc, tq, tg = (self._cat(self.th[k], s) for k, s in (("t", ()), ("c", ()), ("q", (4,)), ("g", (3,))))
+        sc, sq, sg = (self._cat(self.sh[k], s) for k, s in (("c", ()), ("q", (4,)), ("g", (3,))))
+        empty = KneeOutput(np.zeros(0), np.zeros(0), np.zeros(0, bool))
+        if len(sc) == 0 or len(tt) == 0:
+            return empty
+        i1 = len(tt) if final else int(np.searchsorted(tc, sc[-1], side="right"))
+        if i1 == 0:
+            return empty
+        c = tc[:i1]
+        q1 = tq[:i1]
+        q2 = quat.interp(sc, sq, c)
+        j = np.clip(np.searchsorted(sc, c), 0, len(sc) - 1)
+        g2 = sg[j]
+        g1 = tg[:i1]
+        ps = self.ps
+        pk = 0
+        nz = max(1, int(round(ps.zero_rest_s * self.fs)))
+        fit_n = max(1, int(round(ps.axis_refit_s * self.fs)))
+        min_moving = int(round(ps.axis_min_motion_s * self.fs))
+        dn = max(1, int(round(ps.heading_refit_s * self.fs)))
+        still = (np.linalg.norm(g1, axis=1) < ps.zero_gyro_dps) & (np.linalg.norm(g2, axis=1) < ps.zero_gyro_dps)
+        moving = np.maximum(np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)) > 30.0
+        n = i1
+        z1, z2 = np.empty((n, 4)), np.empty((n, 4))
+        axes = np.full((n, 3), np.nan)
+        delta = np.empty(n)
+        delta0 = np.empty(n)
+        # the per-sample state changes only at a few events; find them vectorised, then fill segments
+        if self.zero is None:
+            self.zero = (q1[0], q2[0])  # provisional zero until the standing pose is seen
+        marks = []
+        if not self.zero_final:
+            idx = np.arange(n)
+            last_break = np.maximum.accumulate(np.where(~still, idx, -1))
+            carried = len(self.still_q1)
+            run = np.where(still, idx - last_break + np.where(last_break < 0, carried, 0), 0)
+            hit = np.nonzero(run >= nz)[0]
+            if len(hit):
+                kk = int(hit[0])
+                lo = max(0, kk - nz + 1)
+                zq1 = np.concatenate([self.still_q1, q1[lo:kk + 1]])[-nz:]
+                zq2 = np.concatenate([self.still_q2, q2[lo:kk + 1]])[-nz:]
+                marks.append((kk, "zero", zq1, zq2))
+            elif last_break[-1] < 0:
+                self.still_q1 = np.concatenate([self.still_q1, q1])[-nz:]
+                self.still_q2 = np.concatenate([self.still_q2, q2])[-nz:]
+            else:
+                self.still_q1 = q1[last_break[-1] + 1:][-nz:]
+                self.still_q2 = q2[last_break[-1] + 1:][-nz:]
+        cm = self.moving + np.cumsum(moving)
+        k0 = self.k
+        seg_start = 0
+        pos = 0
+        while True:
+            cand = [m[:2] for m in marks if m[0] >= pos]
+            if self.next_fit is None:
+                hit = np.nonzero(cm[pos:] >= min_moving)[0]
+                if len(hit):
+                    cand.append((pos + int(hit[0]), "first"))
+            else:
+                cand.append((self.next_fit - k0, "fit"))
+                if self.j1 is not None:
+                    cand.append((self.next_delta - k0, "delta"))
+            cand = [c_ for c_ in cand if pos <= c_[0] < n]
+            if not cand:
+                break
+            order = {"zero": 0, "first": 1, "fit": 1, "delta": 2}
+            kk, kind = min(cand, key=lambda x: (x[0], order[x[1]]))
+            self._fill(z1, z2, delta, delta0, axes, seg_start, kk)
+            seg_start = kk
+            if kind == "zero":
+                m = [m for m in marks if m[1] == "zero"][0]
+                self.zero = (knee.mean_quat(m[2]), knee.mean_quat(m[3]))
+                self.zero_final = True
+                self.still_q1 = self.still_q2 = np.zeros((0, 4))
+                marks = []
+                events.append(f"knee: standing pose found at {tt[kk]:.1f} s")
+                pos = kk
+                continue
+            self._add_pairs(g1[pk:kk], g2[pk:kk], q1[pk:kk], q2[pk:kk])
+            pk = kk
+            if kind in ("first", "fit"):
+                self._fit_axis(events)
+                self.next_fit = k0 + kk + fit_n
+            else:
+                self._fit_delta()
+            self.next_delta = k0 + kk + dn
+            pos = kk + 1
+        self._fill(z1, z2, delta, delta0, axes, seg_start, n)
+        self.moving = int(cm[-1])
+        self.k = k0 + n
+        self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:])
+        known = np.isfinite(axes[:, 0])
+        q_rel, q_rel0 = knee.relative_pair(q1, q2, z1, z2, delta, delta0)
+        out = np.full(n, np.nan)  # no estimate before the flexion axis is known
+        if known.any():
+            out[known] = knee.flexion_deg(q_rel[known], q_rel0[known], axes[known])
+        res = KneeOutput(tt[:i1].copy(), out, known)
+        # drop what no later knee sample needs: done thigh samples, shank samples before them
+        keep_s = max(0, int(np.searchsorted(sc, tc[i1 - 1], side="right")) - 2)
+        for key, v in zip(("t", "c", "q", "g"), (tt, tc, tq, tg)):
+            self.th[key] = [v[i1:]]
+        for key, v in zip(("c", "q", "g"), (sc, sq, sg)):
+            self.sh[key] = [v[keep_s:]]
+        return res
+
+    def _fill(self, z1, z2, delta, delta0, axes, a, b):
+        """Samples a..b-1 use the state in force now."""
+        z1[a:b], z2[a:b] = self.zero
+        delta[a:b], delta0[a:b] = self.delta, self.delta0
+        if self.j1 is not None:
+            axes[a:b] = self.j1
+
+    def _add_pairs(self, *new):
+        """Keep the last axis_window_s of (thigh gyro, shank gyro, q_thigh, q_shank) pairs."""
+        self.pairs = tuple(np.concatenate([a, b])[-self.win:] for a, b in zip(self.pairs, new))
+
+    def _fit_delta(self):
+        """Relative heading from the last heading_refit_s of gait pairs."""
+        g1, g2, q1, q2 = (a[-max(1, int(round(self.ps.heading_refit_s * self.fs))):] for a in self.pairs)
+        mv = np.maximum(np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)) > 30.0
+        if mv.sum() >= 10 and self.ps.align_relative_heading:
+            self.delta, self.delta0 = knee.heading_offsets(q1[mv], q2[mv], self.j1, self.j2, self.zero)
+
+    def _fit_axis(self, events):
+        g1, g2, q1, q2 = self.pairs
+        r = segment.fit_hinge_axes(g1, g2, self.j1, self.j2)
+        if r is None:
+            return
+        j1, j2, resid = r
+        first = self.j1 is None
+        self.j1, self.j2 = j1, j2
+        self._fit_delta()
+        q_rel, q_rel0 = knee.relative_pair(q1, q2, self.zero[0], self.zero[1], self.delta, self.delta0)
+        recent = max(1, int(round(2 * self.ps.heading_refit_s * self.fs)))  # samples in today's frames
+        self.j1 = knee.orient_axis(q_rel[-recent:], q_rel0, j1)
+        if first:
+            events.append(f"knee: flexion axis estimated (hinge residual {resid:.1f} deg/s, "
+                          f"relative heading {np.degrees(self.delta):.1f} deg)")
+
+
+class Processor:
+    """The online pipeline. ``update`` with every batch of decoded samples (any sensors, arrival
+    order); ``finish`` once at the end of the stream."""
+
+    def __init__(self, calibration: dict | None = None, thigh_id: int | None = None,
+                 shank_id: int | None = None, fs_hz: float | dict | None = None,
+                 settings: ProcessorSettings | None = None, calibrator_factory=None):
+        """calibration: {sid: CalibrationResult} to apply, or None to calibrate online with
+        ``calibrator_factory(sid, fs_hz)`` (default calib.make_calibrator("ekf")).
+        fs_hz: nominal rate (one value or {sid: Hz}); default ProcessorSettings.fs_hz."""
+        self.factory = calibrator_factory
+        self.settings = settings or ProcessorSettings()
+        self.calibration = calibration
+        self.thigh_id, self.shank_id = thigh_id, shank_id
+        self.fs_hz = fs_hz
+        self.sensors: dict[int, _Sensor] = {}
+        self._knee: _Knee | None = None
+        self._pending = {}  # sid -> (SensorOutput, gyro) not yet given to the knee
+        self._finished = False
+
+    def _fs(self, sid):
+        if isinstance(self.fs_hz, dict):
+            return float(self.fs_hz.get(sid, self.settings.fs_hz))
+        return float(self.fs_hz or self.settings.fs_hz)
+
+    def _sensor(self, sid) -> _Sensor:
+        if sid not in self.sensors:
+            cal = None
+            if self.calibration is not None:
+                cal = self.calibration.get(sid)
+                if cal is None:
+                    from acquire.errors import UserError
+
+                    raise UserError(f"the calibration has no entry for sensor {sid}; "
+                                    f"recalibrate or process without --calibration")
+            self.sensors[sid] = _Sensor(sid, self._fs(sid), cal, self.settings, self.factory)
+        return self.sensors[sid]
+
+    def _knee_ids(self):
+        """Thigh and shank: as given, else the two lowest sensor ids seen (lower = thigh)."""
+        th, sh = self.thigh_id, self.shank_id
+        ids = sorted(self.sensors)
+        if th is None:
+            rest = [i for i in ids if i != sh]
+            th = rest[0] if rest else None
+        if sh is None:
+            rest = [i for i in ids if i != th]
+            sh = rest[0] if rest else None
+        return th, sh
+
+    def update(self, samples: np.ndarray) -> Output:
+        """Process one batch; returns this batch's per-sensor outputs, new knee samples and events."""
+        out = Output()
+        if samples is not None and len(samples):
+            for sid, s in by_sensor(samples).items():
+                o = self._sensor(sid).update(s, out.events)
+                out.sensors[sid] = o
+                self._pending.setdefault(sid, []).append((o, s["gyro_dps"].astype(np.float64)))
+        out.knee = self._run_knee(False, out.events)
+        return out
+
+    def _run_knee(self, final: bool, events: list):
+        th, sh = self._knee_ids()
+        if th is None or sh is None or th not in self.sensors or sh not in self.sensors:
+            return None
+        if self._knee is None:
+            self._knee = _Knee(self.sensors[th].fs, self.settings)
+        for sid, lst in list(self._pending.items()):
+            for o, g in lst:
+                if sid == th:
+                    self._knee.push(o, g, None, None)
+                elif sid == sh:
+                    self._knee.push(None, None, o, g)
+        self._pending = {}
+        return self._knee.run(final, events)
+
+    def finish(self) -> Output:
+        """End of stream: flush the knee samples still waiting for the shank."""
+        out = Output()
+        out.knee = self._run_knee(True, out.events)
+        return out
+
+    def calibrations(self) -> dict:
+        """The calibration in use per sensor now ({sid: CalibrationResult})."""
+        return {sid: s.calib_result() for sid, s in self.sensors.items()}

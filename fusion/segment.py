@@ -1,0 +1,69 @@
+"""Sensor-to-segment alignment: rest detection (standing pose) and the knee's flexion axis.
+
+The flexion axis is found in each sensor's own frame from gyro data during gait, with the hinge
+constraint of Seel, Raisch, Schauer 2014 ("IMU-based joint angle measurement for gait analysis",
+Sensors 14:6891), eq. 1-3: for a hinge, the two angular rates differ only along the axis, so
+e_i = |w1_i x j1| - |w2_i x j2| = 0 for all samples i; j1, j2 are unit vectors in spherical
+coordinates, solved by scipy.optimize.least_squares. The sign of each axis is undetermined by
+the constraint; knee.py fixes it (documented there). Quaternions are scalar-first (w, x, y, z).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+
+def rest_mask(gyro_dps: np.ndarray, acc_g: np.ndarray, fs_hz: float, gyro_max_dps: float = 8.0,
+              acc_dev_max_g: float = 0.05, window_s: float = 0.5) -> np.ndarray:
+    """True where the sensor is still: |w| and | |a| - 1 | small over a trailing window."""
+    n = len(gyro_dps)
+    k = max(1, int(round(window_s * fs_hz)))
+    still = (np.linalg.norm(gyro_dps, axis=1) < gyro_max_dps) & (np.abs(np.linalg.norm(acc_g, axis=1) - 1.0) < acc_dev_max_g)
+    c = np.r_[0, np.cumsum(~still)]
+    idx = np.arange(n)
+    lo = np.maximum(0, idx - k + 1)
+    return (c[idx + 1] - c[lo] == 0) & (idx >= k - 1)
+
+
+def _unit(theta, phi):
+    return np.array([np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi), np.sin(theta)])
+
+
+def _angles(j):
+    j = j / np.linalg.norm(j)
+    return np.arcsin(np.clip(j[2], -1, 1)), np.arctan2(j[1], j[0])
+
+
+def fit_hinge_axes(gyro1_dps: np.ndarray, gyro2_dps: np.ndarray, j1_init=None, j2_init=None,
+                   max_samples: int = 3000, min_rate_dps: float = 30.0):
+    """Seel 2014 hinge axes (j1 in sensor 1's frame, j2 in sensor 2's) from paired gyro samples.
+
+    Uses the samples where either rate exceeds ``min_rate_dps`` (at most ``max_samples``, evenly
+    spaced, so the cost is bounded). Returns (j1, j2, rms_residual_dps) or None when too few samples.
+    """
+    w1 = np.radians(np.asarray(gyro1_dps, dtype=np.float64))
+    w2 = np.radians(np.asarray(gyro2_dps, dtype=np.float64))
+    ok = np.isfinite(w1).all(1) & np.isfinite(w2).all(1)
+    ok &= np.maximum(np.linalg.norm(w1, axis=1), np.linalg.norm(w2, axis=1)) > np.radians(min_rate_dps)
+    w1, w2 = w1[ok], w2[ok]
+    if len(w1) < 50:
+        return None
+    if len(w1) > max_samples:
+        sel = np.linspace(0, len(w1) - 1, max_samples).astype(np.int64)
+        w1, w2 = w1[sel], w2[sel]
+
+    def resid(p):
+        j1, j2 = _unit(p[0], p[1]), _unit(p[2], p[3])
+        return np.linalg.norm(np.cross(w1, j1), axis=1) - np.linalg.norm(np.cross(w2, j2), axis=1)
+
+    # start: the dominant rotation axis of each sensor (flexion dominates gait rates)
+    def dominant(w):
+        _, _, vt = np.linalg.svd(w - 0.0, full_matrices=False)
+        return vt[0]
+
+    j1_0 = dominant(w1) if j1_init is None else np.asarray(j1_init, float)
+    j2_0 = dominant(w2) if j2_init is None else np.asarray(j2_init, float)
+    p0 = np.r_[_angles(j1_0), _angles(j2_0)]
+    sol = least_squares(resid, p0, method="lm", max_nfev=200)
+    j1, j2 = _unit(sol.x[0], sol.x[1]), _unit(sol.x[2], sol.x[3])
+    return j1, j2, float(np.degrees(np.sqrt(np.mean(sol.fun ** 2))))

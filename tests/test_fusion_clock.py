@@ -1,0 +1,32 @@
+"""Clock alignment (fusion/clock.py): a known offset and drift are recovered from host receive
+times that are only ever late (exponential latency, occasional long stalls)."""
+import numpy as np
+
+from fusion import clock
+
+
+def test_recovers_offset_and_drift():
+    rng = np.random.default_rng(3)
+    dev = np.arange(0, 600, 0.01)  # 10 min at 100 Hz
+    offset, drift = 12.345, 40e-6
+    true_host = offset + (1 + drift) * dev
+    lat = 0.002 + rng.exponential(0.004, len(dev))
+    stall = rng.random(len(dev)) < 0.01
+    lat[stall] += rng.uniform(0.05, 0.5, stall.sum())  # USB stalls: late, never early
+    fit = clock.fit_clock(dev, true_host + lat)
+    assert abs(fit.drift - drift) < 2e-6
+    # the lower envelope sits within the minimum latency (2 ms) of the true line
+    assert abs(fit.to_common(300.0) - (offset + (1 + drift) * 300.0) - 0.002) < 0.001
+    assert fit.residual_s < 0.005 and fit.n_windows == 600
+
+
+def test_two_sensors_on_one_axis_and_no_host_times():
+    rng = np.random.default_rng(4)
+    t = np.arange(0, 120, 0.01)
+    a = clock.fit_clock(t, t + 0.002 + rng.exponential(0.003, len(t)))
+    dev_b = (t - 0.37) * (1 - 25e-6)  # sensor B's clock: started 0.37 s later, runs slow
+    b = clock.fit_clock(dev_b, t + 0.002 + rng.exponential(0.003, len(t)))
+    mapped = clock.map_times(t[:: 100], a, b)
+    np.testing.assert_allclose(mapped, dev_b[:: 100], atol=0.002)
+    ident = clock.fit_clock(t, np.full(len(t), np.nan))
+    assert ident == clock.IDENTITY and ident.to_common(5.0) == 5.0

@@ -1,0 +1,75 @@
+"""Knee angle on the synthetic walk (8-deg mounting errors), hinge-axis fit, Processor
+batch-split invariance. Quaternions are scalar-first (w, x, y, z)."""
+import numpy as np
+import pytest
+
+from acquire.sim import scenarios
+from calib.result import from_matrix
+from fusion import quat, segment
+from fusion.processor import Processor
+
+
+def _walk(duration_s=60.0, **ov):
+    sim = scenarios.generate("walk-park", seed=0, duration_s=duration_s, **ov)
+    s = sim.samples.copy()
+    rng = np.random.default_rng(1)
+    for sid in sim.sensor_ids:  # host receive times: true time + latency (a live recording has them)
+        m = s["sensor_id"] == sid
+        s["host_time_s"][m] = sim.truth[sid].t_s + 0.001 + rng.exponential(0.004, m.sum())
+    return sim, s
+
+
+def _true_cal(sim):
+    return {sid: from_matrix(sim.truth[sid].soft_iron / sim.truth[sid].field_norm_uT, sim.truth[sid].offset_uT[0])
+            for sid in sim.sensor_ids}
+
+
+def _run(proc, s, batch):
+    outs = [proc.update(s[i:i + batch]) for i in range(0, len(s), batch)] + [proc.finish()]
+    kt = np.concatenate([o.knee.time_s for o in outs if o.knee is not None])
+    kd = np.concatenate([o.knee.knee_deg for o in outs if o.knee is not None])
+    qs = {sid: np.concatenate([o.sensors[sid].q_world_sensor for o in outs if sid in o.sensors]) for sid in (1, 2)}
+    return kt, kd, qs
+
+
+@pytest.mark.parametrize("mount_deg", [8.0, 15.0])
+def test_knee_rmse_on_simulated_walk_with_mounting_errors(mount_deg):
+    sim, s = _walk(60.0, mounting_error_deg=mount_deg)
+    kt, kd, qs = _run(Processor(calibration=_true_cal(sim), fs_hz=sim.fs_hz), s, 500)
+    truth = np.interp(kt, sim.knee["t_s"], sim.knee["knee_deg"])
+    assert len(kt) == len(sim.knee["t_s"])
+    ok = np.isfinite(kd)
+    assert ok[kt > 20.0].all() and not ok[kt < 3.0].any()  # an estimate once the axis is known
+    rmse = np.sqrt(np.mean((kd - truth)[ok] ** 2))
+    assert rmse < 2.0, rmse
+    # each sensor's own orientation is right too (the knee is not right by accident)
+    for sid in (1, 2):
+        e = np.degrees(quat.angle_rad(quat.mul(qs[sid], quat.conj(sim.truth[sid].q_world_sensor))))
+        assert np.sqrt(np.mean(e ** 2)) < 2.5
+
+
+def test_hinge_axis_fit_recovers_known_axes():
+    rng = np.random.default_rng(0)
+    n = 3000
+    t = np.arange(n) / 100.0
+    j1 = quat.normalise(np.array([0.2, 0.9, -0.3, 0.1]))[1:]
+    j1 /= np.linalg.norm(j1)
+    R12 = quat.to_matrix(quat.from_axis_angle([0.3, -0.5, 1.0], 0.9))  # shank frame in thigh frame (const part)
+    w1 = np.stack([30 * np.sin(t), 20 * np.cos(1.3 * t), 10 * np.sin(0.7 * t)], 1)
+    flex = 200 * np.sin(2 * np.pi * t)
+    w2 = (w1 + flex[:, None] * j1) @ R12  # shank rate in shank axes (R12^T applied row-wise)
+    r = segment.fit_hinge_axes(w1 + rng.normal(0, 0.5, w1.shape), w2 + rng.normal(0, 0.5, w2.shape))
+    assert r is not None
+    a1, a2, _ = r
+    assert abs(abs(a1 @ j1) - 1) < 1e-3
+    assert abs(abs(a2 @ (R12.T @ j1)) - 1) < 1e-3
+
+
+def test_processor_output_independent_of_batch_split():
+    sim, s = _walk(40.0)
+    a = _run(Processor(fs_hz=sim.fs_hz), s, 10_000)  # online calibration (calib's production calibrator)
+    b = _run(Processor(fs_hz=sim.fs_hz), s, 137)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    for sid in (1, 2):
+        np.testing.assert_array_equal(a[2][sid], b[2][sid])

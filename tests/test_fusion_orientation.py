@@ -1,0 +1,86 @@
+"""Orientation filter (fusion/orientation.py): accuracy on a simulated trajectory, compiled vs
+reference agreement, batch-split invariance, 6-axis mode, heading-only magnetometer update.
+Quaternions are scalar-first (w, x, y, z), sensor-to-ENU."""
+import numpy as np
+import pytest
+
+from fusion import orientation as o
+from fusion import quat
+
+FS = 100.0
+
+
+def trajectory(n=4000, seed=0, bias=(0.5, -0.3, 0.2)):
+    """A tumbling sensor: true q, gravity, field (dip -60 deg) and a biased noisy gyro."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / FS
+    w = np.stack([60 * np.sin(2 * np.pi * 0.3 * t), 40 * np.sin(2 * np.pi * 0.17 * t + 1),
+                  80 * np.sin(2 * np.pi * 0.11 * t)], 1)
+    w[:300] = 0.0
+    q = np.zeros((n, 4))
+    q[0] = quat.from_axis_angle([1, 2, 3], 0.7)
+    for i in range(1, n):
+        q[i] = quat.normalise(quat.mul(q[i - 1], quat.from_rotvec(np.radians(w[i]) / FS)))
+    R = quat.to_matrix(q)
+    dip = np.radians(-60)
+    f_world = np.array([0, np.cos(dip), np.sin(dip)])
+    acc = np.einsum("nji,j->ni", R, [0, 0, 1]) + rng.normal(0, 0.005, (n, 3))
+    mag = np.einsum("nji,j->ni", R, f_world) + rng.normal(0, 0.01, (n, 3))
+    gyro = w + np.asarray(bias) + rng.normal(0, 0.1, (n, 3))
+    return q, acc, gyro, mag
+
+
+def err_deg(qe, qt):
+    return np.degrees(quat.angle_rad(quat.mul(qe, quat.conj(qt))))
+
+
+def tilt_err_deg(qe, qt):
+    ue = quat.rotate(quat.conj(qe), [0, 0, 1])
+    ut = quat.rotate(quat.conj(qt), [0, 0, 1])
+    return np.degrees(np.arccos(np.clip(np.sum(ue * ut, 1), -1, 1)))
+
+
+def test_orientation_error_below_bound_and_bias_found():
+    q, acc, gyro, mag = trajectory()
+    qe, bias, flags = o.run(acc, gyro, mag, 1 / FS)
+    e = err_deg(qe, q)
+    assert np.sqrt(np.mean(e ** 2)) < 1.0
+    assert e[500:].max() < 3.0
+    np.testing.assert_allclose(bias[-1], [0.5, -0.3, 0.2], atol=0.1)
+    assert (flags & o.FLAG_REST).any() and (flags & o.FLAG_MAG).any()
+
+
+def test_compiled_and_reference_agree():
+    q, acc, gyro, mag = trajectory(n=700)
+    a = o.run(acc, gyro, mag, 1 / FS)
+    b = o.run_reference(acc, gyro, mag, 1 / FS)
+    np.testing.assert_allclose(a[0], b[0], atol=1e-10)
+    np.testing.assert_allclose(a[1], b[1], atol=1e-10)
+    np.testing.assert_array_equal(a[2], b[2])
+
+
+@pytest.mark.parametrize("cuts", [[1], [7, 350, 351], [100, 200, 1999]])
+def test_any_batch_split_gives_identical_output(cuts):
+    q, acc, gyro, mag = trajectory(n=2000)
+    whole = o.run(acc, gyro, mag, 1 / FS)[0]
+    f = o.OrientationFilter()
+    parts = [f.update(acc[a:b], gyro[a:b], mag[a:b], 1 / FS)[0] for a, b in zip([0] + cuts, cuts + [2000])]
+    np.testing.assert_array_equal(np.concatenate(parts), whole)
+
+
+def test_six_axis_mode_keeps_tilt():
+    q, acc, gyro, mag = trajectory()
+    qe, _, flags = o.run(acc, gyro, None, 1 / FS)
+    assert tilt_err_deg(qe, q).max() < 1.5
+    assert not (flags & o.FLAG_MAG).any()
+
+
+def test_disturbed_field_cannot_tilt_roll_pitch():
+    """A field rotated 40 deg off (a magnet) may pull the heading, never roll/pitch."""
+    q, acc, gyro, mag = trajectory()
+    bad = mag.copy()
+    bad[1000:2500] = quat.rotate(quat.from_axis_angle([1, 0, 0], np.radians(40)), mag[1000:2500])
+    qe, _, _ = o.run(acc, gyro, bad, 1 / FS)
+    qc, _, _ = o.run(acc, gyro, mag, 1 / FS)
+    assert tilt_err_deg(qe, q).max() < tilt_err_deg(qc, q).max() + 0.5
+    assert err_deg(qe, q)[-300:].max() < 2.0  # and the heading recovers once the field is clean

@@ -1,0 +1,130 @@
+"""gyromag live on the synthetic device (real pty, real pyserial reader, real rerun .rrd read back)."""
+from __future__ import annotations
+
+import io
+import os
+import subprocess
+import sys
+import threading
+import warnings
+
+import numpy as np
+import pytest
+
+from viz import entities as E
+from viz.commands import run_live
+from viz.readback import read_rrd
+from viz.recording import SinkChoice
+
+RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    d = tmp_path_factory.mktemp("live")
+    rrd, log = str(d / "live.rrd"), str(d / "session.log")
+    out = io.StringIO()
+    # The walk played 6x faster than real time: 4.5 s of wall time hold ~27 s of scenario, enough
+    # for sensor 2's online calibration to converge (at ~15 s); the bytes still go through the pty.
+    summary = run_live(None, "walk", log, SinkChoice("save", rrd), 4.5, out=out, sim_speed=6.0)
+    return {"rrd": rrd, "log": log, "summary": summary, "text": out.getvalue(), "data": read_rrd(rrd)}
+
+
+def test_expected_entities_and_archetypes(live):
+    data = live["data"]
+    expected = {E.UNIT_CIRCLE: "LineStrips2D:strips", E.UNIT_SPHERE: "LineStrips3D:strips",
+                E.KNEE: "Scalars:scalars", E.EVENTS: "TextLog:text", E.rate(1): "Scalars:scalars",
+                E.gaps(2): "Scalars:scalars", E.crc(0): "Scalars:scalars", E.LATENCY: "Scalars:scalars"}
+    for sid in (1, 2):
+        for p in E.PLANES:
+            expected[E.raw(sid, p)] = "Points2D:positions"
+            expected[E.corrected(sid, p)] = "Points2D:positions"
+            expected[E.fit(sid, p)] = "LineStrips2D:strips"
+        expected[f"{E.sphere(sid)}/field"] = "Points3D:positions"
+        expected[f"{E.sphere(sid)}/vector"] = "Arrows3D:vectors"
+        expected[f"{E.sphere(sid)}/world"] = "Transform3D:quaternion"
+        expected[E.norm(sid)] = "Scalars:scalars"
+        for q in ("G", "B"):
+            for ax in "xyz":
+                expected[f"{E.calib(sid)}/{q}/{ax}"] = "Scalars:scalars"
+        expected[f"{E.calib(sid)}/state"] = "Scalars:scalars"
+    for ent, comp in expected.items():
+        assert ent in data, f"missing entity {ent}"
+        assert comp in data[ent], f"{ent}: missing {comp}, has {sorted(data[ent])}"
+        assert data[ent][comp].rows() > 0, f"{ent}:{comp} has no rows"
+    arch = data[E.raw(1, "xy")]["Points2D:positions"].archetype
+    assert arch.endswith("Points2D")
+    # every row carries both timelines; the norms are one row per sample
+    col = data[E.norm(2)]["Scalars:scalars"]
+    assert set(col.times) == {E.HOST_TIME, E.device_time(2)}
+    assert np.all(np.diff(col.time(E.device_time(2))) > 0)
+    assert E.HOST_TIME in data[E.raw(2, "xy")]["Points2D:positions"].times
+
+
+def test_corrected_points_on_unit_circle_after_convergence(live):
+    s = live["summary"]
+    assert s.converged, f"no sensor converged: {live['text']}"
+    data = live["data"]
+    for sid, t_conv in s.converged.items():
+        xy = data[E.corrected(sid, "xy")]["Points2D:positions"]
+        yz = data[E.corrected(sid, "yz")]["Points2D:positions"]
+        t = xy.instance_time(E.device_time(sid))  # one row per batch, holding the batch's points
+        a, b = xy.flat().reshape(-1, 2), yz.flat().reshape(-1, 2)
+        assert t.shape[0] == a.shape[0] == b.shape[0]
+        m = np.c_[a[:, 0], a[:, 1], b[:, 1]]
+        late = t > t_conv + 1.0
+        assert late.sum() > 100
+        r = np.linalg.norm(m[late], axis=1)
+        assert abs(np.median(r) - 1.0) < 0.03
+        assert np.percentile(np.abs(r - 1.0), 95) < 0.1
+        # the projection on each plane lies inside (or on) the unit circle
+        assert np.all(np.linalg.norm(a[late], axis=1) < 1.1)
+        # and the raw points do not (they are the distorted field / 50 uT)
+        raw = data[E.raw(sid, "xy")]["Points2D:positions"].flat().reshape(-1, 2)
+        assert np.std(np.linalg.norm(raw, axis=1)) > 0.05
+
+
+def test_knee_series_exists(live):
+    k = live["data"][E.KNEE]["Scalars:scalars"]
+    v = k.flat()
+    assert k.rows() > 1000
+    ok = np.isfinite(v)  # the Processor gives NaN until it knows the standing pose and flexion axis
+    assert ok.sum() > 500 and ok[-100:].all()
+    assert np.ptp(v[ok]) > 20.0  # walking bends the knee by tens of degrees
+    assert E.device_time(1) in k.times and E.HOST_TIME in k.times
+
+
+def test_rerun_rrd_verify_accepts_file(live):
+    r = subprocess.run([RERUN, "rrd", "verify", live["rrd"]], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+
+
+def test_blueprint_is_stored(live):
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = RrdReader(live["rrd"])
+    assert len(r.blueprints()) == 1
+    assert r.recordings()[0].application_id == "gyromag"
+
+
+def test_stream_health_and_events(live):
+    s = live["summary"]
+    assert s.frames_lost == 0 and s.ring_overruns == 0 and s.crc_errors == 0
+    texts = list(live["data"][E.EVENTS]["TextLog:text"].flat())
+    assert any("connected" in t for t in texts)
+    assert any("calibration converged" in t for t in texts)
+    rate = live["data"][E.rate(1)]["Scalars:scalars"].flat()
+    assert np.median(rate) == pytest.approx(600.0, rel=0.25)  # 100 Hz played 6x faster
+
+
+def test_session_log_holds_every_processed_sample_and_threads_end(live):
+    from acquire.importers import load
+
+    rec = load(live["log"])
+    assert rec.meta["complete"]  # END record: the log was closed cleanly
+    assert rec.samples.shape[0] >= live["summary"].samples > 4000
+    alive = [t.name for t in threading.enumerate() if t.name.startswith("gyromag-")]
+    assert alive == []
+    assert "rerun recording: " in live["text"] and live["rrd"] in live["text"]

@@ -1,0 +1,108 @@
+"""gyromag replay: same pipeline as live, deterministic at --speed max (real rerun files read back)."""
+from __future__ import annotations
+
+import io
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from viz import entities as E
+from viz.commands import run_replay
+from viz.pipeline import PipelineSettings
+from viz.readback import logged_digest, read_rrd
+from viz.recording import SinkChoice
+
+
+def _sim_frames(duration_s: float):
+    from acquire.sim import scenarios
+    from acquire.wire import encode_samples
+
+    sim = scenarios.generate("walk", seed=3, duration_s=duration_s)
+    s = sim.samples
+    frames = encode_samples(s["sensor_id"], s["seq"], s["device_time_us"], s["acc_g"], s["gyro_dps"], s["mag_uT"])
+    t = s["device_time_s"].astype(np.float64)
+    for sid in np.unique(s["sensor_id"]):
+        m = s["sensor_id"] == sid
+        t[m] -= t[m][0]
+    order = np.argsort(t, kind="stable")
+    return frames[order], t[order] + 0.001
+
+
+@pytest.fixture(scope="module")
+def session_log(tmp_path_factory):
+    """A session log as a live recording writes it: 5 ms chunks with their host receive times."""
+    from acquire.sessionlog import SessionLogWriter
+
+    frames, t = _sim_frames(20.0)
+    path = str(tmp_path_factory.mktemp("replay") / "walk.log")
+    w = SessionLogWriter(path, ["sim://walk"], t0_monotonic_s=0.0)
+    chunk = np.floor(t / 0.005).astype(np.int64)
+    cuts = np.flatnonzero(np.diff(chunk)) + 1
+    for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(t)]):
+        w.write_chunk(0, float((chunk[a] + 1) * 0.005), frames[a:b].tobytes())
+    w.close()
+    return path
+
+
+def _replay(path, rrd, speed=None, settings=None):
+    return run_replay(path, SinkChoice("save", str(rrd)), speed, out=io.StringIO(), settings=settings, progress=False)
+
+
+def test_replay_at_max_speed_twice_gives_identical_logged_data(session_log, tmp_path):
+    s1 = _replay(session_log, tmp_path / "a.rrd")
+    s2 = _replay(session_log, tmp_path / "b.rrd")
+    assert s1.samples == s2.samples == 4000
+    a, b = logged_digest(str(tmp_path / "a.rrd")), logged_digest(str(tmp_path / "b.rrd"))
+    assert len(a) > 50
+    assert a == b
+    for key in (f"{E.KNEE}:Scalars:scalars", f"{E.raw(1, 'xy')}:Points2D:positions", f"{E.calib(2)}/G/x:Scalars:scalars"):
+        assert key in a
+
+
+def test_per_sample_data_does_not_depend_on_batching(session_log, tmp_path):
+    """Live-sized 50 ms batches and 1 s batches log the same samples."""
+    _replay(session_log, tmp_path / "small.rrd", settings=PipelineSettings(replay_batch_max_s=0.05))
+    _replay(session_log, tmp_path / "big.rrd", settings=PipelineSettings(replay_batch_max_s=1.0))
+    a, b = logged_digest(str(tmp_path / "small.rrd")), logged_digest(str(tmp_path / "big.rrd"))
+    assert a[f"{E.KNEE}:Scalars:scalars"] == b[f"{E.KNEE}:Scalars:scalars"]  # one row per sample
+    da, db = read_rrd(str(tmp_path / "small.rrd")), read_rrd(str(tmp_path / "big.rrd"))
+    for sid in (1, 2):
+        # point clouds: one row per batch, so rows differ, but they hold the same points in order
+        for ent, comp in [(E.raw(sid, "xy"), "Points2D:positions"), (f"{E.sphere(sid)}/field", "Points3D:positions")]:
+            pa, pb = da[ent][comp], db[ent][comp]
+            assert pa.rows() > pb.rows()
+            assert np.array_equal(pa.flat(), pb.flat()), ent
+        n = E.norm(sid)
+        ra, rb = da[n]["Scalars:scalars"].flat().reshape(-1, 2), db[n]["Scalars:scalars"].flat().reshape(-1, 2)
+        assert np.array_equal(ra[:, 0], rb[:, 0])  # |M|: per sample; |m| uses each batch's calibration
+
+
+def test_replay_at_set_speed_is_paced(session_log, tmp_path):
+    s = _replay(session_log, tmp_path / "paced.rrd", speed=10.0)
+    assert s.data_duration_s == pytest.approx(20.0, abs=0.1)
+    assert s.wall_s >= 1.9  # 20 s of data at 10x
+
+
+def test_replay_of_a_bin_dump_uses_device_time(tmp_path):
+    frames, _ = _sim_frames(6.0)
+    path = tmp_path / "walk.bin"
+    path.write_bytes(frames.tobytes())
+    s = _replay(str(path), tmp_path / "bin.rrd")
+    assert s.kind == "bin" and s.samples == 1200
+    d = read_rrd(str(tmp_path / "bin.rrd"))
+    col = d[E.norm(2)]["Scalars:scalars"]  # one row per sample
+    host, dev = col.time(E.HOST_TIME), col.time(E.device_time(2))
+    assert host[0] == pytest.approx(0.0, abs=1e-6)  # no host times: device time since the first sample
+    assert np.allclose(host - host[0], dev - dev[0], atol=1e-6)
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    exe = [sys.executable, "-m", "viz.cli"]
+    r = subprocess.run(exe + ["replay", str(tmp_path / "missing.log"), "--save", str(tmp_path / "x.rrd")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such file" in r.stderr
+    (tmp_path / "x.log").write_bytes(b"hello")
+    r = subprocess.run(exe + ["replay", str(tmp_path / "x.log"), "--speed", "fast"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--speed" in r.stderr and "Traceback" not in r.stderr

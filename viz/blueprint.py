@@ -1,0 +1,85 @@
+"""The viewer layout, built in code next to the logging (docs/viewer.md shows it).
+
+Left: one row per sensor with its XY, YZ and ZX planes (raw points, corrected points, fitted
+ellipse, unit circle) and its 3D unit sphere. Spatial views show only the last ``window_s``
+seconds before the time cursor, on every timeline, so a long live session stays fast.
+Right: per-sensor calibration tabs (|M| vs |m|, G and B with 1 sigma, convergence and coverage),
+the knee angle, stream health and the event log.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import rerun.blueprint as rrb
+
+from . import entities as E
+
+
+def recent(timelines: Sequence[str], window_s: float) -> list[rrb.VisibleTimeRange]:
+    """Visible range ``[cursor - window_s, cursor]`` on each of ``timelines``."""
+    return [
+        rrb.VisibleTimeRange(
+            t,
+            start=rrb.TimeRangeBoundary.cursor_relative(seconds=-float(window_s)),
+            end=rrb.TimeRangeBoundary.cursor_relative(),
+        )
+        for t in timelines
+    ]
+
+
+def _plane_view(sid: int, plane: str, ranges) -> rrb.Spatial2DView:
+    return rrb.Spatial2DView(
+        origin="/",
+        contents=[E.UNIT_CIRCLE, E.fit(sid, plane), E.raw(sid, plane), E.corrected(sid, plane)],
+        name=f"sensor {sid} {plane.upper()}",
+        time_ranges=ranges,
+        visual_bounds=rrb.VisualBounds2D(x_range=[-2.0, 2.0], y_range=[-2.0, 2.0]),
+    )
+
+
+def _sphere_view(sid: int, ranges) -> rrb.Spatial3DView:
+    return rrb.Spatial3DView(
+        origin="/",
+        contents=[E.UNIT_SPHERE, f"{E.sphere(sid)}/**"],
+        name=f"sensor {sid} field on the unit sphere (sensor frame)",
+        time_ranges=ranges,
+    )
+
+
+def _calib_tab(sid: int) -> rrb.Vertical:
+    c = E.calib(sid)
+    return rrb.Vertical(
+        rrb.TimeSeriesView(origin=E.norm(sid), name=f"sensor {sid}: |M| raw / scale vs |m| corrected"),
+        rrb.TimeSeriesView(origin=f"{c}/G", name=f"sensor {sid}: G +- 1 sigma (uT)"),
+        rrb.TimeSeriesView(origin=f"{c}/B", name=f"sensor {sid}: B +- 1 sigma (uT)"),
+        rrb.TimeSeriesView(origin=f"{c}/state", name=f"sensor {sid}: converged, coverage"),
+        name=f"sensor {sid} calibration",
+    )
+
+
+def build_blueprint(sensor_ids: Sequence[int], window_s: float = 10.0, knee: bool = True) -> rrb.Blueprint:
+    """The gyromag layout for ``sensor_ids``; ``window_s``: seconds of points the spatial views keep."""
+    sensor_ids = [int(s) for s in sensor_ids] or [1]
+    ranges = recent([E.HOST_TIME] + [E.device_time(s) for s in sensor_ids], window_s)
+    rows = [
+        rrb.Horizontal(*[_plane_view(s, p, ranges) for p in E.PLANES], _sphere_view(s, ranges), name=f"sensor {s}")
+        for s in sensor_ids
+    ]
+    right = [rrb.Tabs(*[_calib_tab(s) for s in sensor_ids], name="calibration")]
+    if knee:
+        right.append(rrb.TimeSeriesView(origin="/knee", name="knee flexion (deg)"))
+    right.append(
+        rrb.Tabs(
+            rrb.TimeSeriesView(origin=f"{E.HEALTH}/rate_hz", name="sample rate (Hz)"),
+            rrb.TimeSeriesView(origin=f"{E.HEALTH}/errors", name="errors (cumulative)"),
+            rrb.TimeSeriesView(origin=E.LATENCY, name="latency (ms)"),
+            name="stream health",
+        )
+    )
+    right.append(rrb.TextLogView(origin=E.EVENTS, name="events"))
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Vertical(*rows, name="spatial"), rrb.Vertical(*right, name="series"), column_shares=[3, 2]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=E.HOST_TIME),
+    )

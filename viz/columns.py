@@ -1,0 +1,124 @@
+"""Columnar logging: many entities that share one time index go to rerun in ONE Arrow record batch.
+
+Why by hand: ``rr.send_columns`` costs about 200 us of Python per entity per call whatever the row
+count (measured on rerun-sdk 0.41); building the Arrow columns directly and sending them with
+``RecordingStream.send_record_batch`` costs about 100 us per entity, which is what lets two 1 kHz
+sensors stay within the live CPU budget. The component descriptors and Arrow types are taken from
+rerun's own ``Archetype.columns`` (not typed in here), and tests/test_viz_sink.py checks that
+both paths log the same data.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+
+
+@dataclass(frozen=True)
+class Kind:
+    """One component column kind: values of shape (n, width) per row, float32 or float64."""
+
+    archetype: str
+    component: str
+    component_type: str
+    list_type: pa.DataType
+    width: int  # values per fixed-size element (2 for Position2D); 0 = scalars; -2 = one 2D strip per row
+
+
+def _kind(cols, width: int) -> Kind:
+    c = list(cols)[0]
+    d = c.component_descriptor()
+    return Kind(d.archetype, d.component, d.component_type, c.as_arrow_array().type, width)
+
+
+POINTS2D = _kind(rr.Points2D.columns(positions=np.zeros((1, 2))), 2)
+POINTS3D = _kind(rr.Points3D.columns(positions=np.zeros((1, 3))), 3)
+ARROWS3D = _kind(rr.Arrows3D.columns(vectors=np.zeros((1, 3))), 3)
+QUATERNION = _kind(rr.Transform3D.columns(quaternion=np.zeros((1, 4))), 4)  # xyzw
+SCALARS = _kind(rr.Scalars.columns(scalars=np.zeros(1)), 0)
+STRIPS2D = _kind(rr.LineStrips2D.columns(strips=[np.zeros((2, 2))]), -2)  # one (m,2) strip per row
+
+
+def _index_field(name: str) -> pa.Field:
+    return pa.field(name, pa.duration("ns"), metadata={b"rerun:kind": b"index", b"rerun:index_name": name.encode()})
+
+
+def _data_field(entity: str, kind: Kind) -> pa.Field:
+    meta = {
+        b"rerun:kind": b"data",
+        b"rerun:entity_path": entity.encode(),
+        b"rerun:archetype": (kind.archetype or "").encode(),
+        b"rerun:component": kind.component.encode(),
+        b"rerun:component_type": (kind.component_type or "").encode(),
+    }
+    return pa.field(f"{entity}:{kind.component}", kind.list_type, metadata=meta)
+
+
+def duration_ns(t_s: np.ndarray) -> pa.Array:
+    """Seconds (float) -> an Arrow duration[ns] column (rounded to the nearest ns)."""
+    return pa.array(np.rint(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64).view("timedelta64[ns]"))
+
+
+def _one_per_row(values: np.ndarray, kind: Kind) -> pa.Array:
+    """(n, width) -> one element per row."""
+    n = values.shape[0]
+    if kind.width == -2:  # (n, m, 2): row i holds one strip of m points
+        m = values.shape[1]
+        v = pa.array(np.ascontiguousarray(values, dtype=np.float32).ravel())
+        strip_type = kind.list_type.value_type
+        points = pa.FixedSizeListArray.from_arrays(v, type=strip_type.value_type)
+        strips = pa.ListArray.from_arrays(pa.array(np.arange(0, n * m + 1, m, dtype=np.int32)), points, type=strip_type)
+        return pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32)), strips, type=kind.list_type)
+    if kind.width == 0:
+        v = np.ascontiguousarray(values, dtype=np.float64).reshape(n, -1)
+        k = v.shape[1]
+        offsets = pa.array(np.arange(0, (n + 1) * k, k, dtype=np.int32))
+        return pa.ListArray.from_arrays(offsets, pa.array(v.ravel()), type=kind.list_type)
+    v = pa.array(np.ascontiguousarray(values, dtype=np.float32).ravel())
+    inner = pa.FixedSizeListArray.from_arrays(v, type=kind.list_type.value_type)
+    return pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32)), inner, type=kind.list_type)
+
+
+class ColumnBatch:
+    """Rows of several entities on the same time index, sent with one ``send_record_batch`` call.
+
+    Built once per flush by the sink: ``add`` each entity's (n, ...) values, then ``send``.
+    """
+
+    _fields: dict[tuple[str, Kind], pa.Field] = {}
+    _index_fields: dict[str, pa.Field] = {}
+
+    def __init__(self, times_s: dict[str, np.ndarray]) -> None:
+        lengths = {len(t) for t in times_s.values()}
+        if len(lengths) != 1:
+            raise ValueError("all time columns must have the same length")
+        self.n = lengths.pop()
+        self._n_index = len(times_s)
+        self._fields_list = []
+        self._arrays = []
+        for name, t in times_s.items():
+            f = self._index_fields.get(name)
+            if f is None:
+                f = self._index_fields[name] = _index_field(name)
+            self._fields_list.append(f)
+            self._arrays.append(duration_ns(t))
+
+    def add(self, entity: str, kind: Kind, values: np.ndarray) -> None:
+        """Add one entity's column: ``values`` has one row per time row."""
+        values = np.asarray(values)
+        if values.shape[0] != self.n:
+            raise ValueError(f"{entity}: {values.shape[0]} rows, expected {self.n}")
+        key = (entity, kind)
+        f = self._fields.get(key)
+        if f is None:
+            f = self._fields[key] = _data_field(entity, kind)
+        self._fields_list.append(f)
+        self._arrays.append(_one_per_row(values, kind))
+
+    def send(self, rec: rr.RecordingStream) -> None:
+        """Log everything added (no-op when empty)."""
+        if self.n == 0 or len(self._arrays) == self._n_index:
+            return
+        rec.send_record_batch(pa.RecordBatch.from_arrays(self._arrays, schema=pa.schema(self._fields_list)))

@@ -1,0 +1,99 @@
+"""The rerun entity tree and timeline names (stated once, here; the sink, blueprint and tests use them).
+
+Timelines (all ``duration`` timelines, seconds):
+- ``host_time``: host receive time since the session start (live: the reader's monotonic clock;
+  replay of a session log: the recorded receive times; replay of a .bin / vendor CSV, which
+  carry no host times: each sensor's device time minus that sensor's first device time).
+- ``device_time_<id>``: sensor ``id``'s own clock (``device_time_s``), one timeline per sensor.
+
+Entity tree::
+
+    /unit_circle                       LineStrips2D, static: the unit circle (target of the corrected points)
+    /unit_sphere                       LineStrips3D, static: unit-sphere wireframe
+    /sensor/<id>/raw/{xy,yz,zx}        Points2D: raw field M / raw_scale_uT, projected on the plane
+    /sensor/<id>/corrected/{xy,yz,zx}  Points2D: corrected field m = matrix (M - offset) (unit when calibrated)
+    /sensor/<id>/fit/{xy,yz,zx}        LineStrips2D: outline of the current fitted ellipsoid / raw_scale_uT
+    /sensor/<id>/sphere/field          Points3D: corrected unit field direction (sensor frame)
+    /sensor/<id>/sphere/vector         Arrows3D: latest corrected field vector (sensor frame)
+    /sensor/<id>/sphere/world          Transform3D: world (ENU) -> sensor rotation (the orientation)
+    /sensor/<id>/sphere/world/axes     Arrows3D, static: E, N, U unit axes (drawn rotated into the sensor frame)
+    /sensor/<id>/sphere/body           Boxes3D, static: the sensor case
+    /sensor/<id>/norm                  Scalars [|M| / raw_scale_uT, |m|]
+    /sensor/<id>/calib/G/{x,y,z}       Scalars [G - 1 sigma, G, G + 1 sigma] (uT)
+    /sensor/<id>/calib/B/{x,y,z}       Scalars [B - 1 sigma, B, B + 1 sigma] (uT)
+    /sensor/<id>/calib/state           Scalars [converged (0/1), coverage (0..1)]
+    /knee/flexion                      Scalars: knee flexion (deg, + = flexion)
+    /health/rate_hz/<id>               Scalars: samples per second received from sensor id
+    /health/errors/gaps/<id>           Scalars: frames lost so far (sequence gaps)
+    /health/errors/crc/p<k>            Scalars: CRC failures so far on port k
+    /health/errors/reconnects/p<k>     Scalars: reconnects so far on port k
+    /health/errors/ring_overruns/<id>  Scalars: samples dropped by the ring buffer so far
+    /health/latency_ms                 Scalars [p50, p99, max] byte receipt -> rerun log (live only)
+    /events                            TextLog: connected, disconnected, converged, disturbance rejected, ...
+"""
+from __future__ import annotations
+
+HOST_TIME = "host_time"
+PLANES = ("xy", "yz", "zx")
+#: axis indices of each plane (horizontal, vertical)
+PLANE_AXES = {"xy": (0, 1), "yz": (1, 2), "zx": (2, 0)}
+
+UNIT_CIRCLE = "/unit_circle"
+UNIT_SPHERE = "/unit_sphere"
+KNEE = "/knee/flexion"
+EVENTS = "/events"
+HEALTH = "/health"
+LATENCY = "/health/latency_ms"
+
+
+def device_time(sensor_id: int) -> str:
+    """Name of sensor ``sensor_id``'s device-time timeline."""
+    return f"device_time_{int(sensor_id)}"
+
+
+def sensor(sensor_id: int) -> str:
+    return f"/sensor/{int(sensor_id)}"
+
+
+def raw(sensor_id: int, plane: str) -> str:
+    return f"{sensor(sensor_id)}/raw/{plane}"
+
+
+def corrected(sensor_id: int, plane: str) -> str:
+    return f"{sensor(sensor_id)}/corrected/{plane}"
+
+
+def fit(sensor_id: int, plane: str) -> str:
+    return f"{sensor(sensor_id)}/fit/{plane}"
+
+
+def sphere(sensor_id: int) -> str:
+    return f"{sensor(sensor_id)}/sphere"
+
+
+def norm(sensor_id: int) -> str:
+    return f"{sensor(sensor_id)}/norm"
+
+
+def calib(sensor_id: int) -> str:
+    return f"{sensor(sensor_id)}/calib"
+
+
+def rate(sensor_id: int) -> str:
+    return f"{HEALTH}/rate_hz/{int(sensor_id)}"
+
+
+def gaps(sensor_id: int) -> str:
+    return f"{HEALTH}/errors/gaps/{int(sensor_id)}"
+
+
+def overruns(sensor_id: int) -> str:
+    return f"{HEALTH}/errors/ring_overruns/{int(sensor_id)}"
+
+
+def crc(port_index: int) -> str:
+    return f"{HEALTH}/errors/crc/p{int(port_index)}"
+
+
+def reconnects(port_index: int) -> str:
+    return f"{HEALTH}/errors/reconnects/p{int(port_index)}"

@@ -1,0 +1,417 @@
+"""The live and replay pipelines: bytes -> samples -> Processor -> rerun.
+
+Live (``LivePipeline``)::
+
+    reader thread per port --(raw chunk)--> session log (first, never behind)
+                           \\-> FrameDecoder -> SensorRings (per port; overwrite-oldest, counted)
+    processing thread: every ``batch_period_s`` drain all rings -> Processor.update -> RerunSink
+    main thread: waits for the duration / Ctrl-C, then stops readers, drains, flushes, joins.
+
+Replay (``replay``): ``acquire.importers.load`` decodes the input exactly as the live decoder
+does (session-log chunks with their host receive times; .bin / vendor CSV samples without),
+then the samples go to the same ``Step`` (Processor + sink) in batches of ``replay_batch_s`` of
+*data* time (host time, or device time when there is none). Batch boundaries never depend on
+the wall clock, so replaying the same input gives the same logged data at any speed.
+"""
+from __future__ import annotations
+
+import math
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from acquire.samples import SAMPLE_DTYPE
+
+from .health import LatencyStats, LiveHealth, SampleHealth
+
+
+@dataclass
+class PipelineSettings:
+    """Timing of the live and replay loops."""
+
+    batch_period_s: float = 0.03
+    """Live: the processing thread drains the rings this often (s). Sets the latency floor. Default 0.03."""
+    replay_batch_s: float = 0.05
+    """Replay at a set --speed: batch length in data time (s), like live. Default 0.05."""
+    replay_batch_max_s: float = 2.0
+    """Replay at --speed max: batch length in data time (s); longer batches amortise the per-batch
+    cost. Per-sample outputs do not depend on it; the per-batch calibration rows come every
+    max(this, 0.2 s). Default 2.0."""
+    ring_capacity: int = 1 << 16
+    """Samples per sensor ring (65536 = 32 s at 2 kHz of slack). Default 65536."""
+    reader_coalesce_s: float = 0.01
+    """Reader sleeps this long after each read so several frames arrive per chunk (s): each decoder
+    call has a fixed cost, so fewer, larger chunks cost less CPU at high rates. Default 0.01."""
+    baudrate: int = 921600
+    """Serial baud rate (ignored by ptys). Default 921600."""
+
+
+class Step:
+    """One batch through the shared part of live and replay: Processor, then the sink, then health."""
+
+    def __init__(self, processor, sink) -> None:
+        self.processor = processor
+        self.sink = sink
+        self.samples_in = 0
+        self.batches = 0
+        self.converged: dict[int, float] = {}
+
+    def run(self, samples: np.ndarray):
+        """Called once per batch (any sensors, arrival order); returns the Processor's Output."""
+        out = self.processor.update(samples)
+        self.samples_in += int(samples.shape[0])
+        self.batches += 1
+        self._track(out)
+        self.sink.log_output(out)
+        return out
+
+    def finish(self):
+        """Called once at the end of the stream: flush the Processor and log what it held back."""
+        out = self.processor.finish()
+        if out is not None:
+            self._track(out)
+            self.sink.log_output(out)
+        return out
+
+    def _track(self, out) -> None:
+        for sid, so in out.sensors.items():
+            res = getattr(so, "calib", None)
+            if res is not None and res.converged and sid not in self.converged:
+                t = res.converged_at_s
+                self.converged[int(sid)] = float(t) if t is not None else math.nan
+
+
+# --- live ------------------------------------------------------------------------------------
+@dataclass
+class LiveSummary:
+    """What a live run did (printed by ``gyromag live``; read by the tests and bench_live)."""
+
+    duration_s: float = 0.0
+    samples: int = 0
+    batches: int = 0
+    frames_lost: int = 0  # sequence gaps seen by the decoders
+    crc_errors: int = 0
+    ring_overruns: int = 0
+    reconnects: int = 0
+    latency_p50_ms: float = math.nan
+    latency_p99_ms: float = math.nan
+    latency_max_ms: float = math.nan
+    converged: dict = field(default_factory=dict)
+    per_sensor: dict = field(default_factory=dict)
+    record_path: str | None = None
+    processing_cpu_s: float = 0.0
+    errors: list = field(default_factory=list)
+
+
+class LivePipeline:
+    """Readers, rings and the processing thread for one live session.
+
+    ``start()`` opens the ports (PortError if one cannot be opened) and starts the threads;
+    ``stop()`` ends them in order (readers, final drain, Processor.finish, sink, session log) and
+    returns a ``LiveSummary``. ``run(duration_s)`` does both around a wait that Ctrl-C ends.
+    """
+
+    def __init__(self, ports: list[str], step: Step, log_writer=None, settings: PipelineSettings | None = None,
+                 t0_monotonic_s: float | None = None, on_batch=None) -> None:
+        from acquire.decoder import FrameDecoder
+        from acquire.reader import DecodingProtocol, ReaderThread
+        from acquire.ring import SensorRings
+
+        self.settings = settings or PipelineSettings()
+        self.step = step
+        self.sink = step.sink
+        self.log_writer = log_writer
+        self.t0 = time.monotonic() if t0_monotonic_s is None else float(t0_monotonic_s)
+        self.ports = list(ports)
+        self._events: queue.SimpleQueue = queue.SimpleQueue()
+        self.decoders = [FrameDecoder() for _ in self.ports]
+        self.rings = [SensorRings(self.settings.ring_capacity) for _ in self.ports]
+        self.protocols = [
+            DecodingProtocol(d, r, log_writer, port_index=i, on_event=self._events.put)
+            for i, (d, r) in enumerate(zip(self.decoders, self.rings))
+        ]
+        self.readers = [
+            ReaderThread(url, proto, baudrate=self.settings.baudrate, t0_monotonic_s=self.t0,
+                         coalesce_s=self.settings.reader_coalesce_s)
+            for url, proto in zip(self.ports, self.protocols)
+        ]
+        self.health = LiveHealth(self.decoders, self.readers, self.rings)
+        self.latency = LatencyStats()
+        self.on_batch = on_batch  # optional callback(now_s, samples) for benchmarks
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="gyromag-processing", daemon=True)
+        self._error: BaseException | None = None
+        self._started = False
+        self.summary = LiveSummary(record_path=getattr(log_writer, "path", None))
+
+    def now_s(self) -> float:
+        """Host time (s since the session start), the clock of every sample's host_time_s."""
+        return time.monotonic() - self.t0
+
+    def start(self) -> None:
+        opened = []
+        try:
+            for r in self.readers:
+                r.start()
+                opened.append(r)
+        except BaseException:
+            for r in opened:
+                r.stop()
+            raise
+        self._started = True
+        self._thread.start()
+
+    # -- processing thread ----------------------------------------------------------------------
+    def _drain(self) -> np.ndarray:
+        parts = []
+        for rings in self.rings:
+            parts.extend(rings.read().values())
+        if not parts:
+            return np.zeros(0, SAMPLE_DTYPE)
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def _log_events(self) -> None:
+        while True:
+            try:
+                ev = self._events.get_nowait()
+            except queue.Empty:
+                return
+            self.sink.log_event(_event_text(ev, self.ports), host_time_s=ev.get("host_time_s"))
+
+    def _rates_from_device_info(self) -> None:
+        # A Processor created without rates learns each sensor's from its device-info frame,
+        # which the device sends when the port opens, before the sensor's first batch.
+        proc = self.step.processor
+        fs = getattr(proc, "fs_hz", 0)
+        if fs is not None and not isinstance(fs, dict):
+            return
+        rates = dict(fs or {})
+        for d in self.decoders:
+            for sid, inf in list(d.info.items()):
+                rates.setdefault(int(sid), float(inf.sample_rate_hz))
+        if rates:
+            proc.fs_hz = rates
+
+    def _process(self, samples: np.ndarray) -> None:
+        self._log_events()
+        if samples.shape[0]:
+            self._rates_from_device_info()
+            self.step.run(samples)
+            self.latency.add((self.now_s() - samples["host_time_s"]) * 1e3)
+            if self.on_batch is not None:
+                self.on_batch(self.now_s(), samples)
+        now = self.now_s()
+        if self.sink.health_due(now):
+            h = self.health.snapshot(now)
+            lat = self.latency.take_period()
+            if lat is not None:
+                from .entities import LATENCY
+
+                h[LATENCY] = lat
+            self.sink.log_health(now, h)
+
+    def _loop(self) -> None:
+        period = self.settings.batch_period_s
+        next_t = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                next_t += period
+                self._process(self._drain())
+                delay = next_t - time.monotonic()
+                if delay > 0:
+                    self._stop.wait(delay)
+                else:
+                    next_t = time.monotonic()  # fell behind: do not try to catch up in a burst
+        except BaseException as e:  # reported by stop(); the readers keep recording meanwhile
+            self._error = e
+        self.summary.processing_cpu_s = time.thread_time()
+
+    # -- shutdown -------------------------------------------------------------------------------
+    def stop(self) -> LiveSummary:
+        """Stop readers first (so the session log holds every byte), then drain and flush everything."""
+        for r in self.readers:
+            r.stop()
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        if self._error is None and self._started:
+            try:
+                self._process(self._drain())
+                self.step.finish()
+            except BaseException as e:
+                self._error = e
+        self._log_events()
+        self.sink.close()
+        if self.log_writer is not None:
+            self.log_writer.close(summary={"source": "gyromag live"})
+        s = self.summary
+        s.duration_s = self.now_s()
+        s.samples = self.step.samples_in
+        s.batches = self.step.batches
+        s.frames_lost = sum(d.counters.gaps for d in self.decoders)
+        s.crc_errors = sum(d.counters.crc_fail for d in self.decoders)
+        s.ring_overruns = sum(sum(r.overruns.values()) for r in self.rings)
+        s.reconnects = sum(r.reconnects for r in self.readers)
+        s.latency_p50_ms = self.latency.percentile(50)
+        s.latency_p99_ms = self.latency.percentile(99)
+        s.latency_max_ms = self.latency.max_ms
+        s.converged = dict(self.step.converged)
+        for d in self.decoders:
+            for sid, sc in d.sensor_counters.items():
+                s.per_sensor[int(sid)] = sc.as_dict()
+        if self._error is not None:
+            s.errors.append(repr(self._error))
+            raise self._error
+        return s
+
+    def run(self, duration_s: float | None = None) -> LiveSummary:
+        """Start, wait ``duration_s`` (None: until Ctrl-C), stop. Ctrl-C stops cleanly too."""
+        self.start()
+        try:
+            end = None if duration_s is None else time.monotonic() + duration_s
+            while end is None or time.monotonic() < end:
+                if self._error is not None:
+                    break
+                time.sleep(0.05 if end is None else max(0.0, min(0.05, end - time.monotonic())))
+        except KeyboardInterrupt:
+            pass
+        with _shutdown_signals_ignored():
+            return self.stop()
+
+
+class _shutdown_signals_ignored:
+    """A second Ctrl-C / SIGTERM while shutting down must not cut the session log or the .rrd short."""
+
+    def __enter__(self):
+        import signal
+
+        self._old = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, signal.SIG_IGN)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        for sig, h in self._old.items():
+            signal.signal(sig, h)
+        return False
+
+
+def _event_text(ev: dict, ports: list[str]) -> str:
+    name = ev.get("event", "event")
+    p = ev.get("port") or (ports[ev["port_index"]] if ev.get("port_index") is not None and ev["port_index"] < len(ports) else "?")
+    if name == "device-info":
+        return f"sensor {ev.get('sensor_id')}: device info {ev.get('sample_rate_hz')} Hz, firmware {ev.get('firmware')}"
+    if name == "disconnected":
+        return f"port {p}: disconnected ({ev.get('error')})"
+    if name == "reconnected":
+        return f"port {p}: reconnected (down {ev.get('down_s')} s)"
+    return f"port {p}: {name}"
+
+
+# --- replay ----------------------------------------------------------------------------------
+@dataclass
+class ReplaySummary:
+    """What a replay did."""
+
+    input_path: str = ""
+    kind: str = ""
+    samples: int = 0
+    batches: int = 0
+    data_duration_s: float = 0.0
+    wall_s: float = 0.0
+    converged: dict = field(default_factory=dict)
+
+    @property
+    def speed_factor(self) -> float:
+        return self.data_duration_s / self.wall_s if self.wall_s > 0 else math.inf
+
+
+def data_time_s(samples: np.ndarray) -> np.ndarray:
+    """The replay clock of each sample: host_time_s, or (without host times) each sensor's device
+    time minus its first device time. The sink uses the same stand-in for the host_time timeline."""
+    t = samples["host_time_s"].astype(np.float64, copy=True)
+    bad = ~np.isfinite(t)
+    if bad.any():
+        sid = samples["sensor_id"]
+        for s in np.unique(sid[bad]).tolist():
+            m = bad & (sid == s)
+            dev = samples["device_time_s"][sid == s]
+            t[m] = samples["device_time_s"][m] - dev[0]
+    return t
+
+
+def batch_slices(t_s: np.ndarray, batch_s: float) -> tuple[np.ndarray, list[tuple[float, np.ndarray]]]:
+    """Order (stable) and batches of sample indices by data-time bins of ``batch_s``.
+
+    Returns (order, [(batch end time, indices), ...]); arrival order is kept inside a batch.
+    """
+    if t_s.shape[0] == 0:
+        return np.zeros(0, np.int64), []
+    b = np.floor(t_s / batch_s).astype(np.int64)
+    order = np.argsort(b, kind="stable")
+    bs = b[order]
+    cuts = np.flatnonzero(np.diff(bs)) + 1
+    starts = np.concatenate(([0], cuts))
+    ends = np.concatenate((cuts, [bs.shape[0]]))
+    return order, [((float(bs[i]) + 1.0) * batch_s, order[i:j]) for i, j in zip(starts, ends)]
+
+
+def replay(source, step: Step, speed: float | None = None, settings: PipelineSettings | None = None,
+           progress=None) -> ReplaySummary:
+    """Replay ``source`` (a path, or an ``acquire.importers.Recording`` already loaded) through
+    ``step`` at ``speed`` x real time (None = as fast as possible)."""
+    from acquire.importers import load
+
+    settings = settings or PipelineSettings()
+    rec = load(source) if isinstance(source, (str, bytes, os.PathLike)) else source
+    path = rec.meta.get("file", str(source)) if isinstance(rec.meta, dict) else str(source)
+    samples = rec.samples
+    t = data_time_s(samples)
+    batch_s = settings.replay_batch_max_s if speed is None else settings.replay_batch_s
+    _, batches = batch_slices(t, batch_s)
+    events = sorted(rec.meta.get("events", []) or [], key=lambda e: e.get("host_time_s", 0.0) or 0.0)
+    ports = list(rec.meta.get("ports", []) or [])
+    health = SampleHealth()
+    sink = step.sink
+    summary = ReplaySummary(input_path=path, kind=rec.kind, samples=int(samples.shape[0]))
+    t_first = float(t.min()) if t.shape[0] else 0.0
+    t_last = float(t.max()) if t.shape[0] else 0.0
+    summary.data_duration_s = max(0.0, t_last - t_first)
+    wall0 = time.monotonic()
+    ev_i = 0
+    for end_s, idx in batches:
+        if speed is not None and speed > 0:
+            delay = (end_s - t_first) / speed - (time.monotonic() - wall0)
+            if delay > 0:
+                time.sleep(delay)
+        while ev_i < len(events) and (events[ev_i].get("host_time_s") or 0.0) < end_s:
+            sink.log_event(_event_text(events[ev_i], ports), host_time_s=events[ev_i].get("host_time_s"))
+            ev_i += 1
+        batch = samples[idx]
+        step.run(batch)
+        health.add(batch)
+        if sink.health_due(end_s):
+            sink.log_health(end_s, health.snapshot(end_s))
+        if progress is not None:
+            progress.update(end_s - t_first)
+    for ev in events[ev_i:]:
+        sink.log_event(_event_text(ev, ports), host_time_s=ev.get("host_time_s"))
+    step.finish()
+    c = rec.counters or {}
+    if c.get("crc_fail") or c.get("gaps") or c.get("bytes_skipped"):
+        sink.log_event(f"input: {c.get('crc_fail', 0)} CRC failure(s), {c.get('gaps', 0)} frame(s) lost, "
+                       f"{c.get('bytes_skipped', 0)} byte(s) skipped", level="WARN")
+    sink.close()
+    summary.batches = step.batches
+    summary.converged = dict(step.converged)
+    summary.wall_s = time.monotonic() - wall0
+    if progress is not None:
+        progress.done()
+    return summary

@@ -1,0 +1,104 @@
+"""Where the rerun data goes: an .rrd file, a spawned viewer, or a running viewer (gRPC).
+
+Default (no sink option): spawn a viewer when there is a display (DISPLAY or WAYLAND_DISPLAY),
+else save to an .rrd and say where and how to open it.
+"""
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+
+import rerun as rr
+
+from acquire.errors import UserError
+
+APPLICATION_ID = "gyromag"
+
+
+@dataclass
+class SinkChoice:
+    """One resolved sink: ``kind`` in {"save", "spawn", "connect"}; ``target`` is the path or URL."""
+
+    kind: str
+    target: str | None = None
+    defaulted: bool = False  # chosen by the default rule, not by an option
+
+    def describe(self) -> str:
+        if self.kind == "save":
+            return f"rerun recording: {self.target} (open it with: rerun {self.target})"
+        if self.kind == "spawn":
+            return "rerun viewer: spawned"
+        return f"rerun viewer: {self.target}"
+
+
+def has_display() -> bool:
+    """True when a GUI viewer can be shown (X11 or Wayland)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def choose_sink(save: str | None, spawn: bool, connect: str | None, default_save_path: str) -> SinkChoice:
+    """Resolve the --save/--spawn/--connect options (at most one) and the default rule."""
+    if sum(bool(x) for x in (save, spawn, connect)) > 1:
+        raise UserError("give at most one of --save, --spawn, --connect")
+    if save:
+        return SinkChoice("save", os.fspath(save))
+    if spawn:
+        if not has_display():
+            raise UserError("--spawn needs a display (DISPLAY/WAYLAND_DISPLAY is not set); use --save out.rrd instead")
+        return SinkChoice("spawn")
+    if connect:
+        return SinkChoice("connect", connect)
+    if has_display():
+        return SinkChoice("spawn", defaulted=True)
+    return SinkChoice("save", os.fspath(default_save_path), defaulted=True)
+
+
+def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = None,
+                   unbounded: bool = False) -> rr.RecordingStream:
+    """An explicit RecordingStream connected to ``choice``, with ``blueprint`` as its default layout.
+
+    ``unbounded``: a live session of unknown length. Its .rrd is written without rerun's footer
+    (the chunk manifest), which the file sink otherwise keeps in memory until close, so memory
+    would grow with the session; viewers, ``rerun rrd verify`` and ``rerun.chunk.RrdReader.stream``
+    read such files fine (``rerun rrd optimize`` adds a footer). For files, rows logged with
+    ``rr.log`` are merged into chunks of up to 1 s (fewer, larger chunks: smaller files).
+    """
+    batcher = None
+    if choice.kind == "save":
+        import datetime
+
+        batcher = rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=1.0), flush_num_bytes=8 << 20)
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id, batcher_config=batcher)
+    # No wall-clock timelines: every row is stamped with data times only (host_time, device_time_<id>),
+    # so replaying the same input logs the same data.
+    rec.set_log_time_enabled(False)
+    rec.set_log_tick_enabled(False)
+    if choice.kind == "save":
+        d = os.path.dirname(os.path.abspath(choice.target))
+        try:
+            os.makedirs(d, exist_ok=True)
+            if os.path.isfile(choice.target):
+                os.remove(choice.target)  # rerun's file sink does not truncate: a longer old file leaves garbage
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                rec.save(choice.target, default_blueprint=blueprint, write_footer=not unbounded)
+        except OSError as e:
+            raise UserError(f"cannot write {choice.target}: {e.strerror or e}") from None
+    elif choice.kind == "spawn":
+        try:
+            rec.spawn(default_blueprint=blueprint)
+        except Exception as e:  # rerun raises RuntimeError/OSError variants when the viewer cannot start
+            raise UserError(f"cannot spawn the rerun viewer ({e}); use --save out.rrd instead") from None
+    else:
+        try:
+            rec.connect_grpc(choice.target, default_blueprint=blueprint)
+        except Exception as e:  # bad URL
+            raise UserError(f"cannot connect to the rerun viewer at {choice.target}: {e}") from None
+    return rec
+
+
+def close_recording(rec: rr.RecordingStream) -> None:
+    """Called once at the end: flush and close the sink (an .rrd gets its footer)."""
+    rec.flush()
+    rec.disconnect()

@@ -1,0 +1,307 @@
+"""Logging the pipeline's output to rerun, batch by batch (docs/viewer.md explains the costs).
+
+``RerunSink.log_output`` is called by the processing loop once per batch (live: every drain of
+the rings; replay: every batch of data time). Time series (norms, knee) are sent as columns,
+one row per sample, in one record batch per sensor; point clouds and the orientation are one
+``rr.log`` row per batch holding all its points; calibration parameters, fitted ellipses, the
+field vector and health at most every ``slow_period_s``. Never one ``rr.log`` per sample. Which
+rows are logged depends only on the data (device and host times), so the same input batches
+give the same logged data (tests/test_viz_replay.py).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import rerun as rr
+
+from . import entities as E
+from . import geometry as geo
+from .columns import SCALARS, ColumnBatch
+
+RAW_COLOR = (255, 140, 0)  # orange
+CORRECTED_COLOR = (30, 144, 255)  # blue
+FIT_COLOR = (220, 30, 30)  # red
+UNIT_COLOR = (160, 160, 160)  # grey
+AXIS_COLORS = ((230, 60, 60), (60, 200, 60), (70, 110, 255))  # x/E red, y/N green, z/U blue
+
+
+@dataclass
+class SinkSettings:
+    """What the sink logs and how often."""
+
+    raw_scale_uT: float = 50.0
+    """Raw field M is drawn divided by this (uT), so raw and corrected share the planes' axes. Default 50."""
+    max_points_hz: float = 200.0
+    """Per-sample entities are decimated to at most this rate per sensor (Hz, by device time). Default 200."""
+    slow_period_s: float = 0.2
+    """Calibration parameters, fitted ellipses, field vector and health: at most one row per this (s). Default 0.2."""
+    fit_points: int = 97
+    """Points per fitted-ellipse outline. Default 97."""
+    flush_period_s: float = 0.0
+    """Rows are buffered and sent when they span this much host time (s). 0 = send every batch
+    (live viewer: lowest latency); about 1 s for files and fast replay, where fewer, larger
+    chunks make much smaller .rrd files (each rerun chunk carries about 1 KB of schema). Default 0."""
+
+
+class _Group:
+    """Buffered rows of entities that share one time index (sent as one record batch)."""
+
+    def __init__(self, timelines: tuple[str, ...]) -> None:
+        self.timelines = timelines
+        self.times: dict[str, list[np.ndarray]] = {t: [] for t in timelines}
+        self.cols: dict[tuple[str, object], list[np.ndarray]] = {}
+
+    def add(self, times: dict[str, np.ndarray], cols: list[tuple[str, object, np.ndarray]]) -> None:
+        for t in self.timelines:
+            self.times[t].append(np.asarray(times[t], dtype=np.float64))
+        for ent, kind, v in cols:
+            self.cols.setdefault((ent, kind), []).append(np.asarray(v))
+
+    def send(self, rec: rr.RecordingStream) -> None:
+        if not self.times[self.timelines[0]]:
+            return
+        b = ColumnBatch({t: np.concatenate(v) for t, v in self.times.items()})
+        for (ent, kind), parts in self.cols.items():
+            b.add(ent, kind, np.concatenate(parts))
+        b.send(rec)
+
+
+class _Decimator:
+    """Keeps the first sample in each 1/rate_hz bin of a time axis, across batches (deterministic)."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.rate_hz = float(rate_hz)
+        self.last_bin = -math.inf
+
+    def mask(self, t_s: np.ndarray) -> np.ndarray:
+        if self.rate_hz <= 0 or t_s.shape[0] == 0:
+            return np.ones(t_s.shape[0], dtype=bool)
+        b = np.floor(t_s * self.rate_hz)
+        prev = np.concatenate(([self.last_bin], b[:-1]))
+        keep = b > prev
+        # out-of-order times (never from the decoder) fall back to keeping the sample
+        keep |= b < prev
+        self.last_bin = max(self.last_bin, float(b.max()))
+        return keep
+
+
+class _SensorState:
+    def __init__(self, settings: SinkSettings) -> None:
+        self.points = _Decimator(settings.max_points_hz)
+        self.t0_device_s = math.nan  # first device time (host-time stand-in for inputs without host times)
+        self.host_minus_device_s = math.nan  # latest median host - device time (s)
+        self.last_device_s = math.nan
+        self.next_slow_s = -math.inf
+
+
+class RerunSink:
+    """Logs ``fusion.processor.Output`` batches, health snapshots and events to one RecordingStream."""
+
+    def __init__(self, rec: rr.RecordingStream, settings: SinkSettings | None = None,
+                 thigh_id: int | None = None) -> None:
+        self.rec = rec
+        self.settings = settings or SinkSettings()
+        self.thigh_id = thigh_id
+        self._sensors: dict[int, _SensorState] = {}
+        self._knee = _Decimator(self.settings.max_points_hz)
+        self._static_done = False
+        self._next_health_s = -math.inf
+        self.host_time_s = math.nan  # latest host time seen (events and health are stamped with it)
+        self.rows_logged = 0
+        self._groups: dict[tuple, _Group] = {}
+        self._pending_since_s = math.nan
+
+    def _add(self, key: tuple, times: dict[str, np.ndarray], cols: list) -> None:
+        g = self._groups.get(key)
+        if g is None:
+            g = self._groups[key] = _Group(tuple(times))
+        g.add(times, cols)
+        if math.isnan(self._pending_since_s):
+            self._pending_since_s = float(np.min(times[E.HOST_TIME])) if len(times[E.HOST_TIME]) else math.nan
+
+    def flush(self, force: bool = False) -> bool:
+        """Send the buffered rows if they span flush_period_s (or ``force``); True if anything was sent."""
+        if not self._groups:
+            return False
+        if not force and self.settings.flush_period_s > 0:
+            if not math.isnan(self._pending_since_s) and self.host_time_s - self._pending_since_s < self.settings.flush_period_s:
+                return False
+        for g in self._groups.values():
+            g.send(self.rec)
+        self._groups = {}
+        self._pending_since_s = math.nan
+        return True
+
+    # -- static ---------------------------------------------------------------------------
+    def log_static(self) -> None:
+        """Called once before the first batch: unit circle, unit sphere, knee and health styling."""
+        if self._static_done:
+            return
+        self._static_done = True
+        rec = self.rec
+        rec.log(E.UNIT_CIRCLE, rr.LineStrips2D([geo.circle()], colors=[UNIT_COLOR], radii=rr.Radius.ui_points(1.0)), static=True)
+        rec.log(E.UNIT_SPHERE, rr.LineStrips3D(geo.sphere_wireframe(), colors=[UNIT_COLOR], radii=rr.Radius.ui_points(0.5)), static=True)
+        rec.log(E.KNEE, rr.SeriesLines(names=["knee flexion (deg)"], colors=[(200, 60, 200)]), static=True)
+        rec.log(E.LATENCY, rr.SeriesLines(names=["p50", "p99", "max"], widths=[1.0, 2.0, 1.0]), static=True)
+
+    def _log_sensor_static(self, sid: int) -> None:
+        rec = self.rec
+        pts = rr.Radius.ui_points(1.5)
+        for p in E.PLANES:
+            rec.log(E.raw(sid, p), rr.Points2D.from_fields(colors=[RAW_COLOR], radii=pts), static=True)
+            rec.log(E.corrected(sid, p), rr.Points2D.from_fields(colors=[CORRECTED_COLOR], radii=pts), static=True)
+            rec.log(E.fit(sid, p), rr.LineStrips2D.from_fields(colors=[FIT_COLOR], radii=rr.Radius.ui_points(1.5)), static=True)
+        sp = E.sphere(sid)
+        rec.log(f"{sp}/field", rr.Points3D.from_fields(colors=[CORRECTED_COLOR], radii=rr.Radius.ui_points(2.0)), static=True)
+        rec.log(f"{sp}/vector", rr.Arrows3D.from_fields(colors=[FIT_COLOR], radii=0.01), static=True)
+        rec.log(f"{sp}/world/axes", rr.Arrows3D(vectors=np.eye(3) * 0.8, colors=AXIS_COLORS, labels=["E", "N", "U"], radii=0.008), static=True)
+        rec.log(f"{sp}/body", rr.Boxes3D(half_sizes=[[0.3, 0.2, 0.06]], colors=[(200, 200, 200)], labels=[f"sensor {sid}"]), static=True)
+        scale = self.settings.raw_scale_uT
+        rec.log(E.norm(sid), rr.SeriesLines(names=[f"|M| raw / {scale:g} uT", "|m| corrected"], colors=[RAW_COLOR, CORRECTED_COLOR]), static=True)
+        c = E.calib(sid)
+        for q, unit in (("G", "uT"), ("B", "uT")):
+            for k, ax in enumerate("xyz"):
+                col = AXIS_COLORS[k]
+                rec.log(f"{c}/{q}/{ax}", rr.SeriesLines(names=[f"{q}{ax} - 1 sigma", f"{q}{ax} ({unit})", f"{q}{ax} + 1 sigma"],
+                                                        colors=[col, col, col], widths=[0.5, 2.0, 0.5]), static=True)
+        rec.log(f"{c}/state", rr.SeriesLines(names=["converged", "coverage"], colors=[(60, 200, 60), (200, 200, 60)]), static=True)
+
+    def _sensor(self, sid: int) -> _SensorState:
+        st = self._sensors.get(sid)
+        if st is None:
+            self.log_static()
+            st = self._sensors[sid] = _SensorState(self.settings)
+            self._log_sensor_static(sid)
+        return st
+
+    # -- per batch --------------------------------------------------------------------------
+    def log_output(self, out) -> None:
+        """Called once per processed batch with the Processor's Output."""
+        for sid in sorted(out.sensors):
+            self._log_sensor(int(sid), out.sensors[sid])
+        knee = getattr(out, "knee", None)
+        if knee is not None and len(knee.time_s):
+            self._log_knee(np.asarray(knee.time_s, dtype=np.float64), np.asarray(knee.knee_deg, dtype=np.float64))
+        for text in getattr(out, "events", None) or []:
+            self.log_event(str(text))
+        self.flush()
+
+    def _host_times(self, st: _SensorState, device_s: np.ndarray, host_s: np.ndarray) -> np.ndarray:
+        if math.isnan(st.t0_device_s):
+            st.t0_device_s = float(device_s[0])
+        host = np.asarray(host_s, dtype=np.float64)
+        bad = ~np.isfinite(host)
+        if bad.any():
+            host = host.copy()
+            host[bad] = device_s[bad] - st.t0_device_s
+        st.host_minus_device_s = float(np.median(host - device_s))
+        return host
+
+    def _stamp(self, t_host: float, sid: int | None = None, t_dev: float | None = None) -> None:
+        """Set the stream's time for the rr.log rows that follow (only the processing thread logs)."""
+        self.rec.reset_time()
+        self.rec.set_time(E.HOST_TIME, duration=t_host)
+        if sid is not None:
+            self.rec.set_time(E.device_time(sid), duration=t_dev)
+
+    def _log_sensor(self, sid: int, so) -> None:
+        t_dev = np.asarray(so.device_time_s, dtype=np.float64)
+        n = t_dev.shape[0]
+        st = self._sensor(sid)
+        if n == 0:
+            return
+        t_host = self._host_times(st, t_dev, so.host_time_s)
+        self.host_time_s = float(t_host[-1]) if math.isnan(self.host_time_s) else max(self.host_time_s, float(t_host[-1]))
+        st.last_device_s = float(t_dev[-1])
+        M = np.asarray(so.mag_raw_uT, dtype=np.float64)
+        res = getattr(so, "calib", None)
+        if res is not None:
+            m = (M - res.offset) @ np.asarray(res.matrix).T  # corrected with the current calibration
+        else:
+            m = np.asarray(so.mag_unit, dtype=np.float64)
+        keep = st.points.mask(t_dev)
+        if keep.any():
+            k = keep
+            scale = self.settings.raw_scale_uT
+            raw_s, m_k = M[k] / scale, m[k]
+            # time series: one row per (decimated) sample, as columns
+            self._add(("norm", sid), {E.HOST_TIME: t_host[k], E.device_time(sid): t_dev[k]},
+                      [(E.norm(sid), SCALARS, np.stack((np.linalg.norm(raw_s, axis=1), np.linalg.norm(m_k, axis=1)), axis=1))])
+            # point clouds and pose: one row per batch holding the batch's points (rerun's batcher
+            # merges these rows into chunks in the background, so each costs one cheap call)
+            self._stamp(float(t_host[-1]), sid, float(t_dev[-1]))
+            rec = self.rec
+            for p in E.PLANES:
+                rec.log(E.raw(sid, p), rr.Points2D(geo.project(raw_s, p)))
+                rec.log(E.corrected(sid, p), rr.Points2D(geo.project(m_k, p)))
+            rec.log(f"{E.sphere(sid)}/field", rr.Points3D(np.asarray(so.mag_unit, dtype=np.float64)[k]))
+            q = np.asarray(so.q_world_sensor, dtype=np.float64)[-1:]
+            rec.log(f"{E.sphere(sid)}/world", rr.Transform3D(quaternion=geo.conjugate_xyzw(geo.wxyz_to_xyzw(q))[0]))
+            self.rows_logged += int(k.sum())
+        if t_host[-1] >= st.next_slow_s:
+            st.next_slow_s = (math.floor(t_host[-1] / self.settings.slow_period_s) + 1) * self.settings.slow_period_s
+            self._log_slow(sid, float(t_host[-1]), float(t_dev[-1]), res, np.asarray(so.mag_unit)[-1])
+
+    def _log_slow(self, sid: int, t_host: float, t_dev: float, res, unit_last: np.ndarray) -> None:
+        rec = self.rec
+        self._stamp(t_host, sid, t_dev)
+        rec.log(f"{E.sphere(sid)}/vector", rr.Arrows3D(vectors=np.asarray(unit_last, dtype=np.float64).reshape(1, 3)))
+        if res is None:
+            return
+        sg, sb = geo.calib_sigmas(res)
+        c = E.calib(sid)
+        for k, ax in enumerate("xyz"):
+            g, o = float(res.gain[k]), float(res.offset[k])
+            rec.log(f"{c}/G/{ax}", rr.Scalars([g - sg[k], g, g + sg[k]]))
+            rec.log(f"{c}/B/{ax}", rr.Scalars([o - sb[k], o, o + sb[k]]))
+        rec.log(f"{c}/state", rr.Scalars([1.0 if res.converged else 0.0, float(res.coverage)]))
+        scale = self.settings.raw_scale_uT
+        off = np.asarray(res.offset, dtype=np.float64) / scale
+        mat = np.asarray(res.matrix, dtype=np.float64) * scale
+        for p in E.PLANES:
+            rec.log(E.fit(sid, p), rr.LineStrips2D([geo.ellipse_outline(off, mat, p, self.settings.fit_points)]))
+
+    def _log_knee(self, t_s: np.ndarray, knee_deg: np.ndarray) -> None:
+        keep = self._knee.mask(t_s)
+        if not keep.any():
+            return
+        times = {}
+        st = self._sensors.get(self.thigh_id) if self.thigh_id is not None else None
+        if st is not None and not math.isnan(st.host_minus_device_s):
+            times[E.HOST_TIME] = t_s[keep] + st.host_minus_device_s
+            times[E.device_time(self.thigh_id)] = t_s[keep]
+        else:
+            times[E.HOST_TIME] = t_s[keep]
+        self._add(("knee", tuple(times)), times, [(E.KNEE, SCALARS, knee_deg[keep])])
+
+    # -- events and health ------------------------------------------------------------------
+    def log_event(self, text: str, level: str = "INFO", host_time_s: float | None = None) -> None:
+        """One line in /events at ``host_time_s`` (default: the latest host time seen)."""
+        t = self.host_time_s if host_time_s is None else host_time_s
+        t = 0.0 if t is None or math.isnan(t) else float(t)
+        lvl = level
+        low = text.lower()
+        if level == "INFO" and ("disconnect" in low or "rejected" in low or "lost" in low or "overrun" in low):
+            lvl = "WARN"
+        self.rec.send_columns(E.EVENTS, indexes=[rr.TimeColumn(E.HOST_TIME, duration=[t])],
+                              columns=rr.TextLog.columns(text=[text], level=[lvl]))
+
+    def health_due(self, host_time_s: float) -> bool:
+        """True when a health row should be logged at ``host_time_s`` (every slow_period_s)."""
+        return host_time_s >= self._next_health_s
+
+    def log_health(self, host_time_s: float, health: dict) -> None:
+        """One health row: ``health`` maps entity path -> value (or list of values)."""
+        self._next_health_s = (math.floor(host_time_s / self.settings.slow_period_s) + 1) * self.settings.slow_period_s
+        if not health:
+            return
+        self._stamp(float(host_time_s))
+        for k in sorted(health):
+            self.rec.log(k, rr.Scalars(np.asarray(health[k], dtype=np.float64).reshape(-1)))
+
+    def close(self) -> None:
+        """Called once at the end: send everything buffered and flush the recording."""
+        self.flush(force=True)
+        self.rec.flush()

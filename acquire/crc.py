@@ -61,12 +61,15 @@ def crc16_rows(rows: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _crc_at(buf, starts, nbytes, table8, out):  # pragma: no cover - compiled
+def _crc_at(buf, starts, nbytes, table16, table8, out):  # pragma: no cover - compiled
+    pairs = nbytes // 2
     for i in range(starts.shape[0]):
         p = starts[i]
         c = 0xFFFF
-        for j in range(nbytes):
-            c = ((c << 8) & 0xFFFF) ^ table8[((c >> 8) ^ buf[p + j]) & 0xFF]
+        for j in range(pairs):
+            c = table16[c ^ ((np.int64(buf[p + 2 * j]) << 8) | buf[p + 2 * j + 1])]
+        if nbytes % 2:
+            c = ((c << 8) & 0xFFFF) ^ table8[((c >> 8) ^ buf[p + nbytes - 1]) & 0xFF]
         out[i] = c
 
 
@@ -74,5 +77,5 @@ def crc16_at(buf: np.ndarray, starts: np.ndarray, nbytes: int) -> np.ndarray:
     """CRC of buf[p:p+nbytes] for each p in starts, without copying the rows out (compiled with
     numba: the numpy form, crc16_rows, needs a gathered copy and 13 passes; tests check both agree)."""
     out = np.empty(starts.shape[0], dtype=np.uint16)
-    _crc_at(buf, starts.astype(np.int64, copy=False), int(nbytes), TABLE8_U16, out)
+    _crc_at(buf, starts.astype(np.int64, copy=False), int(nbytes), TABLE16, TABLE8, out)
     return out

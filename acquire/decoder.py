@@ -23,9 +23,10 @@ A frame of type 0x01 whose N is not 26, or of type 0x02 whose N is not 20, is co
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Callable
 
+import numba
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
@@ -34,7 +35,6 @@ from .samples import SAMPLE_DTYPE
 from .wire import (
     DEFAULT_SCALES,
     INFO_FRAME_BYTES,
-    N_INFO,
     N_MAX,
     N_MIN,
     N_SAMPLE,
@@ -219,6 +219,57 @@ def _scan(buf: np.ndarray, final: bool):
     return starts, fends - starts, consumed, int(bad.size)
 
 
+def _u_le(buf: np.ndarray, at: np.ndarray, nbytes: int) -> np.ndarray:
+    """Unsigned little-endian integers of ``nbytes`` at offsets ``at``, as int64."""
+    v = buf[at].astype(np.int64)
+    for j in range(1, nbytes):
+        v |= buf[at + j].astype(np.int64) << (8 * j)
+    return v
+
+
+# Physical values from the exact integer scale fields, so 3 mag counts give 3 * 150 / 1000 = 0.45 uT
+# (counts * 0.15 would give 0.44999999999999996): acc = counts / LSB_per_g, gyro = counts * 10 / LSB_x10,
+# mag = counts * nT / 1000 (the formulas of wire.Scales).
+def fill_samples_numpy(buf, starts, k, seq, t_us, host_s, out) -> None:
+    """Fill ``out`` (SAMPLE_DTYPE) from the sample frames at ``starts`` with per-row scales ``k``
+    (n, 3): acc LSB per g, gyro LSB per dps x 10, mag nT per LSB. The reference for the compiled form."""
+    sf = _rows(buf, starts, _SAMPLE_FRAME)
+    out["sensor_id"] = sf["id"]
+    out["seq"] = seq
+    out["device_time_us"] = t_us
+    out["device_time_s"] = t_us * 1e-6
+    out["host_time_s"] = host_s
+    np.divide(sf["acc"], k[:, 0:1], out=out["acc_g"])
+    np.divide(np.multiply(sf["gyro"], 10.0), k[:, 1:2], out=out["gyro_dps"])
+    np.divide(np.multiply(sf["mag"], k[:, 2:3]), 1000.0, out=out["mag_uT"])
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_samples(buf, starts, k, seq, t_us, host_s, out):  # pragma: no cover - compiled
+    for i in range(starts.shape[0]):
+        p = starts[i]
+        r = out[i]
+        r.sensor_id = buf[p + 4]
+        r.seq = seq[i]
+        r.device_time_us = t_us[i]
+        r.device_time_s = t_us[i] * 1e-6
+        r.host_time_s = host_s[i]
+        for j in range(3):
+            a = np.int16(np.uint16(buf[p + 11 + 2 * j] | (np.uint16(buf[p + 12 + 2 * j]) << 8)))
+            g = np.int16(np.uint16(buf[p + 17 + 2 * j] | (np.uint16(buf[p + 18 + 2 * j]) << 8)))
+            m = np.int16(np.uint16(buf[p + 23 + 2 * j] | (np.uint16(buf[p + 24 + 2 * j]) << 8)))
+            r.acc_g[j] = a / k[i, 0]
+            r.gyro_dps[j] = (g * 10.0) / k[i, 1]
+            r.mag_uT[j] = (m * k[i, 2]) / 1000.0
+
+
+def fill_samples(buf, starts, k, seq, t_us, host_s, out) -> None:
+    """Compiled ``fill_samples_numpy``: one pass over the output instead of one per field (the
+    aligned 112-byte rows make every numpy field write a full pass over memory)."""
+    _fill_samples(buf, starts.astype(np.int64, copy=False), np.ascontiguousarray(k, dtype=np.float64),
+                  seq, t_us, np.ascontiguousarray(host_s, dtype=np.float64), out)
+
+
 class _Core:
     """State shared by both paths: per-sensor unwrap state, info, counters."""
 
@@ -252,11 +303,13 @@ class _Core:
             self._sc(i).ok += k
             c.ok += k
 
-        sf = _rows(buf, starts[is_sample], _SAMPLE_FRAME)
+        s_starts = starts[is_sample]
         inf = _rows(buf, starts[is_info], _INFO_FRAME)
         s_pos, i_pos = np.flatnonzero(is_sample), np.flatnonzero(is_info)
-        ids = sf["id"]
+        ids = sid[is_sample]
         n = ids.shape[0]
+        seq_all = _u_le(buf, s_starts + 5, 2)
+        t_all = _u_le(buf, s_starts + 7, 4)
         seq = np.empty(n, np.int64)
         t_us = np.empty(n, np.int64)
         k = np.empty((n, 3))  # per-sample scale fields: acc LSB per g, gyro LSB per (dps) x 10, mag nT per LSB
@@ -282,8 +335,7 @@ class _Core:
             tab = np.array([[x.acc_lsb_per_g, x.gyro_lsb_per_dps_x10, x.mag_nT_per_lsb] for x in scale_tab], dtype=float)
             k[rows] = tab[np.searchsorted(i_pos[irows], s_pos[rows], side="right")] if irows.size else tab[0]
             # Unwrap seq and time against the previous sample frame of this sensor.
-            seq_raw = sf["seq"][rows].astype(np.int64)
-            t_raw = sf["time"][rows].astype(np.int64)
+            seq_raw, t_raw = seq_all[rows], t_all[rows]
             first_is_new = st.seq_raw < 0
             if first_is_new:
                 st.seq_raw, st.seq, st.time_raw, st.time_us = int(seq_raw[0]), int(seq_raw[0]), int(t_raw[0]), int(t_raw[0])
@@ -306,22 +358,11 @@ class _Core:
                 cc.gaps += gaps
                 cc.out_of_order += ooo
                 cc.samples += rows.size - n_dup
+        host_s = host[is_sample]
         if not keep.all():
-            sf, k, seq, t_us, host_s = sf[keep], k[keep], seq[keep], t_us[keep], host[is_sample][keep]
-        else:
-            host_s = host[is_sample]
-        out = np.zeros(sf.shape[0], SAMPLE_DTYPE)  # zeros: padding bytes defined, so tables compare bytewise
-        out["sensor_id"] = sf["id"]
-        out["seq"] = seq
-        out["device_time_us"] = t_us
-        out["device_time_s"] = t_us * 1e-6
-        out["host_time_s"] = host_s
-        # Exact integer scale fields, so 3 mag counts give 3 * 150 / 1000 = 0.45 uT (counts * 0.15 would
-        # give 0.44999999999999996): acc = counts / LSB_per_g, gyro = counts * 10 / LSB_x10, mag = counts * nT / 1000.
-        kk = k[:1] if k.shape[0] and bool((k == k[0]).all()) else k
-        np.divide(sf["acc"], kk[:, 0:1], out=out["acc_g"])
-        np.divide(np.multiply(sf["gyro"], 10.0), kk[:, 1:2], out=out["gyro_dps"])
-        np.divide(np.multiply(sf["mag"], kk[:, 2:3]), 1000.0, out=out["mag_uT"])
+            s_starts, k, seq, t_us, host_s = s_starts[keep], k[keep], seq[keep], t_us[keep], host_s[keep]
+        out = np.zeros(s_starts.shape[0], SAMPLE_DTYPE)  # zeros: padding bytes defined, so tables compare bytewise
+        fill_samples(buf, s_starts, k, seq, t_us, host_s, out)
         return out, consumed
 
     def _st(self, s: int) -> _SensorState:

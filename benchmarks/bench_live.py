@@ -98,6 +98,16 @@ def main() -> int:
             mon.start()
 
     out = io.StringIO()
+    import viz.pipeline as vp
+
+    steps = []
+    orig_init = vp.Step.__init__
+
+    def init(self, *a, **k):  # keep a handle on the session's Step to read its CPU split
+        orig_init(self, *a, **k)
+        steps.append(self)
+
+    vp.Step.__init__ = init
     s = run_live(None, "walk", None, SinkChoice("save", rrd), args.seconds, fs_hz=args.fs, out=out,
                  on_batch=on_batch, flush_period_s=args.flush)
     mon.stop()
@@ -112,7 +122,9 @@ def main() -> int:
     print(f"  latency p50/p99/max  {s.latency_p50_ms:.1f} / {s.latency_p99_ms:.1f} / {s.latency_max_ms:.1f} ms   (target p99 <= 50 ms)")
     print(f"  CPU, pipeline        {100 * (cpu - dev) / wall:.1f} % of one core   (target <= 15 %; "
           f"whole process {100 * cpu / wall:.1f} %, synthetic device thread {100 * dev / wall:.1f} %)")
-    print(f"  of which processing  {100 * s.processing_cpu_s / wall:.1f} % (Processor + rerun sink thread)")
+    st = steps[-1]
+    print(f"  of which processing  {100 * s.processing_cpu_s / wall:.1f} % (thread: Processor {100 * st.processor_cpu_s / wall:.1f} %, "
+          f"sink {100 * st.sink_cpu_s / wall:.1f} %); the rest is the reader thread (decoder) and rerun's threads")
     if mon.rows:
         print("  RSS over time        " + ", ".join(f"{t:.0f}s {r:.0f}MB" for t, r, _ in mon.rows))
         first, last = mon.rows[0][1], mon.rows[-1][1]

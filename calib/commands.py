@@ -28,18 +28,8 @@ def register(sub) -> None:
 
 
 def _load_samples(path: str) -> np.ndarray:
-    try:
-        from acquire.importers import load
-    except ImportError:  # before acquire.importers existed: raw frame dumps only
-        from pathlib import Path
+    from acquire.importers import load
 
-        from acquire.decoder import decode_bytes
-
-        try:
-            data = Path(path).read_bytes()
-        except OSError as e:
-            raise UserError(f"cannot read {path}: {e.strerror}") from None
-        return decode_bytes(data)[0]
     return load(path).samples
 
 

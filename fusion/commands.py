@@ -120,10 +120,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     from acquire.commands import write_samples_csv
     from acquire.importers import load
 
-    try:
-        from calib import load_calibration, save_calibration
-    except ImportError:  # calib's exports are being written in parallel
-        from calib.storage import load_calibration, save_calibration
+    from calib import load_calibration, save_calibration
 
     t0 = time.perf_counter()
     cal = load_calibration(args.calibration) if args.calibration else None

@@ -68,10 +68,6 @@ class Settings:
     """initial std of the gyro bias (deg/s); default 1.0."""
     bias_walk_dps_sqrt_s: float = 0.003
     """sigma_bw, bias random walk (deg/s per sqrt(s)); default 0.003."""
-    bias_rate_walk_sqrt_s: float = 0.0
-    """k_b, bias random walk growing with the rate, sigma_bw,eff^2 = sigma_bw^2 + (k_b |w|)^2 (bias
-    shifts with motion: g-sensitivity, scale non-linearity) (sqrt(s) per rad/s... unitless per
-    sqrt(s)); default 0."""
     acc_noise_g_sqrt_s: float = 0.003
     """sigma_a, noise density of the normalised accelerometer direction (g*sqrt(s); R_a = sigma^2/dt,
     so the filter's time constants do not depend on the sample rate); default 0.003."""
@@ -100,6 +96,10 @@ class Settings:
     """reject a magnetometer sample when | |m|/ref - 1 | exceeds this (unitless); default 0.15."""
     mag_reject_dip_deg: float = 10.0
     """reject a magnetometer sample when the dip departs more than this (deg); default 10."""
+    mag_delay_s: float = 0.0
+    """latency of the magnetometer behind the gyro (s): the field sample is carried forward by the
+    rotation over this time at the current rate, m <- R(exp(w d))^T m, before it is compared
+    with the orientation; default 0."""
     mag_bias_coupling: bool = False
     """let the heading update correct the gyro bias (False: a miscalibrated or disturbed field can
     only move the heading, never the bias and through it roll/pitch); default False."""
@@ -132,7 +132,7 @@ class Settings:
 
 _P = {f.name: i for i, f in enumerate(fields(Settings))}
 (
-    _GN, _GS, _BI, _BW, _BRW, _AN, _ANG, _ARG, _AREJ, _ALPT, _MN, _MNG, _MDG, _MRG, _MRN, _MRD, _MBIAS, _MCHI, _MREC, _MTAU,
+    _GN, _GS, _BI, _BW, _AN, _ANG, _ARG, _AREJ, _ALPT, _MN, _MNG, _MDG, _MRG, _MRN, _MRD, _MDLY, _MBIAS, _MCHI, _MREC, _MTAU,
     _RG, _RA, _RT, _RTAU, _RN, _ITS, _IHS,
 ) = range(len(_P))
 
@@ -366,7 +366,7 @@ def _run(q, b, P, aux, acc_g, gyro_dps, mag, dt_s, p, q_out, b_out, flags_out):
         Q = np.zeros((6, 6))
         sg = p[_GN] * D2R
         qth = dt * (sg * sg + (p[_GS] * wn) ** 2)
-        qb = ((p[_BW] * D2R) ** 2 + (p[_BRW] * wn) ** 2) * dt
+        qb = (p[_BW] * D2R) ** 2 * dt
         for k in range(3):
             Q[k, k] = qth
             Q[3 + k, 3 + k] = qb
@@ -416,6 +416,8 @@ def _run(q, b, P, aux, acc_g, gyro_dps, mag, dt_s, p, q_out, b_out, flags_out):
 
         # ---- heading update [eq. M1, M2] ----
         if has_m:
+            if p[_MDLY] > 0.0:
+                m = _mv(_qmat(_qexp(w * p[_MDLY])).T, m)  # latency: the field as it is now [eq. M0]
             mn = np.sqrt(np.sum(m * m))
             mw = _mv(Rm, m) / mn
             dip = np.arcsin(min(1.0, max(-1.0, mw[2])))

@@ -1,8 +1,6 @@
 """Importers: session log, raw .bin (real BROAD file), vendor CSV written here in Shift-JIS."""
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np

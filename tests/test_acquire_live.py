@@ -13,7 +13,7 @@ import pytest
 import serial
 
 from acquire.commands import read_samples_csv
-from acquire.decoder import FrameDecoder, decode_bytes
+from acquire.decoder import FrameDecoder
 from acquire.reader import DecodingProtocol, PortError, ReaderThread, describe_open_error, open_port
 from acquire.ring import SensorRings
 from acquire.sessionlog import SessionLogWriter, read_session_log

@@ -1,5 +1,4 @@
 """Session log: round trip, a cut at every byte, corruption, flushing, two writer threads."""
-import os
 import threading
 import time
 

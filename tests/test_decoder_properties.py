@@ -164,3 +164,23 @@ def test_compiled_crc_matches_numpy_and_binascii(rows):
     want = [crc16(r) for r in rows]
     assert crc16_rows(arr).tolist() == want
     assert crc16_at(arr.reshape(-1), np.arange(len(rows)) * 21, 21).tolist() == want
+
+
+@settings(max_examples=30, deadline=None)
+@given(items=streams(max_frames=30))
+def test_compiled_sample_fill_matches_numpy_reference(items):
+    from acquire.decoder import fill_samples, fill_samples_numpy
+    from acquire.samples import SAMPLE_DTYPE
+
+    frames = [b for b, key in items if key is not None]
+    buf = np.frombuffer(b"".join(frames), dtype=np.uint8)
+    n = len(frames)
+    starts = np.arange(n, dtype=np.int64) * 31
+    rng = np.random.default_rng(n)
+    k = rng.choice([1024.0, 2048.0, 4096.0, 164.0, 328.0, 100.0, 150.0], size=(n, 3))
+    seq, t_us = rng.integers(0, 1 << 40, n), rng.integers(0, 1 << 40, n)
+    host = rng.uniform(0, 100, n)
+    a, b = np.zeros(n, SAMPLE_DTYPE), np.zeros(n, SAMPLE_DTYPE)
+    fill_samples(buf, starts, k, seq, t_us, host, a)
+    fill_samples_numpy(buf, starts, k, seq, t_us, host, b)
+    assert a.tobytes() == b.tobytes()

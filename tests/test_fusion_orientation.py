@@ -84,3 +84,44 @@ def test_disturbed_field_cannot_tilt_roll_pitch():
     qc, _, _ = o.run(acc, gyro, mag, 1 / FS)
     assert tilt_err_deg(qe, q).max() < tilt_err_deg(qc, q).max() + 0.5
     assert err_deg(qe, q)[-300:].max() < 2.0  # and the heading recovers once the field is clean
+
+
+
+BROAD_DIR = "/work/shared/data/broad"
+
+
+@pytest.mark.parametrize("trial", ["02_undisturbed_slow_rotation_B", "07_undisturbed_fast_rotation_B"])
+def test_broad_tilt_with_inertial_acc_lowpass(trial):
+    """Real data (BROAD, see benchmarks/broad.py): with the accelerometer low-passed in an inertial
+    frame (acc_lp_tau_s) the tilt error in motion stays small; on the raw samples with the old rate
+    inflation (acc_lp_tau_s=0, acc_rate_gain_s_sqrt_s=0.3) it was 1.5-1.7 deg RMS."""
+    import os
+
+    path = os.path.join(BROAD_DIR, trial)
+    if not os.path.exists(path + ".bin"):
+        pytest.skip("BROAD sample trials not available")
+    from acquire.importers import load
+
+    s = load(path + ".bin").samples
+    tr = np.load(path + "_truth.npz")
+    dt = np.r_[1 / 285.714, np.diff(s["device_time_s"])]
+    ok = tr["movement"] & np.isfinite(tr["opt_quat_enu"]).all(1)
+
+    def tilt_rms(settings):
+        qe, _, _ = o.run(s["acc_g"], s["gyro_dps"], s["mag_uT"], dt, settings)
+        return np.sqrt(np.mean(tilt_err_deg(qe[ok], tr["opt_quat_enu"][ok]) ** 2))
+
+    assert tilt_rms(o.Settings()) < 1.2
+    assert tilt_rms(o.Settings(acc_lp_tau_s=0.0, acc_rate_gain_s_sqrt_s=0.3)) > 1.4
+
+
+def test_magnetometer_latency_compensation():
+    """A field sample that arrives 3 samples (30 ms) late points the heading wrong by the rotation in
+    between; mag_delay_s carries it forward with the gyro and removes most of that error."""
+    q, acc, gyro, mag = trajectory(seed=2)
+    late = np.r_[mag[:1].repeat(3, 0), mag[:-3]]
+    trust = dict(mag_rate_gain_s_sqrt_s=0.0, mag_gate_chi2=1e9)
+    qd, _, _ = o.run(acc, gyro, late, 1 / FS, o.Settings(**trust))
+    qc, _, _ = o.run(acc, gyro, late, 1 / FS, o.Settings(mag_delay_s=0.03, **trust))
+    rms = lambda qe: np.sqrt(np.mean(err_deg(qe, q)[500:] ** 2))
+    assert rms(qc) < 0.6 * rms(qd)

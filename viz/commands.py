@@ -89,11 +89,8 @@ def warm_up(calibration, sensor_ids, fs_hz=None) -> None:
         s["host_time_s"][r] = np.arange(n) * 0.01
         s["acc_g"][r] = (0.0, 0.0, 1.0)
         s["mag_uT"][r] = (20.0, 0.0, -40.0)
-    try:
-        p.update(s)
-        p.finish()
-    except Exception:  # a warm-up problem must not stop the session; the real data will show it
-        pass
+    p.update(s)
+    p.finish()
 
 
 def sample_rates_hz(samples, device_info: dict | None = None) -> dict:
@@ -151,6 +148,10 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
     else:
         if len(ports) > 2:
             raise UserError("at most two --port options (one per receiver)")
+        from acquire.reader import open_port
+
+        for url in ports:  # fail with one line before creating any file (PortError is a UserError)
+            open_port(url, baud).close()
         sensor_ids = [1, 2]
         source = "port(s) " + ", ".join(ports)
     try:
@@ -185,8 +186,12 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
             print(f"live: recording raw bytes to {record}", file=out)
         print(f"live: {choice.describe()}" + (" (no display, so saving a file)" if choice.defaulted and choice.kind == "save" else ""), file=out)
         print("live: running" + (f" for {duration_s:g} s" if duration_s else " until Ctrl-C"), file=out, flush=True)
-        summary = pipe.run(duration_s)
-        close_recording(rec)
+        try:
+            summary = pipe.run(duration_s)
+        finally:
+            close_recording(rec)  # also when a port cannot be opened or the Processor fails
+            if writer is not None and not writer.closed:
+                writer.close()
     finally:
         if device is not None:
             device.stop()
@@ -294,7 +299,7 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
     total = float(t.max() - t.min()) if t.shape[0] else 0.0
     processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.get("device_info")))
     rec = open_recording(choice, build_blueprint(ids, knee=thigh is not None), recording_id=recording_id)
-    flush = 1.0 if (speed is None or choice.kind == "save") else 0.0
+    flush = 10.0 if speed is None else (1.0 if choice.kind == "save" else 0.0)
     sink = RerunSink(rec, SinkSettings(flush_period_s=flush), thigh_id=thigh)
     prog = Progress(total, label="replay") if progress else None
     summary = replay(loaded, Step(processor, sink), speed, settings, prog)

@@ -59,14 +59,20 @@ class Step:
         self.samples_in = 0
         self.batches = 0
         self.converged: dict[int, float] = {}
+        self.processor_cpu_s = 0.0  # CPU time of this thread in Processor.update (s)
+        self.sink_cpu_s = 0.0  # CPU time of this thread in the sink (s; rerun's own threads not included)
 
     def run(self, samples: np.ndarray):
         """Called once per batch (any sensors, arrival order); returns the Processor's Output."""
+        c0 = time.thread_time()
         out = self.processor.update(samples)
+        c1 = time.thread_time()
         self.samples_in += int(samples.shape[0])
         self.batches += 1
         self._track(out)
         self.sink.log_output(out)
+        self.processor_cpu_s += c1 - c0
+        self.sink_cpu_s += time.thread_time() - c1
         return out
 
     def finish(self):

@@ -18,7 +18,7 @@ import rerun as rr
 
 from . import entities as E
 from . import geometry as geo
-from .columns import SCALARS, ColumnBatch
+from .columns import ARROWS3D, SCALARS, STRIPS2D, ColumnBatch
 
 RAW_COLOR = (255, 140, 0)  # orange
 CORRECTED_COLOR = (30, 144, 255)  # blue
@@ -245,23 +245,34 @@ class RerunSink:
             self._log_slow(sid, float(t_host[-1]), float(t_dev[-1]), res, np.asarray(so.mag_unit)[-1])
 
     def _log_slow(self, sid: int, t_host: float, t_dev: float, res, unit_last: np.ndarray) -> None:
-        rec = self.rec
-        self._stamp(t_host, sid, t_dev)
-        rec.log(f"{E.sphere(sid)}/vector", rr.Arrows3D(vectors=np.asarray(unit_last, dtype=np.float64).reshape(1, 3)))
-        if res is None:
+        rows = [(f"{E.sphere(sid)}/vector", ARROWS3D, np.asarray(unit_last, dtype=np.float64).reshape(1, 3))]
+        if res is not None:
+            sg, sb = geo.calib_sigmas(res)
+            c = E.calib(sid)
+            for k, ax in enumerate("xyz"):
+                g, o = float(res.gain[k]), float(res.offset[k])
+                rows.append((f"{c}/G/{ax}", SCALARS, np.array([[g - sg[k], g, g + sg[k]]])))
+                rows.append((f"{c}/B/{ax}", SCALARS, np.array([[o - sb[k], o, o + sb[k]]])))
+            rows.append((f"{c}/state", SCALARS, np.array([[1.0 if res.converged else 0.0, float(res.coverage)]])))
+            scale = self.settings.raw_scale_uT
+            off = np.asarray(res.offset, dtype=np.float64) / scale
+            mat = np.asarray(res.matrix, dtype=np.float64) * scale
+            for p in E.PLANES:
+                rows.append((E.fit(sid, p), STRIPS2D, geo.ellipse_outline(off, mat, p, self.settings.fit_points)[None]))
+        if self.settings.flush_period_s > 0:
+            # buffered (files, fast replay): these rows go out as columns with the next flush
+            times = {E.HOST_TIME: np.array([t_host]), E.device_time(sid): np.array([t_dev])}
+            self._add(("slow", sid, res is not None), times, rows)
             return
-        sg, sb = geo.calib_sigmas(res)
-        c = E.calib(sid)
-        for k, ax in enumerate("xyz"):
-            g, o = float(res.gain[k]), float(res.offset[k])
-            rec.log(f"{c}/G/{ax}", rr.Scalars([g - sg[k], g, g + sg[k]]))
-            rec.log(f"{c}/B/{ax}", rr.Scalars([o - sb[k], o, o + sb[k]]))
-        rec.log(f"{c}/state", rr.Scalars([1.0 if res.converged else 0.0, float(res.coverage)]))
-        scale = self.settings.raw_scale_uT
-        off = np.asarray(res.offset, dtype=np.float64) / scale
-        mat = np.asarray(res.matrix, dtype=np.float64) * scale
-        for p in E.PLANES:
-            rec.log(E.fit(sid, p), rr.LineStrips2D([geo.ellipse_outline(off, mat, p, self.settings.fit_points)]))
+        # live viewer: rr.log rows, which rerun's batcher merges into chunks in the background
+        self._stamp(t_host, sid, t_dev)
+        for ent, kind, v in rows:
+            if kind is ARROWS3D:
+                self.rec.log(ent, rr.Arrows3D(vectors=v))
+            elif kind is STRIPS2D:
+                self.rec.log(ent, rr.LineStrips2D([v[0]]))
+            else:
+                self.rec.log(ent, rr.Scalars(v[0]))
 
     def _log_knee(self, t_s: np.ndarray, knee_deg: np.ndarray) -> None:
         keep = self._knee.mask(t_s)

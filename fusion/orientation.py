@@ -17,8 +17,14 @@ noise covariance matrices based on sensor output", ROBOMECH J. 7:36; notation of
   P <- F P F^T + Q.  [eq. P1, P2]
 - Q from the gyro output (Saito's rule: rotation shows up in the gyro):
   Q_theta = dt (sigma_g^2 + (k_s |w|)^2) I,  Q_b = sigma_bw^2 dt I.  [eq. Q]
-- gravity update:  z = a / |a|,  h = R^T e_z,  H = [R^T [e_z]x, 0].  [eq. A1]
-  R_a = (sigma_a^2 + (k_n (|a| - 1))^2 + (k_w |w|)^2) / dt I, skipped beyond ``acc_reject_g``. [eq. A2]
+- accelerometer low-pass in an inertial frame (VQF, Laidig & Seel 2023): v <- R(dq)^T v, then
+  v <- v + (dt / tau) (a - v), dq the predict step's rotation; gravity is constant in that frame,
+  linear and centripetal acceleration average out (tau = ``acc_lp_tau_s``; 0: v = a).  [eq. A0]
+- gravity update:  z = v / |v|,  h = R^T e_z,  H = [R^T [e_z]x, 0].  [eq. A1]
+  R_a = (sigma_a^2 + (k_n (|v| - 1))^2 + (k_w |w|)^2) / dt I, skipped when the raw | |a| - 1 |
+  exceeds ``acc_reject_g``. [eq. A2]
+- magnetometer latency (``mag_delay_s`` = d behind the gyro): the field sample is carried forward
+  over d at the current rate, m <- R(exp((w_m - b) d))^T m.  [eq. M0]
 - heading update (magnetometer; heading only, so a disturbed field cannot tilt roll/pitch):
   m_w = R m,  z = atan2(m_w,x, m_w,y) (the heading error about world z),  h = dtheta_z,
   H = [0 0 1 0 0 0], and the roll/pitch gains K[0:2] (and, by default, the bias gains K[3:6])
@@ -72,7 +78,7 @@ class Settings:
     """sigma_a, noise density of the normalised accelerometer direction (g*sqrt(s); R_a = sigma^2/dt,
     so the filter's time constants do not depend on the sample rate); default 0.003."""
     acc_norm_gain_sqrt_s: float = 1.0
-    """k_n, R_a inflation per g of | |a| - 1 g | (sqrt(s)); default 1."""
+    """k_n, R_a inflation per g of | |v| - 1 g |, v the low-passed vector [eq. A0] (sqrt(s)); default 1."""
     acc_rate_gain_s_sqrt_s: float = 0.0
     """k_w, R_a inflation per rad/s of |w| (s*sqrt(s)); default 0 (with the inertial low-pass,
     ``acc_lp_tau_s``, centripetal and linear acceleration average out, so fast rotation needs no
@@ -80,10 +86,9 @@ class Settings:
     acc_reject_g: float = 3.0
     """skip the gravity update when | |a| - 1 g | exceeds this (g); default 3."""
     acc_lp_tau_s: float = 3.0
-    """time constant of the accelerometer low-pass taken in an inertial frame (the filtered vector
-    is carried along with the bias-corrected gyro), so linear acceleration averages out while
-    gravity does not (VQF's idea); the gravity update then uses the filtered vector (s; 0 = raw
-    samples); default 3 (VQF's tau_acc)."""
+    """tau of the accelerometer low-pass in an inertial frame [eq. A0], whose output the gravity
+    update uses: linear acceleration averages out, gravity does not (s; 0 = raw samples); default 3
+    (VQF's tau_acc)."""
     mag_noise_sqrt_s: float = 0.003
     """sigma_m, noise density of the normalised field direction (sqrt(s); R_m = sigma^2/dt); default 0.003."""
     mag_norm_gain_sqrt_s: float = 0.3
@@ -91,7 +96,8 @@ class Settings:
     mag_dip_gain_sqrt_s: float = 0.3
     """k_md, R_m inflation per rad of dip departure (sqrt(s)); default 0.3."""
     mag_rate_gain_s_sqrt_s: float = 1.0
-    """k_mw, R_m inflation per rad/s of |w| (s*sqrt(s)); default 1."""
+    """k_mw, R_m inflation per rad/s of |w| (s*sqrt(s)); default 1 (in effect: little field in fast
+    motion, which hides an unknown magnetometer latency; with ``mag_delay_s`` known, ~0.01)."""
     mag_reject_norm: float = 0.15
     """reject a magnetometer sample when | |m|/ref - 1 | exceeds this (unitless); default 0.15."""
     mag_reject_dip_deg: float = 10.0

@@ -50,6 +50,26 @@ def _reproduce(args: argparse.Namespace) -> int:
     return exp2.main(args)
 
 
+_COMPILING_COMMANDS = {"calibrate", "process", "live", "replay", "demo", "reproduce"}
+
+
+def _note_first_compile(command: str) -> None:
+    """Called before a command that runs the compiled filters: on the first run numba compiles them
+    (about a minute on a 2-core machine; cached in the packages' __pycache__ afterwards), so say so."""
+    import glob
+    import os
+
+    import calib
+    import fusion
+
+    if command not in _COMPILING_COMMANDS:
+        return
+    cached = all(glob.glob(os.path.join(os.path.dirname(m.__file__), "__pycache__", "*.nbi")) for m in (calib, fusion))
+    if not cached:
+        sys.stderr.write("gyromag: first run: compiling the numerical kernels (about a minute; cached afterwards)\n")
+        sys.stderr.flush()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -57,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_usage(sys.stderr)
         sys.stderr.write("gyromag: error: a command is required (see gyromag --help)\n")
         return 2
+    _note_first_compile(args.command)
     try:
         return int(args.func(args) or 0)
     except UserError as e:

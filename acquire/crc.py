@@ -77,5 +77,5 @@ def crc16_at(buf: np.ndarray, starts: np.ndarray, nbytes: int) -> np.ndarray:
     """CRC of buf[p:p+nbytes] for each p in starts, without copying the rows out (compiled with
     numba: the numpy form, crc16_rows, needs a gathered copy and 13 passes; tests check both agree)."""
     out = np.empty(starts.shape[0], dtype=np.uint16)
-    _crc_at(buf, starts.astype(np.int64, copy=False), int(nbytes), TABLE16, TABLE8, out)
+    _crc_at(buf, starts.astype(np.int64, copy=False), int(nbytes), TABLE16_U16, TABLE8_U16, out)
     return out

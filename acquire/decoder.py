@@ -154,7 +154,6 @@ def _crc_ok(buf: np.ndarray, cand: np.ndarray, nlen: np.ndarray) -> np.ndarray:
     """CRC check of complete candidates: CRC over bytes 2 .. 2+N against the stored little-endian CRC."""
     if cand.size == 0:
         return np.zeros(0, dtype=bool)
-    got = buf[cand + nlen + 3].astype(np.uint16) | (buf[cand + nlen + 4].astype(np.uint16) << 8)
     ok = np.zeros(cand.shape[0], dtype=bool)
     common = nlen == N_SAMPLE  # nearly every candidate: one group without a per-N pass
     groups = [(N_SAMPLE, np.flatnonzero(common))]
@@ -165,7 +164,7 @@ def _crc_ok(buf: np.ndarray, cand: np.ndarray, nlen: np.ndarray) -> np.ndarray:
         groups += list(zip(vals.tolist(), np.split(order, first[1:])))
     for n, sel in groups:
         if sel.size:
-            ok[sel] = crc16_at(buf, cand[sel] + 2, n + 1) == got[sel]
+            ok[sel] = crc16_at(buf, cand[sel] + 2, n + 1) == _u_le(buf, cand[sel] + n + 3, 2)
     return ok
 
 
@@ -219,12 +218,21 @@ def _scan(buf: np.ndarray, final: bool):
     return starts, fends - starts, consumed, int(bad.size)
 
 
+@numba.njit(cache=True, nogil=True)
+def _u_le_at(buf, at, nbytes, out):  # pragma: no cover - compiled
+    for i in range(at.shape[0]):
+        v = np.int64(0)
+        for j in range(nbytes):
+            v |= np.int64(buf[at[i] + j]) << (8 * j)
+        out[i] = v
+
+
 def _u_le(buf: np.ndarray, at: np.ndarray, nbytes: int) -> np.ndarray:
-    """Unsigned little-endian integers of ``nbytes`` at offsets ``at``, as int64."""
-    v = buf[at].astype(np.int64)
-    for j in range(1, nbytes):
-        v |= buf[at + j].astype(np.int64) << (8 * j)
-    return v
+    """Unsigned little-endian integers of ``nbytes`` at offsets ``at``, as int64 (compiled: numpy
+    needs one gather and one shift-or pass per byte)."""
+    out = np.empty(at.shape[0], dtype=np.int64)
+    _u_le_at(buf, at.astype(np.int64, copy=False), int(nbytes), out)
+    return out
 
 
 # Physical values from the exact integer scale fields, so 3 mag counts give 3 * 150 / 1000 = 0.45 uT
@@ -333,7 +341,10 @@ class _Core:
             if rows.size == 0:
                 continue
             tab = np.array([[x.acc_lsb_per_g, x.gyro_lsb_per_dps_x10, x.mag_nT_per_lsb] for x in scale_tab], dtype=float)
-            k[rows] = tab[np.searchsorted(i_pos[irows], s_pos[rows], side="right")] if irows.size else tab[0]
+            if (tab == tab[0]).all():  # the usual case: info frames repeat the same scales
+                k[rows] = tab[0]
+            else:
+                k[rows] = tab[np.searchsorted(i_pos[irows], s_pos[rows], side="right")]
             # Unwrap seq and time against the previous sample frame of this sensor.
             seq_raw, t_raw = seq_all[rows], t_all[rows]
             first_is_new = st.seq_raw < 0

@@ -33,6 +33,8 @@ def register(sub) -> None:
     p.add_argument("--calibration", default=None, help="calibration.json to apply (default: calibrate online)")
     p.add_argument("--thigh", type=int, default=None, help="thigh sensor id (default: lowest id)")
     p.add_argument("--shank", type=int, default=None, help="shank sensor id (default: second-lowest id)")
+    p.add_argument("--sensor-profile", default="default", metavar="NAME",
+                   help="settings for a known device (fusion/profiles.py): default, myon-aktos-t (default: default)")
     p.set_defaults(func=cmd_process)
 
 
@@ -76,7 +78,8 @@ def _write_rows(path: str, header: str, cols: list[np.ndarray]) -> None:
             f.write("\n")
 
 
-def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shank_id=None, progress=None):
+def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shank_id=None, progress=None,
+                      settings=None):
     """Run the Processor over a whole sample table in arrival order (batches of ~1 s).
 
     Returns (per-sensor dict of (device_time_s, q), knee (time_s, knee_deg) or None, calibrations, events).
@@ -90,7 +93,7 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
     for sid in (thigh_id, shank_id):
         if sid is not None and sid not in per:
             raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, sorted(per)))})")
-    proc = Processor(calibration=calibration, thigh_id=thigh_id, shank_id=shank_id, fs_hz=fs)
+    proc = Processor(calibration=calibration, thigh_id=thigh_id, shank_id=shank_id, fs_hz=fs, settings=settings)
     batch = max(256, int(10 * sum(fs.values())))  # ~10 s per batch; the output does not depend on it
     qs = {sid: [] for sid in per}
     kt, kd, events = [], [], []
@@ -138,7 +141,10 @@ def cmd_process(args: argparse.Namespace) -> int:
             raise UserError(f"{args.calibration} has no calibration for sensor(s) {missing}; "
                             "process without --calibration to calibrate online")
     bar = _Progress(len(s))
-    orient, kn, cals, events = process_recording(s, cal, args.thigh, args.shank, bar)
+    from .profiles import settings_for
+
+    orient, kn, cals, events = process_recording(s, cal, args.thigh, args.shank, bar,
+                                                 settings=settings_for(args.sensor_profile))
     bar.close()
     try:
         with open(os.path.join(args.out, "samples.csv"), "w", newline="") as f:

@@ -21,7 +21,7 @@ noise covariance matrices based on sensor output", ROBOMECH J. 7:36; notation of
   v <- v + (dt / tau) (a - v), dq the predict step's rotation; gravity is constant in that frame,
   linear and centripetal acceleration average out (tau = ``acc_lp_tau_s``; 0: v = a).  [eq. A0]
 - gravity update:  z = v / |v|,  h = R^T e_z,  H = [R^T [e_z]x, 0].  [eq. A1]
-  R_a = (sigma_a^2 + (k_n (|v| - 1))^2 + (k_w |w|)^2) / dt I, skipped when the raw | |a| - 1 |
+  R_a = (sigma_a^2 + (k_n (|v| - 1))^2 + (k_w |w|)^2 + (k_h |a - v|)^2) / dt I, skipped when the raw | |a| - 1 |
   exceeds ``acc_reject_g``. [eq. A2]
 - magnetometer latency (``mag_delay_s`` = d behind the gyro): the field sample is carried forward
   over d at the current rate, m <- R(exp((w_m - b) d))^T m.  [eq. M0]
@@ -83,6 +83,10 @@ class Settings:
     """k_w, R_a inflation per rad/s of |w| (s*sqrt(s)); default 0 (with the inertial low-pass,
     ``acc_lp_tau_s``, centripetal and linear acceleration average out, so fast rotation needs no
     extra inflation; 0.3 was the value for the raw samples)."""
+    acc_hp_gain_sqrt_s: float = 0.0
+    """k_h, R_a inflation per g of |a - v|, the acceleration the low-pass removes (a fraction,
+    ~1/(2 pi f tau) at frequency f, leaks through) (sqrt(s)); default 0 (0.2 brings the synthetic
+    walk's per-sensor error back to the raw-sample filter's, but costs BROAD; docs/fusion.md)."""
     acc_reject_g: float = 3.0
     """skip the gravity update when | |a| - 1 g | exceeds this (g); default 3."""
     acc_lp_tau_s: float = 3.0
@@ -138,7 +142,7 @@ class Settings:
 
 _P = {f.name: i for i, f in enumerate(fields(Settings))}
 (
-    _GN, _GS, _BI, _BW, _AN, _ANG, _ARG, _AREJ, _ALPT, _MN, _MNG, _MDG, _MRG, _MRN, _MRD, _MDLY, _MBIAS, _MCHI, _MREC, _MTAU,
+    _GN, _GS, _BI, _BW, _AN, _ANG, _ARG, _AHP, _AREJ, _ALPT, _MN, _MNG, _MDG, _MRG, _MRN, _MRD, _MDLY, _MBIAS, _MCHI, _MREC, _MTAU,
     _RG, _RA, _RT, _RTAU, _RN, _ITS, _IHS,
 ) = range(len(_P))
 
@@ -318,7 +322,6 @@ def _run(q, b, P, aux, acc_g, gyro_dps, mag, dt_s, p, q_out, b_out, flags_out):
     magnetometer sample); dt_s (n,) step before each sample (s); p = Settings.to_array().
     """
     n = acc_g.shape[0]
-    ez = np.array([0.0, 0.0, 1.0])
     for i in range(n):
         a = acc_g[i].copy()
         wm = gyro_dps[i] * D2R
@@ -367,6 +370,8 @@ def _run(q, b, P, aux, acc_g, gyro_dps, mag, dt_s, p, q_out, b_out, flags_out):
         else:
             ain = a.copy()
         aux[_X_AIN:_X_AIN + 3] = ain
+        dhp = a - ain
+        hp = np.sqrt(np.sum(dhp * dhp))
         F = np.eye(6)
         F[0:3, 3:6] = -Rm * dt
         Q = np.zeros((6, 6))
@@ -410,7 +415,7 @@ def _run(q, b, P, aux, acc_g, gyro_dps, mag, dt_s, p, q_out, b_out, flags_out):
             H = np.zeros((3, 6))
             H[:, 0] = Rm[1, :]  # R^T [e_z]x: columns R^T e_y, -R^T e_x, 0
             H[:, 1] = -Rm[0, :]
-            sa2 = (p[_AN] ** 2 + (p[_ANG] * dev) ** 2 + (p[_ARG] * wn) ** 2) / dt
+            sa2 = (p[_AN] ** 2 + (p[_ANG] * dev) ** 2 + (p[_ARG] * wn) ** 2 + (p[_AHP] * hp) ** 2) / dt
             Ra = np.eye(3) * sa2
             y = z - h
             S = _mm(_mm(H, P), H.T) + Ra

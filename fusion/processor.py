@@ -25,7 +25,7 @@ seen, the first knee sample is the provisional zero.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -78,6 +78,11 @@ class ProcessorSettings:
     """False: 6-axis mode, the heading is the gyro's integral (experiment-2 baseline); default True."""
     disturbance_event_s: float = 1.0
     """report a magnetic disturbance once the field has been rejected this long (s); default 1."""
+    mag_latency_s: float = 0.0
+    """how far the magnetometer sample lags the gyro sample of the same frame, a property of the
+    device (s); default 0 (the synthetic device). When set, the calibrator gets the gyro delayed by
+    the nearest whole number of samples, and the orientation filter's ``mag_delay_s`` is set to it
+    (unless that is set itself). See fusion/profiles.py for measured devices."""
 
 
 @dataclass
@@ -109,20 +114,14 @@ class Output:
 
 def _make_calibrator(fs_hz: float):
     """calib's production calibrator (``make_calibrator("ekf")``)."""
-    try:
-        from calib import make_calibrator
-    except ImportError:  # calib's package exports are being written in parallel
-        from calib.production import ProductionCalibrator
+    from calib import make_calibrator
 
-        return ProductionCalibrator(fs_hz)
     return make_calibrator("ekf", fs_hz=fs_hz, prior=None)
 
 
 def apply_calibration(res, mag_uT, normalize=False):
-    try:
-        from calib import apply_calibration as f
-    except ImportError:
-        from calib.result import apply_calibration as f
+    from calib import apply_calibration as f
+
     return f(res, mag_uT, normalize=normalize)
 
 
@@ -139,13 +138,30 @@ class _Sensor:
         self.n_cal = 0
         self.cal_params = None  # converged calibration in force for the current chunk
         self.pending_reopen = False
-        self.filt = OrientationFilter(ps.orientation)
+        st = ps.orientation
+        if ps.mag_latency_s > 0 and st.mag_delay_s == 0:
+            st = replace(st, mag_delay_s=ps.mag_latency_s)
+        self.filt = OrientationFilter(st)
+        self.gyro_lag_n = int(round(ps.mag_latency_s * fs_hz))
+        self.gyro_hist = None  # the last gyro_lag_n gyro samples (calibrator input delay line)
         self.last_t = None
         self.n = 0
         self.refit_n = max(1, int(round(ps.clock_refit_s * fs_hz)))
         self.minima: dict[int, tuple[float, float]] = {}
         self.fit = None  # None until the first sample
         self.rej_s = 0.0
+
+    def _delayed_gyro(self, gyro: np.ndarray) -> np.ndarray:
+        """The gyro delayed by ``gyro_lag_n`` samples, so each field sample meets the gyro sample it
+        was measured with (the first sample is repeated at the start); batch-split invariant."""
+        n = self.gyro_lag_n
+        if n == 0 or len(gyro) == 0:
+            return gyro
+        if self.gyro_hist is None:
+            self.gyro_hist = np.repeat(gyro[:1], n, axis=0)
+        gg = np.concatenate([self.gyro_hist, gyro])
+        self.gyro_hist = gg[len(gg) - n:]
+        return gg[: len(gyro)]
 
     def calib_result(self):
         return self.fixed_cal if self.cal is None else self.cal.result()
@@ -214,7 +230,7 @@ class _Sensor:
         mag = s["mag_uT"].astype(np.float64)
         gyro = s["gyro_dps"].astype(np.float64)
         if self.cal is not None:
-            m_used, reopen = self._online_field(t, gyro, mag, events)
+            m_used, reopen = self._online_field(t, self._delayed_gyro(gyro), mag, events)
             res = self.cal.result()
         else:
             m_used, reopen = apply_calibration(self.fixed_cal, mag, normalize=False), []

@@ -16,7 +16,7 @@ from acquire.wire import DeviceInfo, Scales, encode_info, encode_samples
 
 ROOT = Path(__file__).resolve().parents[1]
 GYROMAG = str(ROOT / ".venv" / "bin" / "gyromag")
-BROAD = Path("/work/shared/data/broad/02_undisturbed_slow_rotation_B.bin")
+BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad" / "02_undisturbed_slow_rotation_B.bin"  # ../shared beside the repo
 
 
 def _stream(n, sensor_ids=(1, 2), seed=0, info=None):

@@ -73,3 +73,26 @@ def test_processor_output_independent_of_batch_split():
     np.testing.assert_array_equal(a[1], b[1])
     for sid in (1, 2):
         np.testing.assert_array_equal(a[2][sid], b[2][sid])
+
+
+def test_magnetometer_latency_profile_is_batch_independent_and_delays_the_calibrator_gyro():
+    from acquire.errors import UserError
+    from fusion.profiles import settings_for
+
+    ps = settings_for("myon-aktos-t")
+    assert ps.mag_latency_s > 0
+    sim, s = _walk(20.0)
+    a = _run(Processor(fs_hz=sim.fs_hz, settings=ps), s, 10_000)
+    b = _run(Processor(fs_hz=sim.fs_hz, settings=ps), s, 137)
+    for sid in (1, 2):
+        np.testing.assert_array_equal(a[2][sid], b[2][sid])
+    # the delay line: the calibrator sees gyro sample i - n at sample i, whatever the batches
+    p = Processor(fs_hz=100.0, settings=ps)
+    sens = p._sensor(1)
+    n = sens.gyro_lag_n
+    g = np.arange(30.0)[:, None] * np.ones(3)
+    d = np.concatenate([sens._delayed_gyro(g[:7]), sens._delayed_gyro(g[7:])])
+    np.testing.assert_array_equal(d[n:], g[:-n])
+    np.testing.assert_array_equal(d[:n], np.repeat(g[:1], n, 0))
+    with pytest.raises(UserError):
+        settings_for("nope")

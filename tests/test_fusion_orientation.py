@@ -1,6 +1,8 @@
 """Orientation filter (fusion/orientation.py): accuracy on a simulated trajectory, compiled vs
 reference agreement, batch-split invariance, 6-axis mode, heading-only magnetometer update.
 Quaternions are scalar-first (w, x, y, z), sensor-to-ENU."""
+import os
+
 import numpy as np
 import pytest
 
@@ -87,7 +89,7 @@ def test_disturbed_field_cannot_tilt_roll_pitch():
 
 
 
-BROAD_DIR = "/work/shared/data/broad"
+BROAD_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "broad")  # ../shared beside the repo
 
 
 @pytest.mark.parametrize("trial", ["02_undisturbed_slow_rotation_B", "07_undisturbed_fast_rotation_B"])

@@ -62,7 +62,7 @@ def _note_first_compile(command: str) -> None:
     import calib
     import fusion
 
-    if command not in _COMPILING_COMMANDS:
+    if command not in _COMPILING_COMMANDS or not sys.stderr.isatty():  # a note for people, not for scripts
         return
     cached = all(glob.glob(os.path.join(os.path.dirname(m.__file__), "__pycache__", "*.nbi")) for m in (calib, fusion))
     if not cached:

@@ -71,16 +71,7 @@ def qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def qrot_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors by q*: reference frame -> body frame (R^T v)."""
-    q = np.asarray(q, float)
-    w, u = q[..., :1], -q[..., 1:]
-    v = np.asarray(v, float)
-    t = cross(u, v)
-    t *= 2.0
-    out = cross(u, t)
-    t *= w
-    out += t
-    out += v
-    return out
+    return qrot(np.asarray(q, float) * _CONJ, v)
 
 
 def axis_angle(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:

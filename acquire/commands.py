@@ -5,7 +5,6 @@ IO's block: ``record``, ``export``, ``ports``. (``simulate`` is registered from 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import signal
 import sys
@@ -211,32 +210,21 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fmt(col: np.ndarray, empty_nan: bool = False) -> list[str]:
-    # repr() of a Python float is the shortest string that round-trips exactly (str == repr in py3)
-    vals = col.tolist()
-    if empty_nan:
-        return ["" if math.isnan(v) else repr(v) for v in vals]
-    return list(map(repr, vals))
-
-
 def write_samples_csv(f, samples: np.ndarray, block_rows: int = 200_000) -> None:
-    """Write samples with exactly samples.CSV_COLUMNS; floats with repr() so they round-trip exactly."""
+    """Write samples with exactly samples.CSV_COLUMNS; floats as repr() so they round-trip exactly
+    (acquire/csvtext.py makes the same strings without a Python call per value)."""
+    from .csvtext import float_column, int_column, join_rows
     from .samples import CSV_COLUMNS
 
     f.write(",".join(CSV_COLUMNS) + "\n")
     for b in range(0, samples.shape[0], block_rows):
         s = samples[b:b + block_rows]
-        cols = [
-            list(map(str, s["sensor_id"].tolist())),
-            list(map(str, s["seq"].tolist())),
-            _fmt(s["device_time_s"]),
-            _fmt(s["host_time_s"], empty_nan=True),
-        ]
+        cols = [int_column(s["sensor_id"]), int_column(s["seq"]), float_column(s["device_time_s"]),
+                float_column(s["host_time_s"], empty_nan=True)]
         for field in ("acc_g", "gyro_dps", "mag_uT"):
             for a in range(3):
-                cols.append(_fmt(s[field][:, a]))
-        f.write("\n".join(map(",".join, zip(*cols))))
-        f.write("\n")
+                cols.append(float_column(s[field][:, a]))
+        f.write(join_rows(cols).decode("ascii"))
 
 
 def read_samples_csv(path: str) -> np.ndarray:

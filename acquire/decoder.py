@@ -245,7 +245,7 @@ def fill_samples_numpy(buf, starts, k, seq, t_us, host_s, out) -> None:
     out["sensor_id"] = sf["id"]
     out["seq"] = seq
     out["device_time_us"] = t_us
-    out["device_time_s"] = t_us * 1e-6
+    out["device_time_s"] = t_us / 1e6
     out["host_time_s"] = host_s
     np.divide(sf["acc"], k[:, 0:1], out=out["acc_g"])
     np.divide(np.multiply(sf["gyro"], 10.0), k[:, 1:2], out=out["gyro_dps"])
@@ -260,7 +260,7 @@ def _fill_samples(buf, starts, k, seq, t_us, host_s, out):  # pragma: no cover -
         r.sensor_id = buf[p + 4]
         r.seq = seq[i]
         r.device_time_us = t_us[i]
-        r.device_time_s = t_us[i] * 1e-6
+        r.device_time_s = t_us[i] / 1e6
         r.host_time_s = host_s[i]
         for j in range(3):
             a = np.int16(np.uint16(buf[p + 11 + 2 * j] | (np.uint16(buf[p + 12 + 2 * j]) << 8)))

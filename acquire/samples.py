@@ -6,7 +6,8 @@ Frames and units (stated once, here):
 - ``gyro_dps``: angular rate in deg/s, right-hand rule about each sensor axis.
 - ``mag_uT``: raw magnetic field in uT (hard and soft iron NOT removed).
 - ``device_time_s``: the sensor's own clock, unwrapped to a monotonic 64-bit count, in seconds
-  (exactly ``device_time_us * 1e-6``).
+  (exactly ``device_time_us / 1e6``, correctly rounded, so its shortest decimal is the
+  microsecond count: 0.300001, never 0.30000099999999997).
 - ``host_time_s``: host monotonic receive time of the chunk that completed the frame, in
   seconds since the session start; NaN where the input has no host times (.bin, vendor CSV).
 - ``seq``: the per-sensor u16 frame counter, unwrapped to int64.

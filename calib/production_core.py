@@ -453,7 +453,7 @@ def _coarse_step(M0, M1, M2, x, P, st, cfg, pi, pj, bn, sx, sxx, seen, full, nb,
 
 
 # ---- the per-sample loop ------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # nogil: two sensors can run in two threads
 def run(t_s, gyro_dps, mag_uT, out, x, P, st, cfg, pi, pj, bn, sx, sxx, cell_t, seen, full):
     """Process samples in order; all state persists in the arrays, so any batch split is identical."""
     n = x.shape[0]

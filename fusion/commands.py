@@ -3,8 +3,10 @@
 Output files (quaternions scalar-first w, x, y, z, sensor-to-ENU; see fusion/orientation.py):
 - DIR/samples.csv: the input's sample table, the columns of ``gyromag export``;
 - DIR/calibration.json: the calibration used per sensor (given, or the online one at the end);
-- DIR/orientation_<id>.csv: device_time_s,qw,qx,qy,qz, one row per sample of that sensor;
-- DIR/knee.csv: time_s,knee_deg on the thigh's device_time_s (only with two sensors); knee_deg is
+- DIR/orientation_<id>.csv: device_time_s,qw,qx,qy,qz, one row per sample of that sensor
+  (components rounded to QUAT_DECIMALS);
+- DIR/knee.csv: time_s,knee_deg on the thigh's device_time_s (only with two sensors; knee_deg
+  rounded to KNEE_DECIMALS); knee_deg is
   empty until the flexion axis has been estimated (fusion/processor.py).
 """
 from __future__ import annotations
@@ -17,6 +19,9 @@ import time
 import numpy as np
 
 from acquire.errors import UserError
+
+QUAT_DECIMALS = 9  # orientation_<id>.csv: quaternion components rounded to 1e-9 (exact text, short lines)
+KNEE_DECIMALS = 6  # knee.csv: knee_deg rounded to 1e-6 deg, far below the estimate's accuracy
 
 
 def register(sub) -> None:
@@ -69,18 +74,19 @@ class _Progress:
 
 
 def _write_rows(path: str, header: str, cols: list[np.ndarray]) -> None:
-    # repr() floats round-trip exactly and match samples.csv's device_time_s strings
-    with open(path, "w", newline="") as f:
-        f.write(header + "\n")
+    """CSV with repr() floats (acquire/csvtext.py), NaN as empty; time columns match samples.csv."""
+    from acquire.csvtext import float_column, join_rows
+
+    with open(path, "wb") as f:
+        f.write((header + "\n").encode("ascii"))
         if len(cols[0]):
-            strs = [["" if v != v else repr(v) for v in c.tolist()] for c in cols]  # NaN -> empty
-            f.write("\n".join(map(",".join, zip(*strs))))
-            f.write("\n")
+            f.write(join_rows([float_column(c, empty_nan=True) for c in cols]))
 
 
 def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shank_id=None, progress=None,
-                      settings=None):
-    """Run the Processor over a whole sample table in arrival order (batches of ~1 s).
+                      settings=None, threads: int | None = None):
+    """Run the Processor over a whole sample table in arrival order (batches of ~10 s).
+    threads: sensors processed in parallel (default: up to 2, one per core); the output is the same.
 
     Returns (per-sensor dict of (device_time_s, q), knee (time_s, knee_deg) or None, calibrations, events).
     """
@@ -89,26 +95,32 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
     from .processor import Processor
 
     per = by_sensor(samples)
+    if threads is None:
+        threads = min(2, len(per), os.cpu_count() or 1)
     fs = {sid: _fs_estimate(s["device_time_s"]) for sid, s in per.items()}
     for sid in (thigh_id, shank_id):
         if sid is not None and sid not in per:
             raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, sorted(per)))})")
-    proc = Processor(calibration=calibration, thigh_id=thigh_id, shank_id=shank_id, fs_hz=fs, settings=settings)
+    proc = Processor(calibration=calibration, thigh_id=thigh_id, shank_id=shank_id, fs_hz=fs, settings=settings,
+                     threads=threads)
     batch = max(256, int(10 * sum(fs.values())))  # ~10 s per batch; the output does not depend on it
     qs = {sid: [] for sid in per}
     kt, kd, events = [], [], []
     n = len(samples)
-    for i in range(0, n, batch):
-        o = proc.update(samples[i:i + batch])
-        for sid, so in o.sensors.items():
-            qs[sid].append(so.q_world_sensor)
-        if o.knee is not None:
-            kt.append(o.knee.time_s)
-            kd.append(o.knee.knee_deg)
-        events += o.events
-        if progress:
-            progress.show(min(n, i + batch))
-    fin = proc.finish()
+    try:
+        for i in range(0, n, batch):
+            o = proc.update(samples[i:i + batch])
+            for sid, so in o.sensors.items():
+                qs[sid].append(so.q_world_sensor)
+            if o.knee is not None:
+                kt.append(o.knee.time_s)
+                kd.append(o.knee.knee_deg)
+            events += o.events
+            if progress:
+                progress.show(min(n, i + batch))
+        fin = proc.finish()
+    finally:
+        proc.close()
     if fin.knee is not None:
         kt.append(fin.knee.time_s)
         kd.append(fin.knee.knee_deg)
@@ -118,9 +130,41 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
     return orient, kn, proc.calibrations(), events
 
 
+def _write_samples(path: str, samples: np.ndarray) -> None:
+    from acquire.commands import write_samples_csv
+
+    with open(path, "w", newline="") as f:
+        write_samples_csv(f, samples)
+
+
+class _Background:
+    """Run fn(*args) in a thread; ``result`` re-raises its exception in the caller."""
+
+    def __init__(self, fn, *args):
+        import threading
+
+        self.exc = None
+
+        def target():
+            try:
+                fn(*args)
+            except BaseException as e:  # handed to the caller by result()
+                self.exc = e
+
+        self.thread = threading.Thread(target=target, name="gyromag-write", daemon=True)
+        self.thread.start()
+
+    def join(self) -> None:
+        self.thread.join()
+
+    def result(self) -> None:
+        self.join()
+        if self.exc is not None:
+            raise self.exc
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     """gyromag process INPUT --out DIR."""
-    from acquire.commands import write_samples_csv
     from acquire.importers import load
 
     from calib import load_calibration, save_calibration
@@ -143,18 +187,24 @@ def cmd_process(args: argparse.Namespace) -> int:
     bar = _Progress(len(s))
     from .profiles import settings_for
 
-    orient, kn, cals, events = process_recording(s, cal, args.thigh, args.shank, bar,
-                                                 settings=settings_for(args.sensor_profile))
+    # samples.csv depends on the input only: written by a thread while the pipeline runs (most of
+    # both is numpy or compiled code, which releases the GIL)
+    csv_job = _Background(_write_samples, os.path.join(args.out, "samples.csv"), s)
+    try:
+        orient, kn, cals, events = process_recording(s, cal, args.thigh, args.shank, bar,
+                                                     settings=settings_for(args.sensor_profile))
+    finally:
+        csv_job.join()
     bar.close()
     try:
-        with open(os.path.join(args.out, "samples.csv"), "w", newline="") as f:
-            write_samples_csv(f, s)
+        csv_job.result()
         save_calibration(os.path.join(args.out, "calibration.json"), cals)
         for sid, (t, q) in orient.items():
+            qr = np.round(q, QUAT_DECIMALS)
             _write_rows(os.path.join(args.out, f"orientation_{sid}.csv"), "device_time_s,qw,qx,qy,qz",
-                        [t, q[:, 0], q[:, 1], q[:, 2], q[:, 3]])
+                        [t, qr[:, 0], qr[:, 1], qr[:, 2], qr[:, 3]])
         if kn is not None:
-            _write_rows(os.path.join(args.out, "knee.csv"), "time_s,knee_deg", [kn[0], kn[1]])
+            _write_rows(os.path.join(args.out, "knee.csv"), "time_s,knee_deg", [kn[0], np.round(kn[1], KNEE_DECIMALS)])
     except OSError as e:
         raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
     if rec.notes:

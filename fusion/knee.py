@@ -69,23 +69,27 @@ def _wrap(a):
     return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
-def heading_offsets(q1, q2, j1, j2, zero) -> tuple[float, float]:
-    """(delta during gait, delta0 at the standing pose), rad: Rz(delta) R_shank j2 ~ R_thigh j1
+def heading_offsets(q1, q2, j1, j2, zero, flip: bool | None = None) -> tuple[float, float, bool]:
+    """(delta during gait, delta0 at the standing pose, flip), rad: Rz(delta) R_shank j2 ~ R_thigh j1
     in the horizontal (module docstring). Both come from the same hinge axes, so the standing
     zero and the gait samples are put into one frame even when a heading changed in between
-    (e.g. the online calibration converged after the standing pose)."""
+    (e.g. the online calibration converged after the standing pose). flip: whether the
+    delta + 180 deg branch was taken; it depends only on the signs of j1 and j2, so a caller
+    whose axes have not changed passes the previous one back and skips the swing comparison."""
     z = _hangle(q1, q2, j1, j2)
     z0 = _hangle(zero[0][None], zero[1][None], j1, j2)
     if len(q1) == 0 or abs(z) == 0:
-        return 0.0, 0.0
+        return 0.0, 0.0, False
     d, d0 = float(np.angle(z)), float(np.angle(z0)) if abs(z0) > 0 else float(np.angle(z))
-    best, cost = (d, d0), np.inf
-    for cand in ((d, d0), (d + np.pi, d0 + np.pi)):  # j2's sign: both deltas flip together
-        qr, qr0 = relative_pair(q1, q2, zero[0], zero[1], cand[0], cand[1])
-        c = float(np.mean(swing_deg(qr, qr0, j1) ** 2))
-        if c < cost:
-            best, cost = cand, c
-    return _wrap(best[0]), _wrap(best[1])
+    if flip is None:
+        cost = []
+        for cand in ((d, d0), (d + np.pi, d0 + np.pi)):  # j2's sign: both deltas flip together
+            qr, qr0 = relative_pair(q1, q2, zero[0], zero[1], cand[0], cand[1])
+            cost.append(float(np.mean(swing_deg(qr, qr0, j1) ** 2)))
+        flip = cost[1] < cost[0]
+    if flip:
+        d, d0 = d + np.pi, d0 + np.pi
+    return _wrap(d), _wrap(d0), bool(flip)
 
 
 def mean_quat(q: np.ndarray) -> np.ndarray:

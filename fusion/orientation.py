@@ -489,7 +489,7 @@ def _run(q, b, P, aux, acc_g, gyro_dps, mag, dt_s, p, q_out, b_out, flags_out):
         flags_out[i] = flags
 
 
-_run_nb = njit(cache=True)(_run)
+_run_nb = njit(cache=True, nogil=True)(_run)  # nogil: two sensors can run in two threads
 
 
 def initial_state(settings: Settings) -> dict:

@@ -282,6 +282,7 @@ class _Knee:
         self.still_q1 = self.still_q2 = np.zeros((0, 4))  # still samples carried over batches
         self.j1 = self.j2 = None
         self.delta = self.delta0 = 0.0  # relative heading of the world frames (rad), knee.heading_offsets
+        self.flip = None  # its 180-deg branch for the current axes (None: not chosen yet)
         self.k = 0  # knee samples emitted
         self.next_fit = None
         self.next_delta = -1
@@ -425,7 +426,8 @@ class _Knee:
         g1, g2, q1, q2 = (a[-max(1, int(round(self.ps.heading_refit_s * self.fs))):] for a in self.pairs)
         mv = np.maximum(np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)) > 30.0
         if mv.sum() >= 10 and self.ps.align_relative_heading:
-            self.delta, self.delta0 = knee.heading_offsets(q1[mv], q2[mv], self.j1, self.j2, self.zero)
+            self.delta, self.delta0, self.flip = knee.heading_offsets(q1[mv], q2[mv], self.j1, self.j2,
+                                                                      self.zero, self.flip)
 
     def _fit_axis(self, events):
         g1, g2, q1, q2 = self.pairs
@@ -435,10 +437,14 @@ class _Knee:
         j1, j2, resid = r
         first = self.j1 is None
         self.j1, self.j2 = j1, j2
+        self.flip = None  # new axes: choose the relative-heading branch afresh
         self._fit_delta()
-        q_rel, q_rel0 = knee.relative_pair(q1, q2, self.zero[0], self.zero[1], self.delta, self.delta0)
         recent = max(1, int(round(2 * self.ps.heading_refit_s * self.fs)))  # samples in today's frames
-        self.j1 = knee.orient_axis(q_rel[-recent:], q_rel0, j1)
+        q_rel, q_rel0 = knee.relative_pair(q1[-recent:], q2[-recent:], self.zero[0], self.zero[1], self.delta,
+                                           self.delta0)
+        self.j1 = knee.orient_axis(q_rel, q_rel0, j1)
+        if float(np.dot(self.j1, j1)) < 0:
+            self.flip = None  # j1 flipped: so does the branch
         if first:
             events.append(f"knee: flexion axis estimated (hinge residual {resid:.1f} deg/s, "
                           f"relative heading {np.degrees(self.delta):.1f} deg)")
@@ -450,10 +456,13 @@ class Processor:
 
     def __init__(self, calibration: dict | None = None, thigh_id: int | None = None,
                  shank_id: int | None = None, fs_hz: float | dict | None = None,
-                 settings: ProcessorSettings | None = None, calibrator_factory=None):
+                 settings: ProcessorSettings | None = None, calibrator_factory=None, threads: int = 1):
         """calibration: {sid: CalibrationResult} to apply, or None to calibrate online with
         ``calibrator_factory(sid, fs_hz)`` (default calib.make_calibrator("ekf")).
-        fs_hz: nominal rate (one value or {sid: Hz}); default ProcessorSettings.fs_hz."""
+        fs_hz: nominal rate (one value or {sid: Hz}); default ProcessorSettings.fs_hz.
+        threads: run the sensors of a batch in up to this many threads (their compiled loops
+        release the GIL); worth it for large batches (``process``), not for 50 ms live batches.
+        The output is the same for any value; call ``close`` (or ``finish``) to stop them."""
         self.factory = calibrator_factory
         self.settings = settings or ProcessorSettings()
         self.calibration = calibration
@@ -463,6 +472,8 @@ class Processor:
         self._knee: _Knee | None = None
         self._pending = {}  # sid -> (SensorOutput, gyro) not yet given to the knee
         self._finished = False
+        self._threads = max(1, int(threads))
+        self._pool = None
 
     def _fs(self, sid):
         if isinstance(self.fs_hz, dict):
@@ -498,12 +509,29 @@ class Processor:
         """Process one batch; returns this batch's per-sensor outputs, new knee samples and events."""
         out = Output()
         if samples is not None and len(samples):
-            for sid, s in by_sensor(samples).items():
-                o = self._sensor(sid).update(s, out.events)
+            groups = [(sid, self._sensor(sid), s) for sid, s in by_sensor(samples).items()]
+            events = [[] for _ in groups]  # per sensor, merged in sensor order: same for any threads
+            if self._threads > 1 and len(groups) > 1:
+                if self._pool is None:
+                    from concurrent.futures import ThreadPoolExecutor
+
+                    self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="gyromag-sensor")
+                futs = [self._pool.submit(sen.update, s, ev) for (_, sen, s), ev in zip(groups, events)]
+                outs = [f.result() for f in futs]
+            else:
+                outs = [sen.update(s, ev) for (_, sen, s), ev in zip(groups, events)]
+            for (sid, _, s), o, ev in zip(groups, outs, events):
+                out.events += ev
                 out.sensors[sid] = o
                 self._pending.setdefault(sid, []).append((o, s["gyro_dps"].astype(np.float64)))
         out.knee = self._run_knee(False, out.events)
         return out
+
+    def close(self) -> None:
+        """Stop the sensor threads (if any); the Processor can still be used single-threaded."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def _run_knee(self, final: bool, events: list):
         th, sh = self._knee_ids()
@@ -524,6 +552,7 @@ class Processor:
         """End of stream: flush the knee samples still waiting for the shank."""
         out = Output()
         out.knee = self._run_knee(True, out.events)
+        self.close()
         return out
 
     def calibrations(self) -> dict:

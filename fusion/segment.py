@@ -34,6 +34,23 @@ def _angles(j):
     return np.arcsin(np.clip(j[2], -1, 1)), np.arctan2(j[1], j[0])
 
 
+def hinge_residual(p: np.ndarray, w1: np.ndarray, w2: np.ndarray) -> np.ndarray:
+    """e_i = |w1_i x j1| - |w2_i x j2| (rad/s) with j1, j2 = unit(p[0], p[1]), unit(p[2], p[3])."""
+    return np.linalg.norm(np.cross(w1, _unit(p[0], p[1])), axis=1) - np.linalg.norm(np.cross(w2, _unit(p[2], p[3])), axis=1)
+
+
+def hinge_jacobian(p: np.ndarray, w1: np.ndarray, w2: np.ndarray) -> np.ndarray:
+    """d e / d p, (n, 4): d|w x j|/dj = ((w x j) x w) / |w x j| times dj/d(theta, phi) (Seel 2014, eq. 3)."""
+    cols = []
+    for w, th, ph, sign in ((w1, p[0], p[1], 1.0), (w2, p[2], p[3], -1.0)):
+        u = np.cross(w, _unit(th, ph))
+        g = np.cross(u, w) / np.maximum(np.linalg.norm(u, axis=1), 1e-12)[:, None]
+        dth = np.array([-np.sin(th) * np.cos(ph), -np.sin(th) * np.sin(ph), np.cos(th)])
+        dph = np.array([-np.cos(th) * np.sin(ph), np.cos(th) * np.cos(ph), 0.0])
+        cols += [sign * (g @ dth), sign * (g @ dph)]
+    return np.stack(cols, axis=1)
+
+
 def fit_hinge_axes(gyro1_dps: np.ndarray, gyro2_dps: np.ndarray, j1_init=None, j2_init=None,
                    max_samples: int = 3000, min_rate_dps: float = 30.0):
     """Seel 2014 hinge axes (j1 in sensor 1's frame, j2 in sensor 2's) from paired gyro samples.
@@ -52,10 +69,6 @@ def fit_hinge_axes(gyro1_dps: np.ndarray, gyro2_dps: np.ndarray, j1_init=None, j
         sel = np.linspace(0, len(w1) - 1, max_samples).astype(np.int64)
         w1, w2 = w1[sel], w2[sel]
 
-    def resid(p):
-        j1, j2 = _unit(p[0], p[1]), _unit(p[2], p[3])
-        return np.linalg.norm(np.cross(w1, j1), axis=1) - np.linalg.norm(np.cross(w2, j2), axis=1)
-
     # start: the dominant rotation axis of each sensor (flexion dominates gait rates)
     def dominant(w):
         _, _, vt = np.linalg.svd(w - 0.0, full_matrices=False)
@@ -64,6 +77,6 @@ def fit_hinge_axes(gyro1_dps: np.ndarray, gyro2_dps: np.ndarray, j1_init=None, j
     j1_0 = dominant(w1) if j1_init is None else np.asarray(j1_init, float)
     j2_0 = dominant(w2) if j2_init is None else np.asarray(j2_init, float)
     p0 = np.r_[_angles(j1_0), _angles(j2_0)]
-    sol = least_squares(resid, p0, method="lm", max_nfev=200)
+    sol = least_squares(hinge_residual, p0, jac=hinge_jacobian, args=(w1, w2), method="lm", max_nfev=200)
     j1, j2 = _unit(sol.x[0], sol.x[1]), _unit(sol.x[2], sol.x[3])
     return j1, j2, float(np.degrees(np.sqrt(np.mean(sol.fun ** 2))))

@@ -235,7 +235,7 @@ def _check_export(tmp_path, out, sent, n_expected):
     for sid, truth in sent.items():
         g = got[got["sensor_id"] == sid]
         assert g["seq"].tolist() == truth["seq"].tolist()
-        assert np.array_equal(g["device_time_s"], (truth["seq"] * 1000) * 1e-6)  # device_time_us * 1e-6
+        assert np.array_equal(g["device_time_s"], (truth["seq"] * 1000) / 1e6)  # device_time_us / 1e6
         # physical values equal the quantised values that were sent
         assert np.allclose(g["acc_g"], quantise(truth["acc"], 1 / 2048) / 2048, rtol=0, atol=1e-12)
         assert np.allclose(g["gyro_dps"], quantise(truth["gyro"], 1 / 16.4) / 16.4, rtol=0, atol=1e-9)

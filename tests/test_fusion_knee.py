@@ -65,14 +65,26 @@ def test_hinge_axis_fit_recovers_known_axes():
     assert abs(abs(a2 @ (R12.T @ j1)) - 1) < 1e-3
 
 
-def test_processor_output_independent_of_batch_split():
+def test_hinge_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(3)
+    w1, w2 = rng.normal(0, 2, (300, 3)), rng.normal(0, 2, (300, 3))
+    p = np.array([0.3, -1.2, 0.7, 2.0])
+    eps = 1e-6
+    num = np.stack([(segment.hinge_residual(p + eps * e, w1, w2) - segment.hinge_residual(p - eps * e, w1, w2))
+                    / (2 * eps) for e in np.eye(4)], axis=1)
+    np.testing.assert_allclose(segment.hinge_jacobian(p, w1, w2), num, atol=1e-7)
+
+
+def test_processor_output_independent_of_batch_split_and_threads():
     sim, s = _walk(40.0)
     a = _run(Processor(fs_hz=sim.fs_hz), s, 10_000)  # online calibration (calib's production calibrator)
     b = _run(Processor(fs_hz=sim.fs_hz), s, 137)
-    np.testing.assert_array_equal(a[0], b[0])
-    np.testing.assert_array_equal(a[1], b[1])
-    for sid in (1, 2):
-        np.testing.assert_array_equal(a[2][sid], b[2][sid])
+    c = _run(Processor(fs_hz=sim.fs_hz, threads=2), s, 1000)  # the two sensors in two threads
+    for other in (b, c):
+        np.testing.assert_array_equal(a[0], other[0])
+        np.testing.assert_array_equal(a[1], other[1])
+        for sid in (1, 2):
+            np.testing.assert_array_equal(a[2][sid], other[2][sid])
 
 
 def test_magnetometer_latency_profile_is_batch_independent_and_delays_the_calibrator_gyro():

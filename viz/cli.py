@@ -90,5 +90,28 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+def run() -> None:
+    """The console script: ``main`` then a fast exit.
+
+    A process that has loaded numba/LLVM spends 0.1-0.4 s in the interpreter's module teardown
+    after the work is done. When only the main thread is left, the atexit handlers (rerun's
+    flush, logging) are run and stdio is flushed, then the process ends without that teardown.
+    Tests call ``main`` in-process and are not affected."""
+    import atexit
+    import os
+    import threading
+
+    code = main()
+    if threading.active_count() != 1:
+        raise SystemExit(code)
+    atexit._run_exitfuncs()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except BrokenPipeError:
+        pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run()

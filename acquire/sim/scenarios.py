@@ -158,7 +158,7 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
         tab["sensor_id"] = sid
         tab["seq"] = seq0 + np.arange(t.shape[0])
         tab["device_time_us"] = dev_us
-        tab["device_time_s"] = dev_us * 1e-6
+        tab["device_time_s"] = dev_us / 1e6
         tab["host_time_s"] = np.nan
         tab["acc_g"], tab["gyro_dps"], tab["mag_uT"] = acc, gyro, mag
         tables.append((t, tab))

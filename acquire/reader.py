@@ -244,12 +244,14 @@ class DecodingProtocol(Protocol):
     """
 
     def __init__(self, decoder, rings=None, log_writer=None, port_index: int = 0,
-                 on_event: Callable[[dict], None] | None = None) -> None:
+                 on_event: Callable[[dict], None] | None = None,
+                 on_samples: Callable[[], None] | None = None) -> None:
         self.decoder = decoder
         self.rings = rings
         self.log_writer = log_writer
         self.port_index = port_index
         self.on_event = on_event
+        self.on_samples = on_samples  #: called (no arguments) after new samples went into the rings
         self.transport: ReaderThread | None = None
         self._t = math.nan
         self._lost_at: float | None = None
@@ -289,6 +291,8 @@ class DecodingProtocol(Protocol):
             return
         if self.rings is not None and samples.shape[0]:
             self.rings.push(samples)
+            if self.on_samples is not None:
+                self.on_samples()
 
     def tick(self, host_time_s: float) -> None:
         if self.log_writer is not None:

@@ -78,6 +78,8 @@ def main() -> int:
     ap.add_argument("--fs", type=float, default=1000.0)
     ap.add_argument("--flush", type=float, default=0.0, help="sink flush period (s); 0 = every batch")
     ap.add_argument("--keep", default=None, help="directory to keep live.rrd in")
+    ap.add_argument("--coalesce", type=float, default=None, help="reader coalesce time (s); default PipelineSettings'")
+    ap.add_argument("--batch", type=float, default=None, help="processing batch period (s); default PipelineSettings'")
     args = ap.parse_args()
 
     from viz.commands import run_live
@@ -108,8 +110,15 @@ def main() -> int:
         steps.append(self)
 
     vp.Step.__init__ = init
+    from viz.pipeline import PipelineSettings
+
+    ps = PipelineSettings()
+    if args.coalesce is not None:
+        ps.reader_coalesce_s = args.coalesce
+    if args.batch is not None:
+        ps.batch_period_s = args.batch
     s = run_live(None, "walk", None, SinkChoice("save", rrd), args.seconds, fs_hz=args.fs, out=out,
-                 on_batch=on_batch, flush_period_s=args.flush)
+                 on_batch=on_batch, flush_period_s=args.flush, settings=ps)
     mon.stop()
     wall = time.monotonic() - started["t"]
     cpu = time.process_time() - started["cpu"]

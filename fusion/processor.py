@@ -59,6 +59,10 @@ class ProcessorSettings:
     """refit the flexion axis every this many seconds of knee samples (s); default 30."""
     axis_window_s: float = 120.0
     """pairs kept for the axis fit: the last this many seconds (s); default 120."""
+    axis_pairs_hz: float = 100.0
+    """thigh/shank pairs are kept for the axis and relative-heading fits at about this rate (Hz;
+    every round(fs / this)-th sample), which bounds their memory and cost at high sample rates;
+    default 100 (all samples at 100 Hz)."""
     align_relative_heading: bool = True
     """estimate and remove the relative heading of the two sensors from the hinge axes
     (knee.heading_offsets); False: trust both filters' headings as they are (the knee then depends
@@ -269,6 +273,36 @@ class _Sensor:
         return SensorOutput(t, host, mag, m_unit, q, bias, flags, common, res)
 
 
+class _PairWindow:
+    """The last ``capacity`` kept (thigh gyro, shank gyro, q_thigh, q_shank) rows, one every
+    ``stride`` knee samples (counted from the first, so batch splits do not matter). A
+    preallocated ring: adding a batch copies only the batch (re-concatenating a 120 s window on
+    every 30 ms live batch was ~0.4 GB/s of memory traffic at 1 kHz)."""
+
+    def __init__(self, capacity: int, stride: int) -> None:
+        self.buf = np.empty((capacity, 14))
+        self.stride = stride
+        self.n = 0  # rows written
+        self.k = 0  # knee samples offered
+
+    def add(self, g1, g2, q1, q2) -> None:
+        m = len(g1)
+        keep = (self.k + np.arange(m)) % self.stride == 0
+        self.k += m
+        rows = np.hstack([g1, g2, q1, q2])[keep]
+        cap = len(self.buf)
+        self.n += max(0, len(rows) - cap)
+        rows = rows[-cap:]
+        self.buf[(self.n + np.arange(len(rows))) % cap] = rows
+        self.n += len(rows)
+
+    def last(self, count: int | None = None):
+        """The newest ``count`` rows (default all) in time order, as (g1, g2, q1, q2)."""
+        c = min(self.n, len(self.buf)) if count is None else min(count, self.n, len(self.buf))
+        r = self.buf[(self.n - c + np.arange(c)) % len(self.buf)]
+        return r[:, 0:3], r[:, 3:6], r[:, 6:10], r[:, 10:14]
+
+
 class _Knee:
     """Thigh/shank pairing, standing zero, axis and relative-heading schedule (see knee.py)."""
 
@@ -287,8 +321,8 @@ class _Knee:
         self.next_fit = None
         self.next_delta = -1
         self.moving = 0
-        self.pairs = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 4)))
-        self.win = max(1, int(round(ps.axis_window_s * fs_hz)))
+        self.stride = max(1, int(round(fs_hz / ps.axis_pairs_hz)))
+        self.pairs = _PairWindow(max(1, int(round(ps.axis_window_s * fs_hz / self.stride))), self.stride)
 
     def push(self, th: SensorOutput | None, th_g, sh: SensorOutput | None, sh_g):
         if th is not None and len(th.device_time_s):
@@ -419,18 +453,18 @@ class _Knee:
 
     def _add_pairs(self, *new):
         """Keep the last axis_window_s of (thigh gyro, shank gyro, q_thigh, q_shank) pairs."""
-        self.pairs = tuple(np.concatenate([a, b])[-self.win:] for a, b in zip(self.pairs, new))
+        self.pairs.add(*new)
 
     def _fit_delta(self):
         """Relative heading from the last heading_refit_s of gait pairs."""
-        g1, g2, q1, q2 = (a[-max(1, int(round(self.ps.heading_refit_s * self.fs))):] for a in self.pairs)
+        g1, g2, q1, q2 = self.pairs.last(max(1, int(round(self.ps.heading_refit_s * self.fs / self.stride))))
         mv = np.maximum(np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)) > 30.0
         if mv.sum() >= 10 and self.ps.align_relative_heading:
             self.delta, self.delta0, self.flip = knee.heading_offsets(q1[mv], q2[mv], self.j1, self.j2,
                                                                       self.zero, self.flip)
 
     def _fit_axis(self, events):
-        g1, g2, q1, q2 = self.pairs
+        g1, g2, q1, q2 = self.pairs.last()
         r = segment.fit_hinge_axes(g1, g2, self.j1, self.j2)
         if r is None:
             return
@@ -439,7 +473,7 @@ class _Knee:
         self.j1, self.j2 = j1, j2
         self.flip = None  # new axes: choose the relative-heading branch afresh
         self._fit_delta()
-        recent = max(1, int(round(2 * self.ps.heading_refit_s * self.fs)))  # samples in today's frames
+        recent = max(1, int(round(2 * self.ps.heading_refit_s * self.fs / self.stride)))  # pairs in today's frames
         q_rel, q_rel0 = knee.relative_pair(q1[-recent:], q2[-recent:], self.zero[0], self.zero[1], self.delta,
                                            self.delta0)
         self.j1 = knee.orient_axis(q_rel, q_rel0, j1)

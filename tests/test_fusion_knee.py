@@ -108,3 +108,23 @@ def test_magnetometer_latency_profile_is_batch_independent_and_delays_the_calibr
     np.testing.assert_array_equal(d[:n], np.repeat(g[:1], n, 0))
     with pytest.raises(UserError):
         settings_for("nope")
+
+
+def test_pair_window_keeps_every_stride_th_pair_whatever_the_batches():
+    from fusion.processor import _PairWindow
+
+    rng = np.random.default_rng(5)
+    rows = rng.normal(size=(5000, 14))
+    expect = rows[::3][-400:]
+    for sizes in ([5000], [1] * 50 + [4950], list(rng.integers(1, 900, 30))):
+        w = _PairWindow(400, 3)
+        i = 0
+        for n in sizes:
+            n = min(n, 5000 - i)
+            r = rows[i:i + n]
+            w.add(r[:, 0:3], r[:, 3:6], r[:, 6:10], r[:, 10:14])
+            i += n
+        w.add(*(rows[i:, a:b] for a, b in ((0, 3), (3, 6), (6, 10), (10, 14))))
+        got = np.hstack(w.last())
+        np.testing.assert_array_equal(got, expect)
+        np.testing.assert_array_equal(np.hstack(w.last(7)), expect[-7:])

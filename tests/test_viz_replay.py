@@ -69,11 +69,12 @@ def test_per_sample_data_does_not_depend_on_batching(session_log, tmp_path):
     assert a[f"{E.KNEE}:Scalars:scalars"] == b[f"{E.KNEE}:Scalars:scalars"]  # one row per sample
     da, db = read_rrd(str(tmp_path / "small.rrd")), read_rrd(str(tmp_path / "big.rrd"))
     for sid in (1, 2):
-        # point clouds: one row per batch, so rows differ, but they hold the same points in order
+        # point clouds (file sink): one point per decimated sample, at that sample's times
         for ent, comp in [(E.raw(sid, "xy"), "Points2D:positions"), (f"{E.sphere(sid)}/field", "Points3D:positions")]:
             pa, pb = da[ent][comp], db[ent][comp]
-            assert pa.rows() > pb.rows()
+            assert pa.rows() == pb.rows() == len(pa.flat()) // (2 if "2D" in comp else 3)
             assert np.array_equal(pa.flat(), pb.flat()), ent
+            assert np.array_equal(pa.time(E.device_time(sid)), pb.time(E.device_time(sid)))
         n = E.norm(sid)
         ra, rb = da[n]["Scalars:scalars"].flat().reshape(-1, 2), db[n]["Scalars:scalars"].flat().reshape(-1, 2)
         assert np.array_equal(ra[:, 0], rb[:, 0])  # |M|: per sample; |m| uses each batch's calibration

@@ -4,7 +4,8 @@ Live (``LivePipeline``)::
 
     reader thread per port --(raw chunk)--> session log (first, never behind)
                            \\-> FrameDecoder -> SensorRings (per port; overwrite-oldest, counted)
-    processing thread: every ``batch_period_s`` drain all rings -> Processor.update -> RerunSink
+    processing thread: woken by a reader's new samples (at most every ``min_batch_interval_s``,
+                       at least every ``batch_period_s``): drain all rings -> Processor.update -> RerunSink
     main thread: waits for the duration / Ctrl-C, then stops readers, drains, flushes, joins.
 
 Replay (``replay``): ``acquire.importers.load`` decodes the input exactly as the live decoder
@@ -34,7 +35,11 @@ class PipelineSettings:
     """Timing of the live and replay loops."""
 
     batch_period_s: float = 0.03
-    """Live: the processing thread drains the rings this often (s). Sets the latency floor. Default 0.03."""
+    """Live: the processing thread drains the rings when a reader has pushed new samples, and at
+    least this often (s; events and health rows without data). Default 0.03."""
+    min_batch_interval_s: float = 0.015
+    """Live: ... but at most once per this interval (s), so two ports do not double the batch rate.
+    Default 0.015."""
     replay_batch_s: float = 0.05
     """Replay at a set --speed: batch length in data time (s), like live. Default 0.05."""
     replay_batch_max_s: float = 2.0
@@ -43,9 +48,11 @@ class PipelineSettings:
     max(this, 0.2 s). Default 2.0."""
     ring_capacity: int = 1 << 16
     """Samples per sensor ring (65536 = 32 s at 2 kHz of slack). Default 65536."""
-    reader_coalesce_s: float = 0.01
+    reader_coalesce_s: float = 0.03
     """Reader sleeps this long after each read so several frames arrive per chunk (s): each decoder
-    call has a fixed cost, so fewer, larger chunks cost less CPU at high rates. Default 0.01."""
+    call and each processing batch has a fixed cost, so fewer, larger chunks cost less CPU at high
+    rates. Bytes wait at most this long in the OS buffer before their receipt (host_time_s) is
+    stamped, which bounds the latency that the live figures do not show. Default 0.03."""
     baudrate: int = 921600
     """Serial baud rate (ignored by ptys). Default 921600."""
 
@@ -134,10 +141,11 @@ class LivePipeline:
         self.t0 = time.monotonic() if t0_monotonic_s is None else float(t0_monotonic_s)
         self.ports = list(ports)
         self._events: queue.SimpleQueue = queue.SimpleQueue()
+        self._wake = threading.Event()  # set by a reader after it pushed samples
         self.decoders = [FrameDecoder() for _ in self.ports]
         self.rings = [SensorRings(self.settings.ring_capacity) for _ in self.ports]
         self.protocols = [
-            DecodingProtocol(d, r, log_writer, port_index=i, on_event=self._events.put)
+            DecodingProtocol(d, r, log_writer, port_index=i, on_event=self._events.put, on_samples=self._wake.set)
             for i, (d, r) in enumerate(zip(self.decoders, self.rings))
         ]
         self.readers = [
@@ -221,17 +229,16 @@ class LivePipeline:
             self.sink.log_health(now, h)
 
     def _loop(self) -> None:
-        period = self.settings.batch_period_s
-        next_t = time.monotonic()
+        period, min_gap = self.settings.batch_period_s, self.settings.min_batch_interval_s
         try:
             while not self._stop.is_set():
-                next_t += period
+                t = time.monotonic()
+                self._wake.wait(period)  # new samples (a reader woke us) or the period is up
+                self._wake.clear()  # before the drain: samples pushed after it set it again
                 self._process(self._drain())
-                delay = next_t - time.monotonic()
-                if delay > 0:
-                    self._stop.wait(delay)
-                else:
-                    next_t = time.monotonic()  # fell behind: do not try to catch up in a burst
+                rest = min_gap - (time.monotonic() - t)
+                if rest > 0:
+                    self._stop.wait(rest)
         except BaseException as e:  # reported by stop(); the readers keep recording meanwhile
             self._error = e
         self.summary.processing_cpu_s = time.thread_time()
@@ -242,6 +249,7 @@ class LivePipeline:
         for r in self.readers:
             r.stop()
         self._stop.set()
+        self._wake.set()
         if self._thread.is_alive():
             self._thread.join()
         if self._error is None and self._started:

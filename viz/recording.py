@@ -54,15 +54,13 @@ def choose_sink(save: str | None, spawn: bool, connect: str | None, default_save
     return SinkChoice("save", os.fspath(default_save_path), defaulted=True)
 
 
-def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = None,
-                   unbounded: bool = False) -> rr.RecordingStream:
+def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = None) -> rr.RecordingStream:
     """An explicit RecordingStream connected to ``choice``, with ``blueprint`` as its default layout.
 
-    ``unbounded``: a live session of unknown length. Its .rrd is written without rerun's footer
-    (the chunk manifest), which the file sink otherwise keeps in memory until close, so memory
-    would grow with the session; viewers, ``rerun rrd verify`` and ``rerun.chunk.RrdReader.stream``
-    read such files fine (``rerun rrd optimize`` adds a footer). For files, rows logged with
-    ``rr.log`` are merged into chunks of up to 1 s (fewer, larger chunks: smaller files).
+    For files, rows logged with ``rr.log`` are merged into chunks of up to 1 s (fewer, larger
+    chunks: smaller files). An .rrd always gets rerun's footer (the chunk manifest), which the
+    file sink keeps in memory until close, about 0.1 KB per chunk: ``rerun rrd verify`` in 0.41
+    rejects a file without one ("Missing RRD footer").
     """
     batcher = None
     if choice.kind == "save":
@@ -82,7 +80,7 @@ def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = Non
                 os.remove(choice.target)  # rerun's file sink does not truncate: a longer old file leaves garbage
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                rec.save(choice.target, default_blueprint=blueprint, write_footer=not unbounded)
+                rec.save(choice.target, default_blueprint=blueprint)
         except OSError as e:
             raise UserError(f"cannot write {choice.target}: {e.strerror or e}") from None
     elif choice.kind == "spawn":

@@ -1,10 +1,11 @@
 """Logging the pipeline's output to rerun, batch by batch (docs/viewer.md explains the costs).
 
 ``RerunSink.log_output`` is called by the processing loop once per batch (live: every drain of
-the rings; replay: every batch of data time). Time series (norms, knee) are sent as columns,
-one row per sample, in one record batch per sensor; point clouds and the orientation are one
-``rr.log`` row per batch holding all its points; calibration parameters, fitted ellipses, the
-field vector and health at most every ``slow_period_s``. Never one ``rr.log`` per sample. Which
+the rings; replay: every batch of data time). Everything per sample (norms, the plane and
+sphere points, the orientation; decimated to ``max_points_hz``) is sent as columns, one row per
+sample, in one record batch per sensor per flush; the knee likewise; calibration parameters,
+fitted ellipses, the field vector and health at most every ``slow_period_s``. Never one
+``rr.log`` per sample. Which
 rows are logged depends only on the data (device and host times), so the same input batches
 give the same logged data (tests/test_viz_replay.py).
 """
@@ -18,7 +19,7 @@ import rerun as rr
 
 from . import entities as E
 from . import geometry as geo
-from .columns import ARROWS3D, SCALARS, STRIPS2D, ColumnBatch
+from .columns import ARROWS3D, POINTS2D, POINTS3D, QUATERNION, SCALARS, STRIPS2D, ColumnBatch
 
 RAW_COLOR = (255, 140, 0)  # orange
 CORRECTED_COLOR = (30, 144, 255)  # blue
@@ -224,25 +225,42 @@ class RerunSink:
         keep = st.points.mask(t_dev)
         if keep.any():
             k = keep
-            scale = self.settings.raw_scale_uT
-            raw_s, m_k = M[k] / scale, m[k]
-            # time series: one row per (decimated) sample, as columns
-            self._add(("norm", sid), {E.HOST_TIME: t_host[k], E.device_time(sid): t_dev[k]},
-                      [(E.norm(sid), SCALARS, np.stack((np.linalg.norm(raw_s, axis=1), np.linalg.norm(m_k, axis=1)), axis=1))])
-            # point clouds and pose: one row per batch holding the batch's points (rerun's batcher
-            # merges these rows into chunks in the background, so each costs one cheap call)
-            self._stamp(float(t_host[-1]), sid, float(t_dev[-1]))
-            rec = self.rec
+            raw_s, m_k = M[k] / self.settings.raw_scale_uT, m[k]
+            q = np.asarray(so.q_world_sensor, dtype=np.float64)[k]
+            # every per-sample entity of this sensor (one point / value / pose per decimated sample)
+            # shares one time index, so they go to rerun as columns of one record batch
+            cols = [(E.norm(sid), SCALARS, np.stack((np.linalg.norm(raw_s, axis=1), np.linalg.norm(m_k, axis=1)), axis=1))]
             for p in E.PLANES:
-                rec.log(E.raw(sid, p), rr.Points2D(geo.project(raw_s, p)))
-                rec.log(E.corrected(sid, p), rr.Points2D(geo.project(m_k, p)))
-            rec.log(f"{E.sphere(sid)}/field", rr.Points3D(np.asarray(so.mag_unit, dtype=np.float64)[k]))
-            q = np.asarray(so.q_world_sensor, dtype=np.float64)[-1:]
-            rec.log(f"{E.sphere(sid)}/world", rr.Transform3D(quaternion=geo.conjugate_xyzw(geo.wxyz_to_xyzw(q))[0]))
+                cols.append((E.raw(sid, p), POINTS2D, geo.project(raw_s, p)))
+                cols.append((E.corrected(sid, p), POINTS2D, geo.project(m_k, p)))
+            cols.append((f"{E.sphere(sid)}/field", POINTS3D, np.asarray(so.mag_unit, dtype=np.float64)[k]))
+            cols.append((f"{E.sphere(sid)}/world", QUATERNION, geo.conjugate_xyzw(geo.wxyz_to_xyzw(q))))
+            times = {E.HOST_TIME: t_host[k], E.device_time(sid): t_dev[k]}
+            if self.settings.flush_period_s > 0:
+                self._add(("samples", sid), times, cols)
+            else:
+                self._log_batch_rows(sid, times, cols)
             self.rows_logged += int(k.sum())
         if t_host[-1] >= st.next_slow_s:
             st.next_slow_s = (math.floor(t_host[-1] / self.settings.slow_period_s) + 1) * self.settings.slow_period_s
             self._log_slow(sid, float(t_host[-1]), float(t_dev[-1]), res, np.asarray(so.mag_unit)[-1])
+
+    def _log_batch_rows(self, sid: int, times: dict, cols: list) -> None:
+        """Live viewer (no flush period): the time series go out as columns now; the point clouds
+        and the pose as one ``rr.log`` row per batch (all the batch's points, stamped with its last
+        sample), which rerun's batcher merges into chunks in the background. Sending them as
+        columns every batch would make one chunk per entity per batch (about 150 us each)."""
+        self._add(("norm", sid), times, cols[:1])
+        t_host, t_dev = float(times[E.HOST_TIME][-1]), float(times[E.device_time(sid)][-1])
+        self._stamp(t_host, sid, t_dev)
+        rec = self.rec
+        for ent, kind, v in cols[1:]:
+            if kind is POINTS2D:
+                rec.log(ent, rr.Points2D(v))
+            elif kind is POINTS3D:
+                rec.log(ent, rr.Points3D(v))
+            else:
+                rec.log(ent, rr.Transform3D(quaternion=v[-1]))
 
     def _log_slow(self, sid: int, t_host: float, t_dev: float, res, unit_last: np.ndarray) -> None:
         rows = [(f"{E.sphere(sid)}/vector", ARROWS3D, np.asarray(unit_last, dtype=np.float64).reshape(1, 3))]

@@ -1,9 +1,12 @@
 """Live pipeline under load: 2 sensors at 1 kHz over a pty, into rerun (an .rrd file).
 
 Runs ``gyromag live --simulate walk --fs 1000``'s code path (viz.commands.run_live) for N seconds
-and prints: frames lost, ring overruns, latency from byte receipt (host_time_s) to the rerun
-log call (p50/p99/max), CPU of the pipeline as % of one core (process CPU minus the synthetic
-device's own thread, which stands in for the hardware), and RSS over time (bounded memory).
+and prints: frames lost, ring overruns, latency from a chunk's read (host_time_s) to the sink's
+log call (p50/p99/max; the bytes may wait up to PipelineSettings.reader_coalesce_s in the OS
+buffer before the read, and with --flush F the sink hands rows to rerun every F s), CPU of the
+pipeline as % of one core (process CPU minus the synthetic device's own thread, which stands in
+for the hardware), and RSS over time (bounded memory; the simulated scenario is generated
+before the clock starts, so the first figure includes it).
 Targets: 0 frames lost, 0 ring overruns, p99 <= 50 ms, CPU <= 15 %.
 
     .venv/bin/python benchmarks/bench_live.py [--seconds 60] [--fs 1000] [--flush 0]
@@ -128,16 +131,23 @@ def main() -> int:
     print(f"  samples processed    {s.samples}  ({s.samples / max(s.duration_s, 1e-9):.0f}/s)")
     print(f"  frames lost          {s.frames_lost}   (target 0)")
     print(f"  ring overruns        {s.ring_overruns}   (target 0)")
-    print(f"  latency p50/p99/max  {s.latency_p50_ms:.1f} / {s.latency_p99_ms:.1f} / {s.latency_max_ms:.1f} ms   (target p99 <= 50 ms)")
+    co = 1e3 * ps.reader_coalesce_s
+    print(f"  latency p50/p99/max  {s.latency_p50_ms:.1f} / {s.latency_p99_ms:.1f} / {s.latency_max_ms:.1f} ms from the read; "
+          f"with the OS-buffer wait (<= {co:.0f} ms) p99 <= {s.latency_p99_ms + co:.1f} ms   (target p99 <= 50 ms)")
     print(f"  CPU, pipeline        {100 * (cpu - dev) / wall:.1f} % of one core   (target <= 15 %; "
           f"whole process {100 * cpu / wall:.1f} %, synthetic device thread {100 * dev / wall:.1f} %)")
     st = steps[-1]
     print(f"  of which processing  {100 * s.processing_cpu_s / wall:.1f} % (thread: Processor {100 * st.processor_cpu_s / wall:.1f} %, "
           f"sink {100 * st.sink_cpu_s / wall:.1f} %); the rest is the reader thread (decoder) and rerun's threads")
     if mon.rows:
-        print("  RSS over time        " + ", ".join(f"{t:.0f}s {r:.0f}MB" for t, r, _ in mon.rows))
+        step = max(1, len(mon.rows) // 12)
+        print("  RSS over time        " + ", ".join(f"{t:.0f}s {r:.0f}MB" for t, r, _ in mon.rows[::step]))
         first, last = mon.rows[0][1], mon.rows[-1][1]
         print(f"  RSS growth           {last - first:+.1f} MB from {mon.rows[0][0]:.0f} s to {mon.rows[-1][0]:.0f} s")
+        warm = [r for r in mon.rows if r[0] >= 120.0]
+        if len(warm) > 1:
+            print(f"  RSS after warm-up    {warm[-1][1] - warm[0][1]:+.1f} MB from {warm[0][0]:.0f} s to {warm[-1][0]:.0f} s "
+                  "(the first 2 minutes fill the knee's 120 s pair window and allocator pools)")
     print(f"  .rrd                 {rrd} ({os.path.getsize(rrd) / 1e6:.1f} MB)")
     return 0
 

@@ -540,8 +540,14 @@ class Processor:
         return th, sh
 
     def update(self, samples: np.ndarray) -> Output:
-        """Process one batch; returns this batch's per-sensor outputs, new knee samples and events."""
+        """Process one batch; returns this batch's per-sensor outputs, new knee samples and events.
+
+        With ``threads`` > 1 the knee of the previous batches is computed while the sensor threads
+        run this one, so the knee samples (and knee events) come one batch later; their values
+        are the same (``finish`` flushes the rest)."""
         out = Output()
+        knee_events: list = []
+        knee_done = False
         if samples is not None and len(samples):
             groups = [(sid, self._sensor(sid), s) for sid, s in by_sensor(samples).items()]
             events = [[] for _ in groups]  # per sensor, merged in sensor order: same for any threads
@@ -551,6 +557,8 @@ class Processor:
 
                     self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="gyromag-sensor")
                 futs = [self._pool.submit(sen.update, s, ev) for (_, sen, s), ev in zip(groups, events)]
+                out.knee = self._run_knee(False, knee_events)  # the previous batches', meanwhile
+                knee_done = True
                 outs = [f.result() for f in futs]
             else:
                 outs = [sen.update(s, ev) for (_, sen, s), ev in zip(groups, events)]
@@ -558,7 +566,9 @@ class Processor:
                 out.events += ev
                 out.sensors[sid] = o
                 self._pending.setdefault(sid, []).append((o, s["gyro_dps"].astype(np.float64)))
-        out.knee = self._run_knee(False, out.events)
+        if not knee_done:
+            out.knee = self._run_knee(False, knee_events)
+        out.events += knee_events
         return out
 
     def close(self) -> None:

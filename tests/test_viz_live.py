@@ -128,3 +128,22 @@ def test_session_log_holds_every_processed_sample_and_threads_end(live):
     alive = [t.name for t in threading.enumerate() if t.name.startswith("gyromag-")]
     assert alive == []
     assert "rerun recording: " in live["text"] and live["rrd"] in live["text"]
+
+
+def test_a_streamed_file_gets_its_footer_at_the_end(tmp_path):
+    """Live files are written without rerun's footer (flat memory) and finalised at close."""
+    import rerun as rr
+
+    from viz.recording import close_recording, finalize_rrd, open_recording
+
+    path = str(tmp_path / "s.rrd")
+    rec = open_recording(SinkChoice("save", path), None, stream_file=True)
+    rec.set_time(E.HOST_TIME, duration=0.0)
+    rec.log("/p", rr.Points2D(np.zeros((3, 2))))
+    close_recording(rec)
+    verify = [RERUN, "rrd", "verify", path]
+    assert subprocess.run(verify, capture_output=True, timeout=60).returncode != 0  # no footer yet
+    assert subprocess.run(verify + ["--check-footers", "false"], capture_output=True, timeout=60).returncode == 0
+    assert finalize_rrd(path)
+    assert subprocess.run(verify, capture_output=True, timeout=60).returncode == 0
+    assert read_rrd(path)["/p"]["Points2D:positions"].rows() == 1

@@ -127,7 +127,7 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
 
     from .blueprint import build_blueprint
     from .pipeline import LivePipeline, PipelineSettings, Step
-    from .recording import close_recording, open_recording
+    from .recording import close_recording, finalize_rrd, open_recording
     from .rerun_sink import RerunSink
 
     settings = settings or PipelineSettings(baudrate=baud)
@@ -162,7 +162,7 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         t0 = time.monotonic()  # session start: host_time 0
         processor, thigh = _make_processor(calibration, sensor_ids, fs_hz=rate)
         writer = None
-        rec = open_recording(choice, build_blueprint(sensor_ids, knee=thigh is not None))
+        rec = open_recording(choice, build_blueprint(sensor_ids, knee=thigh is not None), stream_file=True)
         ss = _sink_settings(choice)
         if flush_period_s is not None:
             ss.flush_period_s = float(flush_period_s)
@@ -192,19 +192,24 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
             close_recording(rec)  # also when a port cannot be opened or the Processor fails
             if writer is not None and not writer.closed:
                 writer.close()
+            if choice.kind == "save":
+                finalize_rrd(choice.target, out)  # written without the footer, so memory stayed flat
     finally:
         if device is not None:
             device.stop()
-    _print_live_summary(summary, choice, out)
+    note = f"bytes wait up to {1e3 * settings.reader_coalesce_s:.0f} ms in the OS buffer before the read"
+    if choice.kind == "save" and ss.flush_period_s > 0:
+        note += f"; the file sink hands rows to rerun every {ss.flush_period_s:g} s"
+    _print_live_summary(summary, choice, out, note)
     return summary
 
 
-def _print_live_summary(s, choice, out) -> None:
+def _print_live_summary(s, choice, out, latency_note: str = "") -> None:
     print(f"live: {s.samples} samples in {s.duration_s:.1f} s, {s.batches} batches; frames lost {s.frames_lost}, "
           f"CRC errors {s.crc_errors}, ring overruns {s.ring_overruns}, reconnects {s.reconnects}", file=out)
     if s.latency_p99_ms == s.latency_p99_ms:
-        print(f"live: latency byte receipt -> rerun log: p50 {s.latency_p50_ms:.1f} ms, p99 {s.latency_p99_ms:.1f} ms, "
-              f"max {s.latency_max_ms:.1f} ms", file=out)
+        print(f"live: latency chunk read -> sink: p50 {s.latency_p50_ms:.1f} ms, p99 {s.latency_p99_ms:.1f} ms, "
+              f"max {s.latency_max_ms:.1f} ms" + (f" ({latency_note})" if latency_note else ""), file=out)
     for sid, t in sorted(s.converged.items()):
         print(f"live: sensor {sid}: calibration converged" + (f" at {t:.1f} s" if t == t else ""), file=out)
     if s.record_path:

@@ -28,7 +28,7 @@ Entity tree::
     /health/errors/crc/p<k>            Scalars: CRC failures so far on port k
     /health/errors/reconnects/p<k>     Scalars: reconnects so far on port k
     /health/errors/ring_overruns/<id>  Scalars: samples dropped by the ring buffer so far
-    /health/latency_ms                 Scalars [p50, p99, max] byte receipt -> rerun log (live only)
+    /health/latency_ms                 Scalars [p50, p99, max] chunk read -> sink (ms; live only)
     /events                            TextLog: connected, disconnected, converged, disturbance rejected, ...
 """
 from __future__ import annotations

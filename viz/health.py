@@ -14,7 +14,7 @@ from . import entities as E
 
 
 class LatencyStats:
-    """Latency of each logged sample from byte receipt (host_time_s) to its rerun log call (ms).
+    """Latency of each logged sample from its chunk's read (host_time_s) to the sink's log call (ms).
 
     Keeps the values of the current health period (for the /health/latency_ms row) and a
     fixed-size histogram of the whole session (for the summary), so memory stays bounded.
@@ -54,7 +54,7 @@ class LatencyStats:
             return math.nan
         c = np.cumsum(self.hist)
         i = int(np.searchsorted(c, q / 100.0 * self.count))
-        return (i + 1) * self.BIN_MS
+        return min((i + 1) * self.BIN_MS, self.max_ms)
 
 
 class LiveHealth:

@@ -54,13 +54,18 @@ def choose_sink(save: str | None, spawn: bool, connect: str | None, default_save
     return SinkChoice("save", os.fspath(default_save_path), defaulted=True)
 
 
-def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = None) -> rr.RecordingStream:
+def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = None,
+                   stream_file: bool = False) -> rr.RecordingStream:
     """An explicit RecordingStream connected to ``choice``, with ``blueprint`` as its default layout.
 
     For files, rows logged with ``rr.log`` are merged into chunks of up to 1 s (fewer, larger
-    chunks: smaller files). An .rrd always gets rerun's footer (the chunk manifest), which the
-    file sink keeps in memory until close, about 0.1 KB per chunk: ``rerun rrd verify`` in 0.41
-    rejects a file without one ("Missing RRD footer").
+    chunks: smaller files). rerun's file sink keeps the chunk manifest that it writes as the
+    file's footer in memory until the file is closed, about 1.7 KB per chunk (~50 chunks/s for a
+    live 2 x 1 kHz session: +50 MB in 10 min). ``stream_file`` (live sessions, whose length is not
+    known): the file is written without the footer, so memory stays flat, and the caller adds
+    the footer after ``close_recording`` (``finalize_rrd``); until then, or if that
+    fails, the file is complete and viewable, and ``rerun rrd verify --check-footers false``
+    accepts it (plain ``verify`` in 0.41 asks for the footer).
     """
     batcher = None
     if choice.kind == "save":
@@ -80,7 +85,7 @@ def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = Non
                 os.remove(choice.target)  # rerun's file sink does not truncate: a longer old file leaves garbage
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                rec.save(choice.target, default_blueprint=blueprint)
+                rec.save(choice.target, default_blueprint=blueprint, write_footer=not stream_file)
         except OSError as e:
             raise UserError(f"cannot write {choice.target}: {e.strerror or e}") from None
     elif choice.kind == "spawn":
@@ -97,6 +102,33 @@ def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = Non
 
 
 def close_recording(rec: rr.RecordingStream) -> None:
-    """Called once at the end: flush and close the sink (an .rrd gets its footer)."""
+    """Called once at the end: flush and close the sink (an .rrd gets its footer unless it was
+    opened with ``stream_file``)."""
     rec.flush()
     rec.disconnect()
+
+
+def finalize_rrd(path: str, out=None) -> bool:
+    """Give a footer-less .rrd its footer: ``rerun rrd optimize`` (the pinned rerun's own CLI,
+    which also merges small chunks) into a temporary file that replaces ``path`` only when it
+    succeeded. False (and the file left as it was, still valid) if it failed."""
+    import subprocess
+    import sys
+
+    tmp = path + ".finalizing"
+    if out is not None:
+        print(f"live: adding the footer (chunk index) to {path} ...", file=out, flush=True)
+    try:
+        r = subprocess.run([sys.executable, "-m", "rerun", "rrd", "optimize", path, "-o", tmp],
+                           capture_output=True, text=True)
+        if r.returncode == 0 and os.path.getsize(tmp) > 0:
+            os.replace(tmp, path)
+            return True
+    except (OSError, KeyboardInterrupt):
+        pass
+    if os.path.exists(tmp):
+        os.remove(tmp)
+    if out is not None:
+        print(f"live: note: {path} has no footer (still complete; check it with "
+              f"`rerun rrd verify --check-footers false`)", file=out, flush=True)
+    return False

@@ -103,7 +103,7 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
             raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, sorted(per)))})")
     proc = Processor(calibration=calibration, thigh_id=thigh_id, shank_id=shank_id, fs_hz=fs, settings=settings,
                      threads=threads)
-    batch = max(256, int(10 * sum(fs.values())))  # ~10 s per batch; the output does not depend on it
+    batch = max(256, int(30 * sum(fs.values())))  # ~30 s per batch (fewer per-batch costs); the output does not depend on it
     qs = {sid: [] for sid in per}
     kt, kd, events = [], [], []
     n = len(samples)

@@ -147,7 +147,7 @@ def main() -> int:
         warm = [r for r in mon.rows if r[0] >= 120.0]
         if len(warm) > 1:
             print(f"  RSS after warm-up    {warm[-1][1] - warm[0][1]:+.1f} MB from {warm[0][0]:.0f} s to {warm[-1][0]:.0f} s "
-                  "(the first 2 minutes fill the knee's 120 s pair window and allocator pools)")
+                  "(the first 2 minutes hold the first-time allocations: allocator pools, the knee's pair window)")
     print(f"  .rrd                 {rrd} ({os.path.getsize(rrd) / 1e6:.1f} MB)")
     return 0
 

@@ -3,11 +3,12 @@
 ``RerunSink.log_output`` is called by the processing loop once per batch (live: every drain of
 the rings; replay: every batch of data time). Everything per sample (norms, the plane and
 sphere points, the orientation; decimated to ``max_points_hz``) is sent as columns, one row per
-sample, in one record batch per sensor per flush; the knee likewise; calibration parameters,
-fitted ellipses, the field vector and health at most every ``slow_period_s``. Never one
-``rr.log`` per sample. Which
-rows are logged depends only on the data (device and host times), so the same input batches
-give the same logged data (tests/test_viz_replay.py).
+sample, in one record batch per sensor per flush; the knee likewise. A live viewer (no flush
+period) gets the point clouds and the pose as one ``rr.log`` row per batch instead (see
+``_log_batch_rows``). Calibration parameters, fitted ellipses, the field vector and health at
+most every ``slow_period_s``. Never one ``rr.log`` per sample. Which rows are logged depends
+only on the data (device and host times), so the same input batches give the same logged data
+(tests/test_viz_replay.py).
 """
 from __future__ import annotations
 

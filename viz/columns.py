@@ -16,7 +16,7 @@ import pyarrow as pa
 import rerun as rr
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # identity hash: a Kind keys dicts on every batch (hashing its Arrow type is slow)
 class Kind:
     """One component column kind: values of shape (n, width) per row, float32 or float64."""
 

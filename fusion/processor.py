@@ -141,6 +141,7 @@ class _Sensor:
         self.chunk = max(1, int(round(ps.calib_chunk_s * fs_hz)))
         self.n_cal = 0
         self.cal_params = None  # converged calibration in force for the current chunk
+        self.last_res = None  # the calibrator's result at the last chunk boundary (SensorOutput.calib)
         self.pending_reopen = False
         st = ps.orientation
         if ps.mag_latency_s > 0 and st.mag_delay_s == 0:
@@ -219,7 +220,7 @@ class _Sensor:
             self.cal.update(t[i:k], gyro[i:k], mag[i:k])
             self.n_cal += k - i
             if self.n_cal % self.chunk == 0:
-                res = self.cal.result()
+                res = self.last_res = self.cal.result()
                 if res.converged:
                     if self.cal_params is None:
                         reopen.append(k)
@@ -235,7 +236,9 @@ class _Sensor:
         gyro = s["gyro_dps"].astype(np.float64)
         if self.cal is not None:
             m_used, reopen = self._online_field(t, self._delayed_gyro(gyro), mag, events)
-            res = self.cal.result()
+            # the snapshot taken at the last chunk boundary (a fresh result() every live batch
+            # cost ~1.5 % CPU at 2 x 1 kHz); a fresh one before the first boundary
+            res = self.last_res if self.last_res is not None else self.cal.result()
         else:
             m_used, reopen = apply_calibration(self.fixed_cal, mag, normalize=False), []
             res = self.fixed_cal

@@ -77,7 +77,7 @@ def test_per_sample_data_does_not_depend_on_batching(session_log, tmp_path):
             assert np.array_equal(pa.time(E.device_time(sid)), pb.time(E.device_time(sid)))
         n = E.norm(sid)
         ra, rb = da[n]["Scalars:scalars"].flat().reshape(-1, 2), db[n]["Scalars:scalars"].flat().reshape(-1, 2)
-        assert np.array_equal(ra[:, 0], rb[:, 0])  # |M|: per sample; |m| uses each batch's calibration
+        assert np.array_equal(ra[:, 0], rb[:, 0])  # |M|: per sample; |m| uses its batch's calibration snapshot
 
 
 def test_replay_at_set_speed_is_paced(session_log, tmp_path):

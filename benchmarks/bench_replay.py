@@ -16,34 +16,16 @@ import sys
 import tempfile
 import time
 
-import numpy as np
-
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 
-def build_log(path: str, minutes: float, fs_hz: float, chunk_s: float = 0.005) -> float:
-    """Write a session log of the simulated walk; returns its duration (s)."""
-    from acquire.sessionlog import SessionLogWriter
+def build_log(path: str, minutes: float, fs_hz: float) -> float:
+    """Write a session log of the simulated walk (the device's exact bytes); returns its duration (s)."""
     from acquire.sim import scenarios
-    from acquire.wire import encode_samples
+    from acquire.sim.stream import build_stream, write_session_log
 
     sim = scenarios.generate("walk", seed=0, fs_hz=fs_hz, duration_s=minutes * 60.0)
-    s = sim.samples
-    frames = encode_samples(s["sensor_id"], s["seq"], s["device_time_us"], s["acc_g"], s["gyro_dps"], s["mag_uT"])
-    # emission time of each frame: its sensor's device time minus that sensor's first (plus 1 ms link delay)
-    t = s["device_time_s"].astype(np.float64)
-    for sid in np.unique(s["sensor_id"]):
-        m = s["sensor_id"] == sid
-        t[m] -= t[m][0]
-    order = np.argsort(t, kind="stable")
-    frames, t = frames[order], t[order] + 0.001
-    chunk = np.floor(t / chunk_s).astype(np.int64)
-    cuts = np.flatnonzero(np.diff(chunk)) + 1
-    w = SessionLogWriter(path, ["sim://walk"], t0_monotonic_s=0.0, overwrite=True)
-    for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(t)]):
-        w.write_chunk(0, float((chunk[a] + 1) * chunk_s), frames[a:b].tobytes())
-    w.close()
-    return float(t[-1] - t[0])
+    return write_session_log(build_stream(sim), path, port="sim://walk", overwrite=True)
 
 
 def main() -> int:

@@ -15,34 +15,20 @@ from viz.readback import logged_digest, read_rrd
 from viz.recording import SinkChoice
 
 
-def _sim_frames(duration_s: float):
+def _sim_stream(duration_s: float):
     from acquire.sim import scenarios
-    from acquire.wire import encode_samples
+    from acquire.sim.stream import build_stream
 
-    sim = scenarios.generate("walk", seed=3, duration_s=duration_s)
-    s = sim.samples
-    frames = encode_samples(s["sensor_id"], s["seq"], s["device_time_us"], s["acc_g"], s["gyro_dps"], s["mag_uT"])
-    t = s["device_time_s"].astype(np.float64)
-    for sid in np.unique(s["sensor_id"]):
-        m = s["sensor_id"] == sid
-        t[m] -= t[m][0]
-    order = np.argsort(t, kind="stable")
-    return frames[order], t[order] + 0.001
+    return build_stream(scenarios.generate("walk", seed=3, duration_s=duration_s))
 
 
 @pytest.fixture(scope="module")
 def session_log(tmp_path_factory):
     """A session log as a live recording writes it: 5 ms chunks with their host receive times."""
-    from acquire.sessionlog import SessionLogWriter
+    from acquire.sim.stream import write_session_log
 
-    frames, t = _sim_frames(20.0)
     path = str(tmp_path_factory.mktemp("replay") / "walk.log")
-    w = SessionLogWriter(path, ["sim://walk"], t0_monotonic_s=0.0)
-    chunk = np.floor(t / 0.005).astype(np.int64)
-    cuts = np.flatnonzero(np.diff(chunk)) + 1
-    for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(t)]):
-        w.write_chunk(0, float((chunk[a] + 1) * 0.005), frames[a:b].tobytes())
-    w.close()
+    write_session_log(_sim_stream(20.0), path, chunk_s=0.005, port="sim://walk")
     return path
 
 
@@ -87,9 +73,8 @@ def test_replay_at_set_speed_is_paced(session_log, tmp_path):
 
 
 def test_replay_of_a_bin_dump_uses_device_time(tmp_path):
-    frames, _ = _sim_frames(6.0)
     path = tmp_path / "walk.bin"
-    path.write_bytes(frames.tobytes())
+    path.write_bytes(_sim_stream(6.0).data)
     s = _replay(str(path), tmp_path / "bin.rrd")
     assert s.kind == "bin" and s.samples == 1200
     d = read_rrd(str(tmp_path / "bin.rrd"))

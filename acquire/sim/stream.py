@@ -112,3 +112,24 @@ def build_stream(sim, faults: FaultSpec | None = None, info_period_s: float = 5.
 def stream_bytes(sim, faults: FaultSpec | None = None, **kw) -> bytes:
     """The whole byte stream (what ``gyromag simulate --speed max --out file.bin`` writes)."""
     return build_stream(sim, faults, **kw).data
+
+
+def write_session_log(stream: Stream, path, chunk_s: float = 0.005, link_delay_s: float = 0.001,
+                      port: str = "sim://device", overwrite: bool = False) -> float:
+    """Write ``stream`` as a live recording would have logged it, without a pty: the bytes in
+    chunks of ``chunk_s`` of emission time, each stamped with its chunk's end (emission time plus
+    ``link_delay_s``) as the host receive time. Disconnects are not modelled. For tests and
+    benchmarks; returns the stream's duration (s)."""
+    from ..sessionlog import SessionLogWriter
+
+    t = np.asarray(stream.item_t_s, dtype=np.float64) + link_delay_s
+    chunk = np.floor(t / chunk_s).astype(np.int64)
+    last = np.r_[np.flatnonzero(np.diff(chunk)), len(t) - 1] if len(t) else np.zeros(0, np.int64)
+    w = SessionLogWriter(path, [port], t0_monotonic_s=0.0, overwrite=overwrite)
+    start = 0
+    for i in last.tolist():  # the last item of each chunk
+        end = int(stream.item_end[i])
+        w.write_chunk(0, float((chunk[i] + 1) * chunk_s), stream.data[start:end])
+        start = end
+    w.close()
+    return float(t[-1] - t[0]) if len(t) else 0.0

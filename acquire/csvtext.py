@@ -25,11 +25,11 @@ _FAST_MIN = 1e-4  # repr writes smaller magnitudes in exponent form
 _POW10 = 10 ** np.arange(19, dtype=np.int64)
 
 
-def _chars(strings: list[str], n_width: int = 0) -> np.ndarray:
+def _chars(strings: list[str]) -> np.ndarray:
     """Strings -> (len, w) uint8, zero-padded."""
     if not strings:
         return np.zeros((0, 1), np.uint8)
-    a = np.array(strings, dtype=f"S{max(1, n_width, *(len(s) for s in strings))}")
+    a = np.array(strings, dtype=f"S{max(1, *(len(s) for s in strings))}")
     return a.view(np.uint8).reshape(len(strings), -1)
 
 
@@ -66,7 +66,8 @@ def _fast_ok(x: np.ndarray) -> np.ndarray:
     a = np.abs(x)
     with np.errstate(invalid="ignore"):
         ok = (a < _FAST_MAX) & ((a >= _FAST_MIN) | ((x == 0) & ~np.signbit(x)))
-        ok &= np.rint(np.where(ok, a, 0.0) * 1e9) / 1e9 == np.where(ok, a, 0.0)
+        a = np.where(ok, a, 0.0)
+        ok &= np.rint(a * 1e9) / 1e9 == a
     return ok
 
 

@@ -1,8 +1,9 @@
-"""CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no xor-out), scalar and vectorised.
+"""CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no xor-out): scalar, vectorised, compiled.
 
-Written by hand because neither the stdlib (binascii.crc_hqx has no vectorised form) nor numpy
-offers a CRC over many equal-length rows at once; the vectorised form processes 16 bits per
-step with a 65536-entry table.
+Written by hand because neither the stdlib (binascii.crc_hqx has no vectorised form and cannot be
+called from compiled code) nor numpy offers a CRC over many equal-length rows at once. Both the
+vectorised form (the encoder's) and the compiled one (the decoder's) process 16 bits per step
+with a 65536-entry table.
 """
 from __future__ import annotations
 
@@ -61,21 +62,11 @@ def crc16_rows(rows: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _crc_at(buf, starts, nbytes, table16, table8, out):  # pragma: no cover - compiled
-    pairs = nbytes // 2
-    for i in range(starts.shape[0]):
-        p = starts[i]
-        c = 0xFFFF
-        for j in range(pairs):
-            c = table16[c ^ ((np.int64(buf[p + 2 * j]) << 8) | buf[p + 2 * j + 1])]
-        if nbytes % 2:
-            c = ((c << 8) & 0xFFFF) ^ table8[((c >> 8) ^ buf[p + nbytes - 1]) & 0xFF]
-        out[i] = c
-
-
-def crc16_at(buf: np.ndarray, starts: np.ndarray, nbytes: int) -> np.ndarray:
-    """CRC of buf[p:p+nbytes] for each p in starts, without copying the rows out (compiled with
-    numba: the numpy form, crc16_rows, needs a gathered copy and 13 passes; tests check both agree)."""
-    out = np.empty(starts.shape[0], dtype=np.uint16)
-    _crc_at(buf, starts.astype(np.int64, copy=False), int(nbytes), TABLE16_U16, TABLE8_U16, out)
-    return out
+def crc16_one(buf, p, nbytes, table16, table8):  # pragma: no cover - compiled
+    """CRC of buf[p:p+nbytes] (compiled; called from other compiled loops with TABLE16_U16, TABLE8_U16)."""
+    c = np.int64(0xFFFF)
+    for j in range(nbytes // 2):
+        c = np.int64(table16[c ^ ((np.int64(buf[p + 2 * j]) << 8) | buf[p + 2 * j + 1])])
+    if nbytes % 2:
+        c = ((c << 8) & 0xFFFF) ^ np.int64(table8[((c >> 8) ^ buf[p + nbytes - 1]) & 0xFF])
+    return c

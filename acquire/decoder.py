@@ -1,16 +1,16 @@
 """Decoder for gyromag wire format v1 (docs/frame-format.md): bytes in, sample table out.
 
-One vectorised core, ``_scan_and_decode``, serves both paths:
+One compiled core, ``_decode_seq``, serves both paths:
 - ``FrameDecoder.feed(chunk, host_time_s)`` is the incremental path: it keeps the few bytes of a
   frame cut by the end of a chunk (at most 68) and the per-sensor unwrap state between calls;
-- ``decode_bytes(data, ...)`` is the whole-file fast path: one call over the whole buffer.
-Both give identical samples and counters for any chunking (tests/test_acquire_decoder.py proves it
-with hypothesis).
+- ``decode_bytes(data, ...)`` is the whole-file path: one call over the whole buffer.
+Both give identical samples and counters for any chunking, and both match a second, vectorised
+numpy implementation kept as a test oracle (tests/decoder_reference.py; the hypothesis tests in
+tests/test_decoder_properties.py compare them).
 
 Resync rule (spec): scan for ``AA 55``; a candidate whose N is out of range [8, 64] or whose CRC
 fails is rejected and the search goes on from the byte after its first sync byte. A valid frame
-is consumed whole, so sync pairs inside it are never examined. Vectorised, this is: check every
-candidate, then keep the greedy chain of non-overlapping valid candidates (``_greedy_chain``).
+is consumed whole, so sync pairs inside it are never examined. The core is this rule as a loop.
 
 Sequence and clock: per sensor, the u16 seq and u32 device time are unwrapped with the signed
 modular difference to the previous sample frame of that sensor (a step of more than half the
@@ -30,14 +30,13 @@ import numba
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from .crc import crc16_at
+from .crc import TABLE8_U16, TABLE16_U16, crc16_one
 from .samples import SAMPLE_DTYPE
 from .wire import (
     DEFAULT_SCALES,
     INFO_FRAME_BYTES,
     N_MAX,
     N_MIN,
-    N_SAMPLE,
     SAMPLE_FRAME_BYTES,
     TYPE_INFO,
     TYPE_SAMPLE,
@@ -83,54 +82,6 @@ class PortCounters(SensorCounters):
     bytes_in: int = 0
 
 
-@dataclass
-class _SensorState:
-    """Unwrap state of one sensor, carried across chunks."""
-
-    seq_raw: int = -1  # -1: no sample yet
-    seq: int = 0
-    time_raw: int = 0
-    time_us: int = 0
-    scales: Scales = DEFAULT_SCALES
-
-
-def _signed_step(d: np.ndarray, modulus: int) -> np.ndarray:
-    half = modulus // 2
-    return (d + half) % modulus - half
-
-
-def _sync_positions(buf: np.ndarray) -> np.ndarray:
-    """Offsets p with buf[p:p+2] == AA 55, ascending (compared as u16 words at even and odd offsets)."""
-    L = buf.shape[0]
-    even = buf[: L - L % 2].view("<u2")
-    odd = buf[1: 1 + (L - 1) - (L - 1) % 2].view("<u2") if L > 1 else even[:0]
-    p = np.concatenate([np.flatnonzero(even == 0x55AA) * 2, np.flatnonzero(odd == 0x55AA) * 2 + 1])
-    p.sort()
-    return p.astype(np.int64)
-
-
-def _greedy_chain(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Mask of the candidates the sequential scan accepts: each valid candidate that does not start
-    inside an earlier accepted one. Fixed-point iteration; overlaps are rare, so it ends in 1-3 passes."""
-    n = starts.shape[0]
-    if n < 2 or np.all(starts[1:] >= ends[:-1]):
-        return np.ones(n, dtype=bool)
-    acc = np.ones(n, dtype=bool)
-    while True:
-        reach = np.maximum.accumulate(np.where(acc, ends, 0))
-        prev_reach = np.concatenate(([0], reach[:-1]))
-        new = starts >= prev_reach
-        if np.array_equal(new, acc):
-            return acc
-        acc = new
-
-
-def _id_counts(ids: np.ndarray) -> list[tuple[int, int]]:
-    """(sensor id, count) pairs in id order."""
-    cnt = np.bincount(ids, minlength=256)
-    return [(int(i), int(cnt[i])) for i in np.flatnonzero(cnt)]
-
-
 def _info_of(f) -> DeviceInfo:
     """DeviceInfo from one parsed info frame (a zero scale keeps the default, never divides by zero)."""
     d = DEFAULT_SCALES
@@ -150,248 +101,177 @@ def _rows(buf: np.ndarray, starts: np.ndarray, dtype: np.dtype) -> np.ndarray:
     return sliding_window_view(buf, k)[starts].copy().view(dtype)[:, 0]
 
 
-def _crc_ok(buf: np.ndarray, cand: np.ndarray, nlen: np.ndarray) -> np.ndarray:
-    """CRC check of complete candidates: CRC over bytes 2 .. 2+N against the stored little-endian CRC."""
-    if cand.size == 0:
-        return np.zeros(0, dtype=bool)
-    ok = np.zeros(cand.shape[0], dtype=bool)
-    common = nlen == N_SAMPLE  # nearly every candidate: one group without a per-N pass
-    groups = [(N_SAMPLE, np.flatnonzero(common))]
-    rest = np.flatnonzero(~common)
-    if rest.size:
-        order = rest[np.argsort(nlen[rest], kind="stable")]
-        vals, first = np.unique(nlen[order], return_index=True)
-        groups += list(zip(vals.tolist(), np.split(order, first[1:])))
-    for n, sel in groups:
-        if sel.size:
-            ok[sel] = crc16_at(buf, cand[sel] + 2, n + 1) == _u_le(buf, cand[sel] + n + 3, 2)
-    return ok
+@numba.njit(cache=True, nogil=True)
+def _fill_row(buf, p, k0, k1, k2, seq, t_us, host_s, r):  # pragma: no cover - compiled
+    """One output row from the sample frame at ``p``, with the scale fields k0, k1, k2 (acc LSB per g,
+    gyro LSB per dps x 10, mag nT per LSB). Physical values use wire.Scales' formulas on the exact
+    integer fields, so 3 mag counts give 3 * 150 / 1000 = 0.45 uT (counts * 0.15 would give
+    0.44999999999999996)."""
+    r.sensor_id = buf[p + 4]
+    r.seq = seq
+    r.device_time_us = t_us
+    r.device_time_s = t_us / 1e6
+    r.host_time_s = host_s
+    for j in range(3):
+        a = np.int16(np.uint16(buf[p + 11 + 2 * j] | (np.uint16(buf[p + 12 + 2 * j]) << 8)))
+        g = np.int16(np.uint16(buf[p + 17 + 2 * j] | (np.uint16(buf[p + 18 + 2 * j]) << 8)))
+        m = np.int16(np.uint16(buf[p + 23 + 2 * j] | (np.uint16(buf[p + 24 + 2 * j]) << 8)))
+        r.acc_g[j] = a / k0
+        r.gyro_dps[j] = (g * 10.0) / k1
+        r.mag_uT[j] = (m * k2) / 1000.0
 
 
-def _scan(buf: np.ndarray, final: bool):
-    """Find the frames in ``buf``.
+# Columns of the per-sensor state and counter tables of the sequential kernel (FrameDecoder).
+_ST_SEQ_RAW, _ST_SEQ, _ST_TIME_RAW, _ST_TIME_US = range(4)  # _ST_SEQ_RAW < 0: no sample yet
+_COUNTER_NAMES = tuple(f.name for f in fields(SensorCounters))  # ok, samples, info, unknown_type, gaps, duplicates, out_of_order
+_C_OK, _C_SAMPLES, _C_INFO, _C_UNKNOWN, _C_GAPS, _C_DUP, _C_OOO = range(7)
+_D_CRC_FAIL, _D_SKIPPED = 7, 8  # port-level entries after the seven sensor counters
+_DEFAULT_K = np.array([DEFAULT_SCALES.acc_lsb_per_g, DEFAULT_SCALES.gyro_lsb_per_dps_x10, DEFAULT_SCALES.mag_nT_per_lsb], float)
 
-    Returns (starts, lens, consumed, crc_fail): accepted frame starts and lengths, the number of
-    bytes consumed (the rest must be kept for the next chunk), and the CRC failures examined.
+
+@numba.njit(cache=True, nogil=True)
+def _decode_seq(buf, final, chunk_ends, chunk_times, table16, table8, default_k,
+                st, k, cnt, touched, out, info_at, delta):  # pragma: no cover - compiled
+    """The spec's sequential scan, frame by frame: the rules of the module docstring as one compiled
+    loop. Written by hand because a live chunk holds ~60 frames, where numpy's per-call costs
+    dominate: 0.45 ms per 1.9 kB chunk vectorised against 0.04 ms here, and on whole files it is
+    faster too (benchmarks/bench_decode.py). tests/decoder_reference.py is the vectorised oracle.
+
+    State carried across calls, per sensor id (rows of 256): ``st`` (seq_raw, seq, time_raw,
+    time_us), ``k`` (current scales), ``cnt`` (cumulative SensorCounters). Per call: ``touched``
+    marks the sensor ids seen, ``out`` receives the samples, ``info_at`` the info frame offsets,
+    ``delta`` the port counter increments. Returns (n_samples, n_info, consumed).
     """
     L = buf.shape[0]
-    if L < 2:
-        keep = L == 1 and buf[0] == 0xAA and not final
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0 if keep else L, 0
-    cand = _sync_positions(buf)
-    incomplete = []  # candidates that need more bytes to be judged
-    if not final and buf[-1] == 0xAA:
-        incomplete.append(L - 1)
-    has_n = cand + 2 < L
-    if not final and not has_n.all():
-        incomplete.extend(cand[~has_n].tolist())
-    cand = cand[has_n]
-    nlen = buf[cand + 2].astype(np.int64)
-    in_range = (nlen >= N_MIN) & (nlen <= N_MAX)
-    cand, nlen = cand[in_range], nlen[in_range]
-    ends = cand + nlen + 5
-    complete = ends <= L
-    if not final:
-        incomplete.extend(cand[~complete].tolist())
-    cand, nlen, ends = cand[complete], nlen[complete], ends[complete]
-    ok = _crc_ok(buf, cand, nlen)
-    starts, fends = cand[ok], ends[ok]
-    chain = _greedy_chain(starts, fends)
-    starts, fends = starts[chain], fends[chain]
-
+    p = 0
+    n_out = 0
+    n_info = 0
+    ci = 0
+    framed = 0
     consumed = L
-    if incomplete:
-        for q in sorted(incomplete):
-            i = np.searchsorted(starts, q, side="right") - 1
-            if i < 0 or fends[i] <= q:  # not inside an accepted frame: the scan stops here
-                consumed = q
+    while p < L:
+        if buf[p] != 0xAA:
+            p += 1
+            continue
+        if p + 1 >= L:  # a lone AA at the end may start a frame the next chunk completes
+            if not final:
+                consumed = p
+            break
+        if buf[p + 1] != 0x55:
+            p += 1
+            continue
+        if p + 2 >= L:  # sync without N yet
+            if not final:
+                consumed = p
                 break
-        keep = starts < consumed
-        starts, fends = starts[keep], fends[keep]
+            p += 1
+            continue
+        n = np.int64(buf[p + 2])
+        if n < N_MIN or n > N_MAX:
+            p += 1
+            continue
+        end = p + n + 5
+        if end > L:  # incomplete candidate: judged when the rest arrives (or skipped at the end)
+            if not final:
+                consumed = p
+                break
+            p += 1
+            continue
+        stored = np.int64(buf[p + n + 3]) | (np.int64(buf[p + n + 4]) << 8)
+        if crc16_one(buf, p + 2, n + 1, table16, table8) != stored:
+            delta[_D_CRC_FAIL] += 1
+            p += 1
+            continue
+        framed += end - p
+        ftype = buf[p + 3]
+        sid = np.int64(buf[p + 4])
+        touched[sid] = True
+        is_sample = ftype == TYPE_SAMPLE and end - p == SAMPLE_FRAME_BYTES
+        is_info = ftype == TYPE_INFO and end - p == INFO_FRAME_BYTES
+        if not (is_sample or is_info):
+            cnt[sid, _C_UNKNOWN] += 1
+            delta[_C_UNKNOWN] += 1
+        else:
+            cnt[sid, _C_OK] += 1
+            delta[_C_OK] += 1
+        if is_info:
+            cnt[sid, _C_INFO] += 1
+            delta[_C_INFO] += 1
+            for j in range(3):  # acc LSB per g, gyro LSB per dps x 10, mag nT per LSB; 0 keeps the default
+                v = np.int64(buf[p + 13 + 2 * j]) | (np.int64(buf[p + 14 + 2 * j]) << 8)
+                k[sid, j] = v if v != 0 else default_k[j]
+            info_at[n_info] = p
+            n_info += 1
+        elif is_sample:
+            seq_raw = np.int64(buf[p + 5]) | (np.int64(buf[p + 6]) << 8)
+            t_raw = np.int64(0)
+            for j in range(4):
+                t_raw |= np.int64(buf[p + 7 + j]) << (8 * j)
+            first = st[sid, _ST_SEQ_RAW] < 0
+            if first:
+                st[sid, _ST_SEQ] = seq_raw
+                st[sid, _ST_TIME_US] = t_raw
+                dseq = np.int64(0)
+            else:
+                dseq = (seq_raw - st[sid, _ST_SEQ_RAW] + 32768) % 65536 - 32768
+                st[sid, _ST_SEQ] += dseq
+                st[sid, _ST_TIME_US] += (t_raw - st[sid, _ST_TIME_RAW] + 2147483648) % 4294967296 - 2147483648
+            st[sid, _ST_SEQ_RAW] = seq_raw
+            st[sid, _ST_TIME_RAW] = t_raw
+            if dseq > 1:
+                cnt[sid, _C_GAPS] += dseq - 1
+                delta[_C_GAPS] += dseq - 1
+            elif dseq < 0:
+                cnt[sid, _C_OOO] += 1
+                delta[_C_OOO] += 1
+            if dseq == 0 and not first:
+                cnt[sid, _C_DUP] += 1
+                delta[_C_DUP] += 1
+            else:
+                cnt[sid, _C_SAMPLES] += 1
+                delta[_C_SAMPLES] += 1
+                while chunk_ends[ci] <= end - 1:  # the chunk that completed this frame
+                    ci += 1
+                _fill_row(buf, p, k[sid, 0], k[sid, 1], k[sid, 2], st[sid, _ST_SEQ], st[sid, _ST_TIME_US],
+                          chunk_times[ci], out[n_out])
+                n_out += 1
+        p = end
+    delta[_D_SKIPPED] += consumed - framed
+    return n_out, n_info, consumed
 
-    bad = cand[~ok]
-    bad = bad[bad < consumed]
-    if bad.size and starts.size:
-        i = np.searchsorted(starts, bad, side="right") - 1
-        covered = (i >= 0) & (fends[np.maximum(i, 0)] > bad)
-        bad = bad[~covered]
-    return starts, fends - starts, consumed, int(bad.size)
+
+_loaded = False
 
 
-@numba.njit(cache=True, nogil=True)
-def _u_le_at(buf, at, nbytes, out):  # pragma: no cover - compiled
-    for i in range(at.shape[0]):
-        v = np.int64(0)
-        for j in range(nbytes):
-            v |= np.int64(buf[at[i] + j]) << (8 * j)
-        out[i] = v
+def _load_compiled() -> None:
+    """Load the compiled scan (numba's cache: ~0.4 s, once per process) so that the first chunk a
+    reader thread feeds is not held up by it while the port's bytes wait unstamped. The buffer is
+    read-only, as feed's is: numba compiles one version per array mutability."""
+    global _loaded
+    if not _loaded:
+        _decode_seq(np.frombuffer(b"", np.uint8), True, np.zeros(1, np.int64), np.zeros(1), TABLE16_U16, TABLE8_U16,
+                    _DEFAULT_K, np.zeros((256, 4), np.int64), np.zeros((256, 3)), np.zeros((256, len(_COUNTER_NAMES)), np.int64),
+                    np.zeros(256, np.bool_), np.zeros(0, SAMPLE_DTYPE), np.zeros(0, np.int64), np.zeros(9, np.int64))
+        _loaded = True
 
 
-def _u_le(buf: np.ndarray, at: np.ndarray, nbytes: int) -> np.ndarray:
-    """Unsigned little-endian integers of ``nbytes`` at offsets ``at``, as int64 (compiled: numpy
-    needs one gather and one shift-or pass per byte)."""
-    out = np.empty(at.shape[0], dtype=np.int64)
-    _u_le_at(buf, at.astype(np.int64, copy=False), int(nbytes), out)
-    return out
-
-
-# Physical values from the exact integer scale fields, so 3 mag counts give 3 * 150 / 1000 = 0.45 uT
-# (counts * 0.15 would give 0.44999999999999996): acc = counts / LSB_per_g, gyro = counts * 10 / LSB_x10,
-# mag = counts * nT / 1000 (the formulas of wire.Scales).
-def fill_samples_numpy(buf, starts, k, seq, t_us, host_s, out) -> None:
-    """Fill ``out`` (SAMPLE_DTYPE) from the sample frames at ``starts`` with per-row scales ``k``
-    (n, 3): acc LSB per g, gyro LSB per dps x 10, mag nT per LSB. The reference for the compiled form."""
-    sf = _rows(buf, starts, _SAMPLE_FRAME)
-    out["sensor_id"] = sf["id"]
-    out["seq"] = seq
-    out["device_time_us"] = t_us
-    out["device_time_s"] = t_us / 1e6
-    out["host_time_s"] = host_s
-    np.divide(sf["acc"], k[:, 0:1], out=out["acc_g"])
-    np.divide(np.multiply(sf["gyro"], 10.0), k[:, 1:2], out=out["gyro_dps"])
-    np.divide(np.multiply(sf["mag"], k[:, 2:3]), 1000.0, out=out["mag_uT"])
-
-
-@numba.njit(cache=True, nogil=True)
-def _fill_samples(buf, starts, k, seq, t_us, host_s, out):  # pragma: no cover - compiled
-    for i in range(starts.shape[0]):
-        p = starts[i]
-        r = out[i]
-        r.sensor_id = buf[p + 4]
-        r.seq = seq[i]
-        r.device_time_us = t_us[i]
-        r.device_time_s = t_us[i] / 1e6
-        r.host_time_s = host_s[i]
-        for j in range(3):
-            a = np.int16(np.uint16(buf[p + 11 + 2 * j] | (np.uint16(buf[p + 12 + 2 * j]) << 8)))
-            g = np.int16(np.uint16(buf[p + 17 + 2 * j] | (np.uint16(buf[p + 18 + 2 * j]) << 8)))
-            m = np.int16(np.uint16(buf[p + 23 + 2 * j] | (np.uint16(buf[p + 24 + 2 * j]) << 8)))
-            r.acc_g[j] = a / k[i, 0]
-            r.gyro_dps[j] = (g * 10.0) / k[i, 1]
-            r.mag_uT[j] = (m * k[i, 2]) / 1000.0
-
-
-def fill_samples(buf, starts, k, seq, t_us, host_s, out) -> None:
-    """Compiled ``fill_samples_numpy``: one pass over the output instead of one per field (the
-    aligned 112-byte rows make every numpy field write a full pass over memory)."""
-    _fill_samples(buf, starts.astype(np.int64, copy=False), np.ascontiguousarray(k, dtype=np.float64),
-                  seq, t_us, np.ascontiguousarray(host_s, dtype=np.float64), out)
-
-
-class _Core:
-    """State shared by both paths: per-sensor unwrap state, info, counters."""
+class FrameDecoder:
+    """Incremental decoder for one port. Call ``feed`` for every chunk as it arrives, ``finish``
+    once at the end of the stream (it judges a cut-off tail). Runs the compiled ``_decode_seq``."""
 
     def __init__(self) -> None:
         self.counters = PortCounters()
         self.sensor_counters: dict[int, SensorCounters] = {}
-        self.info: dict[int, DeviceInfo] = {}
-        self.on_info: Callable[[int, DeviceInfo], None] | None = None
-        self._state: dict[int, _SensorState] = {}
-
-    def _decode(self, buf: np.ndarray, chunk_ends: np.ndarray, chunk_times: np.ndarray, final: bool):
-        """Decode the frames in buf; returns (samples, consumed)."""
-        starts, lens, consumed, crc_fail = _scan(buf, final)
-        c = self.counters
-        c.crc_fail += crc_fail
-        c.bytes_skipped += consumed - int(lens.sum())
-        if starts.size == 0:
-            return np.zeros(0, SAMPLE_DTYPE), consumed
-        ftype = buf[starts + 3]
-        sid = buf[starts + 4]
-        is_sample = (ftype == TYPE_SAMPLE) & (lens == SAMPLE_FRAME_BYTES)
-        is_info = (ftype == TYPE_INFO) & (lens == INFO_FRAME_BYTES)
-        unknown = ~(is_sample | is_info)
-        host = chunk_times[np.searchsorted(chunk_ends, starts + lens - 1, side="right")]
-
-        if unknown.any():
-            for i, k in _id_counts(sid[unknown]):
-                self._sc(i).unknown_type += k
-                c.unknown_type += k
-        for i, k in _id_counts(sid[is_sample | is_info]):
-            self._sc(i).ok += k
-            c.ok += k
-
-        s_starts = starts[is_sample]
-        inf = _rows(buf, starts[is_info], _INFO_FRAME)
-        s_pos, i_pos = np.flatnonzero(is_sample), np.flatnonzero(is_info)
-        ids = sid[is_sample]
-        n = ids.shape[0]
-        seq_all = _u_le(buf, s_starts + 5, 2)
-        t_all = _u_le(buf, s_starts + 7, 4)
-        seq = np.empty(n, np.int64)
-        t_us = np.empty(n, np.int64)
-        k = np.empty((n, 3))  # per-sample scale fields: acc LSB per g, gyro LSB per (dps) x 10, mag nT per LSB
-        keep = np.ones(n, dtype=bool)
-        sensors = [i for i, _ in _id_counts(sid[is_sample | is_info])]
-        for s in sensors:
-            st, sc = self._st(s), self._sc(s)
-            rows = np.flatnonzero(ids == s) if len(sensors) > 1 else np.arange(n)
-            irows = np.flatnonzero(inf["id"] == s)
-            # Scales: each sample uses the latest info frame of its sensor before it.
-            scale_tab = [st.scales]
-            for r in irows.tolist():
-                info = _info_of(inf[r])
-                scale_tab.append(info.scales)
-                self.info[s] = info
-                if self.on_info is not None:
-                    self.on_info(s, info)
-            sc.info += irows.size
-            c.info += irows.size
-            st.scales = scale_tab[-1]
-            if rows.size == 0:
-                continue
-            tab = np.array([[x.acc_lsb_per_g, x.gyro_lsb_per_dps_x10, x.mag_nT_per_lsb] for x in scale_tab], dtype=float)
-            if (tab == tab[0]).all():  # the usual case: info frames repeat the same scales
-                k[rows] = tab[0]
-            else:
-                k[rows] = tab[np.searchsorted(i_pos[irows], s_pos[rows], side="right")]
-            # Unwrap seq and time against the previous sample frame of this sensor.
-            seq_raw, t_raw = seq_all[rows], t_all[rows]
-            first_is_new = st.seq_raw < 0
-            if first_is_new:
-                st.seq_raw, st.seq, st.time_raw, st.time_us = int(seq_raw[0]), int(seq_raw[0]), int(t_raw[0]), int(t_raw[0])
-            dseq = _signed_step(np.diff(seq_raw, prepend=st.seq_raw), 1 << 16)
-            dt = _signed_step(np.diff(t_raw, prepend=st.time_raw), 1 << 32)
-            dup = dseq == 0
-            if first_is_new:
-                dup[0] = False
-            seq_s = st.seq + np.cumsum(dseq)
-            t_s = st.time_us + np.cumsum(dt)
-            seq[rows], t_us[rows] = seq_s, t_s
-            n_dup = int(dup.sum())
-            if n_dup:
-                keep[rows[dup]] = False
-            gaps = int(np.clip(dseq - 1, 0, None).sum())
-            ooo = int((dseq < 0).sum())
-            st.seq_raw, st.time_raw, st.seq, st.time_us = int(seq_raw[-1]), int(t_raw[-1]), int(seq_s[-1]), int(t_s[-1])
-            for cc in (sc, c):
-                cc.duplicates += n_dup
-                cc.gaps += gaps
-                cc.out_of_order += ooo
-                cc.samples += rows.size - n_dup
-        host_s = host[is_sample]
-        if not keep.all():
-            s_starts, k, seq, t_us, host_s = s_starts[keep], k[keep], seq[keep], t_us[keep], host_s[keep]
-        out = np.zeros(s_starts.shape[0], SAMPLE_DTYPE)  # zeros: padding bytes defined, so tables compare bytewise
-        fill_samples(buf, s_starts, k, seq, t_us, host_s, out)
-        return out, consumed
-
-    def _st(self, s: int) -> _SensorState:
-        return self._state.setdefault(s, _SensorState())
-
-    def _sc(self, s: int) -> SensorCounters:
-        return self.sensor_counters.setdefault(s, SensorCounters())
-
-
-class FrameDecoder(_Core):
-    """Incremental decoder for one port. Call ``feed`` for every chunk as it arrives, ``finish``
-    once at the end of the stream (it judges a cut-off tail)."""
-
-    def __init__(self) -> None:
-        super().__init__()
+        self.info: dict[int, DeviceInfo] = {}  #: latest device info per sensor id
+        self.on_info: Callable[[int, DeviceInfo], None] | None = None  #: called with each info frame
         self._buf = bytearray()
         self._ends: list[int] = []  # chunk end offsets within _buf
         self._times: list[float] = []
+        self._st = np.zeros((256, 4), np.int64)  # per sensor id: _ST_* columns
+        self._st[:, _ST_SEQ_RAW] = -1
+        self._k = np.tile(_DEFAULT_K, (256, 1))  # per sensor id: current scales
+        self._cnt = np.zeros((256, len(_COUNTER_NAMES)), np.int64)  # per sensor id: cumulative counters
+        _load_compiled()
 
     @property
     def pending_bytes(self) -> int:
@@ -416,12 +296,38 @@ class FrameDecoder(_Core):
         if not self._buf:
             return np.zeros(0, SAMPLE_DTYPE)
         buf = np.frombuffer(bytes(self._buf), dtype=np.uint8)
-        out, consumed = self._decode(buf, np.asarray(self._ends), np.asarray(self._times, dtype=np.float64), final)
+        out, consumed = self._decode(buf, np.asarray(self._ends, dtype=np.int64),
+                                     np.asarray(self._times, dtype=np.float64), final)
         del self._buf[:consumed]
         ends = [e - consumed for e in self._ends]
         first = next(i for i, e in enumerate(ends) if e > 0) if self._buf else len(ends)
         self._ends, self._times = ends[first:], self._times[first:]
         return out
+
+    def _decode(self, buf: np.ndarray, chunk_ends: np.ndarray, chunk_times: np.ndarray, final: bool):
+        """Decode the frames in ``buf`` (chunk_ends: cumulative end offsets; chunk_times: their host
+        times); returns (samples, bytes consumed)."""
+        L = buf.shape[0]
+        out = np.zeros(L // SAMPLE_FRAME_BYTES, SAMPLE_DTYPE)  # zeros: padding bytes defined, so tables compare bytewise
+        info_at = np.empty(L // INFO_FRAME_BYTES, np.int64)
+        touched = np.zeros(256, np.bool_)
+        delta = np.zeros(len(_COUNTER_NAMES) + 2, np.int64)
+        n_out, n_info, consumed = _decode_seq(buf, final, chunk_ends, chunk_times, TABLE16_U16, TABLE8_U16, _DEFAULT_K,
+                                              self._st, self._k, self._cnt, touched, out, info_at, delta)
+        c = self.counters
+        for name, d in zip(_COUNTER_NAMES + ("crc_fail", "bytes_skipped"), delta.tolist()):
+            if d:
+                setattr(c, name, getattr(c, name) + d)
+        for s in np.flatnonzero(touched).tolist():
+            sc = self.sensor_counters.setdefault(s, SensorCounters())
+            for name, v in zip(_COUNTER_NAMES, self._cnt[s].tolist()):
+                setattr(sc, name, v)
+        for f in _rows(buf, info_at[:n_info], _INFO_FRAME):
+            s = int(f["id"])
+            self.info[s] = info = _info_of(f)
+            if self.on_info is not None:
+                self.on_info(s, info)
+        return out[:n_out], consumed
 
 
 def decode_bytes(
@@ -429,7 +335,7 @@ def decode_bytes(
     chunk_ends: np.ndarray | None = None,
     chunk_host_times_s: np.ndarray | None = None,
 ) -> tuple[np.ndarray, FrameDecoder]:
-    """Decode a whole byte stream at once (the vectorised fast path).
+    """Decode a whole byte stream at once: one call of the compiled scan over the whole buffer.
 
     ``chunk_ends`` (cumulative end offsets of the chunks as received) and ``chunk_host_times_s``
     give each sample the receive time of the chunk that completed its frame; without them

@@ -1,13 +1,17 @@
 """Decoder throughput on a 1-hour, 2-sensor, 1 kHz stream (7.2 M frames): prints frames/s.
 
-Target (issue 2): >= 2 M frames/s on one core with the vectorised path (``decode_bytes``).
-Also times the incremental ``FrameDecoder`` fed 4 KiB chunks, as the live reader does.
+Target (issue 2): >= 2 M frames/s on one core with the whole-file path (``decode_bytes``).
+Also times the incremental ``FrameDecoder`` fed 4 KiB chunks, as the live reader does, and with
+--reference the vectorised numpy oracle of the tests (tests/decoder_reference.py), which was the
+whole-file path before the compiled scan replaced it.
 
-    .venv/bin/python benchmarks/bench_decode.py [--seconds 3600] [--chunk 4096]
+    .venv/bin/python benchmarks/bench_decode.py [--seconds 3600] [--chunk 4096] [--reference]
 """
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 
 import numpy as np
@@ -47,10 +51,12 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=4096, help="incremental chunk size in bytes (default 4096)")
     ap.add_argument("--incremental-seconds", type=float, default=None,
                     help="stream length for the incremental path (default: same as --seconds)")
+    ap.add_argument("--reference", action="store_true", help="also time the vectorised oracle of the tests")
     args = ap.parse_args()
 
     t = time.perf_counter()
     data, n_frames = make_stream(args.seconds)
+    decode_bytes(data[:4096])  # load the compiled code before the clock starts
     print(f"stream: {n_frames / 1e6:.2f} M sample frames, {len(data) / 1e6:.1f} MB (encoded in {time.perf_counter() - t:.1f} s)")
 
     t = time.perf_counter()
@@ -59,8 +65,18 @@ def main() -> None:
     wall = time.perf_counter() - t
     cpu = time.process_time() - c0
     assert samples.shape[0] == n_frames and dec.counters.crc_fail == 0 and dec.counters.gaps == 0
-    print(f"decode_bytes (vectorised): {wall:.2f} s wall, {cpu:.2f} s CPU -> {n_frames / wall / 1e6:.2f} M frames/s "
+    print(f"decode_bytes (compiled scan): {wall:.2f} s wall, {cpu:.2f} s CPU -> {n_frames / wall / 1e6:.2f} M frames/s "
           f"(target >= 2 M frames/s)")
+    if args.reference:
+        sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+        from decoder_reference import decode_bytes_reference
+
+        t = time.perf_counter()
+        ref, _ = decode_bytes_reference(data)
+        wall = time.perf_counter() - t
+        assert ref.tobytes() == samples.tobytes()
+        print(f"vectorised reference:  {wall:.2f} s -> {n_frames / wall / 1e6:.2f} M frames/s (identical output)")
+        del ref
     del samples
 
     inc_data, inc_n = (data, n_frames)

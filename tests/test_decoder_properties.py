@@ -3,11 +3,13 @@ plus the spec's worked examples and the counters."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from acquire.crc import crc16
 from acquire.decoder import FrameDecoder, decode_bytes
+from decoder_reference import decode_bytes_reference  # tests/decoder_reference.py: the vectorised oracle
 from acquire.wire import DeviceInfo, Scales, encode_info, encode_samples
 
 SPEC_SAMPLE = bytes.fromhex("aa551a01012a0040420f00000000000008a4000000aeffc800e4ffee00522e")
@@ -58,6 +60,13 @@ def _chunks(data: bytes, cuts: list[int]):
 COUNTER_FIELDS = ("ok", "samples", "info", "unknown_type", "gaps", "duplicates", "out_of_order", "crc_fail", "bytes_skipped", "bytes_in")
 
 
+def _assert_same_counters(a, b):
+    for f in COUNTER_FIELDS:
+        assert getattr(a.counters, f) == getattr(b.counters, f), f
+    assert {k: v.as_dict() for k, v in a.sensor_counters.items()} == {k: v.as_dict() for k, v in b.sensor_counters.items()}
+    assert a.info == b.info
+
+
 def _feed_all(chunks):
     dec = FrameDecoder()
     parts = [dec.feed(c, float(i)) for i, c in enumerate(chunks)] + [dec.finish()]
@@ -73,9 +82,10 @@ def test_any_chunking_gives_identical_output(items, garbage, cuts):
     ends = np.cumsum([len(c) for c in chunks])
     whole, dec_w = decode_bytes(data, ends, np.arange(len(chunks), dtype=float))
     assert inc.tobytes() == whole.tobytes()
-    for f in COUNTER_FIELDS:
-        assert getattr(dec_i.counters, f) == getattr(dec_w.counters, f), f
-    assert {k: v.as_dict() for k, v in dec_i.sensor_counters.items()} == {k: v.as_dict() for k, v in dec_w.sensor_counters.items()}
+    _assert_same_counters(dec_i, dec_w)
+    ref, dec_r = decode_bytes_reference(data, ends, np.arange(len(chunks), dtype=float))
+    assert whole.tobytes() == ref.tobytes()
+    _assert_same_counters(dec_w, dec_r)
     # one byte at a time too
     one, _ = _feed_all([data[i:i + 1] for i in range(len(data))])
     one["host_time_s"] = whole["host_time_s"]  # host times differ by construction (one chunk per byte)
@@ -103,11 +113,37 @@ def test_garbage_and_bit_flips_never_invent_samples_and_keep_every_intact_frame(
     stream = b"".join(pieces)
     cuts = data.draw(st.lists(st.integers(0, 10**6), max_size=10))
     out, dec = _feed_all(_chunks(stream, cuts))
+    ref, dec_r = decode_bytes_reference(stream)
+    out["host_time_s"] = ref["host_time_s"]  # chunk times are not part of this comparison
+    assert out.tobytes() == ref.tobytes()
+    _assert_same_counters(dec, dec_r)
     got = _decoded_keys(out)
     for k in got:
         assert k in sent, f"phantom sample {k}"
     missing = intact - set(got)
     assert not missing, f"intact frames lost: {missing}"
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(items=streams(max_frames=12), data=st.data())
+def test_hostile_bytes_match_the_vectorised_reference(items, data):
+    """Frames cut short, stray sync pairs with any N, and frames hidden inside other candidates:
+    the compiled scan and the vectorised oracle agree on every sample and counter."""
+    pieces = []
+    for b, _ in items:
+        kind = data.draw(st.integers(0, 5))
+        if kind == 0:
+            pieces.append(b[: data.draw(st.integers(1, len(b)))])  # cut short; the next frame starts inside it
+        elif kind == 1:
+            pieces.append(b"\xaa\x55" + bytes([data.draw(st.integers(0, 255))]) + data.draw(st.binary(max_size=8)))
+        elif kind == 2:
+            pieces.append(b"\xaa")  # a sync byte right before a real one
+        pieces.append(b)
+    stream = b"".join(pieces) + data.draw(st.sampled_from([b"", b"\xaa", b"\xaa\x55", b"\xaa\x55\x1a"]))
+    out, dec = decode_bytes(stream)
+    ref, dec_r = decode_bytes_reference(stream)
+    assert out.tobytes() == ref.tobytes()
+    _assert_same_counters(dec, dec_r)
 
 
 def test_spec_examples_and_crc_check_value():
@@ -123,7 +159,8 @@ def test_spec_examples_and_crc_check_value():
     np.testing.assert_allclose(r["mag_uT"], [30, -4.2, 35.7], atol=1e-12)
 
 
-def test_counters_wraps_duplicates_unknown_and_scales():
+@pytest.mark.parametrize("decode", [decode_bytes, decode_bytes_reference], ids=["compiled", "reference"])
+def test_counters_wraps_duplicates_unknown_and_scales(decode):
     f = [_frame(3, 65534, (1 << 32) - 1000, [1] * 9), _frame(3, 65535, (1 << 32) - 10, [2] * 9),
          _frame(3, 65535, (1 << 32) - 10, [2] * 9),  # duplicate: dropped
          _frame(3, 2, 5000, [3] * 9)]  # seq wraps; 0 and 1 lost (2 gaps); time wraps
@@ -134,7 +171,7 @@ def test_counters_wraps_duplicates_unknown_and_scales():
     info = encode_info(3, 0, 7000, DeviceInfo(200, Scales(4096, 328, 300), (2, 0, 0)))
     after = _frame(3, 4, 8000, [4096, 0, 0, 328, 0, 0, 100, 0, 0], Scales(4096, 328, 300))
     stream = b"\x00\xaa\x55\xff" + b"".join(f) + bytes(bad) + unknown + info + after
-    out, dec = decode_bytes(stream)
+    out, dec = decode(stream)
     c = dec.counters
     assert list(out["seq"]) == [65534, 65535, 65538, 65540]
     assert list(out["device_time_us"]) == [(1 << 32) - 1000, (1 << 32) - 10, (1 << 32) + 5000, (1 << 32) + 8000]
@@ -156,31 +193,14 @@ def test_truncated_tail_is_kept_until_finish():
 
 
 @settings(max_examples=50, deadline=None)
-@given(rows=st.lists(st.binary(min_size=21, max_size=21), min_size=1, max_size=20))
-def test_compiled_crc_matches_numpy_and_binascii(rows):
-    from acquire.crc import crc16_at, crc16_rows
+@given(rows=st.lists(st.binary(min_size=1, max_size=70), min_size=1, max_size=20))
+def test_compiled_and_vectorised_crc_match_binascii(rows):
+    from acquire.crc import TABLE8_U16, TABLE16_U16, crc16_one, crc16_rows
 
-    arr = np.frombuffer(b"".join(rows), dtype=np.uint8).reshape(len(rows), 21)
     want = [crc16(r) for r in rows]
-    assert crc16_rows(arr).tolist() == want
-    assert crc16_at(arr.reshape(-1), np.arange(len(rows)) * 21, 21).tolist() == want
-
-
-@settings(max_examples=30, deadline=None)
-@given(items=streams(max_frames=30))
-def test_compiled_sample_fill_matches_numpy_reference(items):
-    from acquire.decoder import fill_samples, fill_samples_numpy
-    from acquire.samples import SAMPLE_DTYPE
-
-    frames = [b for b, key in items if key is not None]
-    buf = np.frombuffer(b"".join(frames), dtype=np.uint8)
-    n = len(frames)
-    starts = np.arange(n, dtype=np.int64) * 31
-    rng = np.random.default_rng(n)
-    k = rng.choice([1024.0, 2048.0, 4096.0, 164.0, 328.0, 100.0, 150.0], size=(n, 3))
-    seq, t_us = rng.integers(0, 1 << 40, n), rng.integers(0, 1 << 40, n)
-    host = rng.uniform(0, 100, n)
-    a, b = np.zeros(n, SAMPLE_DTYPE), np.zeros(n, SAMPLE_DTYPE)
-    fill_samples(buf, starts, k, seq, t_us, host, a)
-    fill_samples_numpy(buf, starts, k, seq, t_us, host, b)
-    assert a.tobytes() == b.tobytes()
+    buf = np.frombuffer(b"".join(rows), dtype=np.uint8)
+    at = np.cumsum([0] + [len(r) for r in rows])
+    assert [crc16_one(buf, int(at[i]), len(r), TABLE16_U16, TABLE8_U16) for i, r in enumerate(rows)] == want
+    same = [r for r in rows if len(r) == len(rows[0])]
+    arr = np.frombuffer(b"".join(same), dtype=np.uint8).reshape(len(same), len(rows[0]))
+    assert crc16_rows(arr).tolist() == [crc16(r) for r in same]

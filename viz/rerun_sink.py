@@ -3,7 +3,8 @@
 ``RerunSink.log_output`` is called by the processing loop once per batch (live: every drain of
 the rings; replay: every batch of data time). Everything per sample (norms, the plane and
 sphere points, the orientation; decimated to ``max_points_hz``) is sent as columns, one row per
-sample, in one record batch per sensor per flush; the knee likewise. A live viewer (no flush
+sample, in one record batch per sensor per flush, and computed at the flush from the buffered
+batches; the knee likewise. A live viewer (no flush
 period) gets the point clouds and the pose as one ``rr.log`` row per batch instead (see
 ``_log_batch_rows``). Calibration parameters, fitted ellipses, the field vector and health at
 most every ``slow_period_s``. Never one ``rr.log`` per sample. Which rows are logged depends
@@ -89,9 +90,23 @@ class _Decimator:
         return keep
 
 
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D array, in one partition call (np.median's generic path costs ~100 us per
+    live batch)."""
+    n = x.shape[0]
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    p = np.partition(x, (h - 1, h))
+    return float((p[h - 1] + p[h]) / 2)
+
+
 class _SensorState:
     def __init__(self, settings: SinkSettings) -> None:
         self.points = _Decimator(settings.max_points_hz)
+        # with a flush period: per-batch (host, device, M, m, unit, q) arrays, made into columns at
+        # the flush (one pass over a second of samples instead of ~35 numpy calls per batch)
+        self.pending: list[tuple[np.ndarray, ...]] = []
         self.t0_device_s = math.nan  # first device time (host-time stand-in for inputs without host times)
         self.host_minus_device_s = math.nan  # latest median host - device time (s)
         self.last_device_s = math.nan
@@ -125,11 +140,12 @@ class RerunSink:
 
     def flush(self, force: bool = False) -> bool:
         """Send the buffered rows if they span flush_period_s (or ``force``); True if anything was sent."""
-        if not self._groups:
+        if not self._groups and not any(st.pending for st in self._sensors.values()):
             return False
         if not force and self.settings.flush_period_s > 0:
             if not math.isnan(self._pending_since_s) and self.host_time_s - self._pending_since_s < self.settings.flush_period_s:
                 return False
+        self._columns_from_pending()
         for g in self._groups.values():
             g.send(self.rec)
         self._groups = {}
@@ -198,7 +214,7 @@ class RerunSink:
         if bad.any():
             host = host.copy()
             host[bad] = device_s[bad] - st.t0_device_s
-        st.host_minus_device_s = float(np.median(host - device_s))
+        st.host_minus_device_s = _median(host - device_s)
         return host
 
     def _stamp(self, t_host: float, sid: int | None = None, t_dev: float | None = None) -> None:
@@ -223,28 +239,45 @@ class RerunSink:
             m = (M - res.offset) @ np.asarray(res.matrix).T  # corrected with the current calibration
         else:
             m = np.asarray(so.mag_unit, dtype=np.float64)
-        keep = st.points.mask(t_dev)
-        if keep.any():
-            k = keep
-            raw_s, m_k = M[k] / self.settings.raw_scale_uT, m[k]
-            q = np.asarray(so.q_world_sensor, dtype=np.float64)[k]
-            # every per-sample entity of this sensor (one point / value / pose per decimated sample)
-            # shares one time index, so they go to rerun as columns of one record batch
-            cols = [(E.norm(sid), SCALARS, np.stack((np.linalg.norm(raw_s, axis=1), np.linalg.norm(m_k, axis=1)), axis=1))]
-            for p in E.PLANES:
-                cols.append((E.raw(sid, p), POINTS2D, geo.project(raw_s, p)))
-                cols.append((E.corrected(sid, p), POINTS2D, geo.project(m_k, p)))
-            cols.append((f"{E.sphere(sid)}/field", POINTS3D, np.asarray(so.mag_unit, dtype=np.float64)[k]))
-            cols.append((f"{E.sphere(sid)}/world", QUATERNION, geo.conjugate_xyzw(geo.wxyz_to_xyzw(q))))
-            times = {E.HOST_TIME: t_host[k], E.device_time(sid): t_dev[k]}
-            if self.settings.flush_period_s > 0:
-                self._add(("samples", sid), times, cols)
-            else:
-                self._log_batch_rows(sid, times, cols)
-            self.rows_logged += int(k.sum())
+        unit = np.asarray(so.mag_unit, dtype=np.float64)
+        q = np.asarray(so.q_world_sensor, dtype=np.float64)
+        if self.settings.flush_period_s > 0:
+            st.pending.append((t_host, t_dev, M, m, unit, q))
+            if math.isnan(self._pending_since_s):
+                self._pending_since_s = float(np.min(t_host))
+        else:
+            self._log_samples(sid, st, t_host, t_dev, M, m, unit, q)
         if t_host[-1] >= st.next_slow_s:
             st.next_slow_s = (math.floor(t_host[-1] / self.settings.slow_period_s) + 1) * self.settings.slow_period_s
-            self._log_slow(sid, float(t_host[-1]), float(t_dev[-1]), res, np.asarray(so.mag_unit)[-1])
+            self._log_slow(sid, float(t_host[-1]), float(t_dev[-1]), res, unit[-1])
+
+    def _columns_from_pending(self) -> None:
+        """Flush time: each sensor's buffered batches become its per-sample columns."""
+        for sid in sorted(self._sensors):
+            st = self._sensors[sid]
+            if st.pending:
+                parts, st.pending = st.pending, []
+                self._log_samples(sid, st, *(np.concatenate(a) for a in zip(*parts)))
+
+    def _log_samples(self, sid: int, st: _SensorState, t_host, t_dev, M, m, unit, q) -> None:
+        """The per-sample entities of one sensor (one point / value / pose per decimated sample),
+        which share one time index: columns of one record batch (or, live viewer, see below)."""
+        k = st.points.mask(t_dev)
+        if not k.any():
+            return
+        raw_s, m_k = M[k] / self.settings.raw_scale_uT, m[k]
+        cols = [(E.norm(sid), SCALARS, np.stack((np.linalg.norm(raw_s, axis=1), np.linalg.norm(m_k, axis=1)), axis=1))]
+        for p in E.PLANES:
+            cols.append((E.raw(sid, p), POINTS2D, geo.project(raw_s, p)))
+            cols.append((E.corrected(sid, p), POINTS2D, geo.project(m_k, p)))
+        cols.append((f"{E.sphere(sid)}/field", POINTS3D, unit[k]))
+        cols.append((f"{E.sphere(sid)}/world", QUATERNION, geo.conjugate_xyzw(geo.wxyz_to_xyzw(q[k]))))
+        times = {E.HOST_TIME: t_host[k], E.device_time(sid): t_dev[k]}
+        if self.settings.flush_period_s > 0:
+            self._add(("samples", sid), times, cols)
+        else:
+            self._log_batch_rows(sid, times, cols)
+        self.rows_logged += int(k.sum())
 
     def _log_batch_rows(self, sid: int, times: dict, cols: list) -> None:
         """Live viewer (no flush period): the time series go out as columns now; the point clouds
@@ -326,6 +359,11 @@ class RerunSink:
         """One health row: ``health`` maps entity path -> value (or list of values)."""
         self._next_health_s = (math.floor(host_time_s / self.settings.slow_period_s) + 1) * self.settings.slow_period_s
         if not health:
+            return
+        if self.settings.flush_period_s > 0:  # buffered: columns with the next flush (rows with the same keys share a batch)
+            keys = tuple(sorted(health))
+            cols = [(k, SCALARS, np.asarray(health[k], dtype=np.float64).reshape(1, -1)) for k in keys]
+            self._add(("health", keys), {E.HOST_TIME: np.array([float(host_time_s)])}, cols)
             return
         self._stamp(float(host_time_s))
         for k in sorted(health):

@@ -49,7 +49,9 @@ def window_minima(device_time_s: np.ndarray, host_time_s: np.ndarray, window_s: 
     w = np.floor(d / window_s).astype(np.int64)
     order = np.lexsort((lag, w))
     w, d, lag = w[order], d[order], lag[order]
-    first = np.r_[True, w[1:] != w[:-1]]
+    first = np.empty(len(w), dtype=bool)
+    first[0] = True
+    np.not_equal(w[1:], w[:-1], out=first[1:])
     return w[first], d[first], lag[first]
 
 

@@ -27,6 +27,7 @@ Definitions (stated once, here):
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from . import quat
 
@@ -119,3 +120,76 @@ def orient_axis(q_rel: np.ndarray, q_rel0: np.ndarray, j1: np.ndarray) -> np.nda
     if len(a) and np.percentile(a, 99) < -np.percentile(a, 1):
         return -np.asarray(j1)
     return np.asarray(j1)
+
+
+@njit(cache=True, nogil=True)
+def _qmul(a0, a1, a2, a3, b0, b1, b2, b3):  # pragma: no cover - compiled
+    """Hamilton product of two wxyz quaternions given as scalars (quat.mul's formulas)."""
+    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3, a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1, a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
+
+
+@njit(cache=True, nogil=True)
+def _interp(sc, sq, c, left, q2_out):  # pragma: no cover - compiled
+    m = sc.shape[0]
+    for i in range(c.shape[0]):
+        if m == 1:
+            q2_out[i] = sq[0]
+            continue
+        k = min(max(left[i], 0), m - 2)
+        dt = sc[k + 1] - sc[k]
+        u = min(max((c[i] - sc[k]) / (dt if dt > 0 else 1.0), 0.0), 1.0)
+        a0, a1, a2, a3 = sq[k, 0], sq[k, 1], sq[k, 2], sq[k, 3]
+        b0, b1, b2, b3 = sq[k + 1, 0], sq[k + 1, 1], sq[k + 1, 2], sq[k + 1, 3]
+        d = a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3
+        if d < 0:
+            b0, b1, b2, b3, d = -b0, -b1, -b2, -b3, -d
+        th = np.arccos(min(max(d, -1.0), 1.0))
+        if th < 1e-6:
+            fa, fb = 1.0 - u, u
+        else:
+            sth = np.sin(th)
+            fa, fb = np.sin((1.0 - u) * th) / sth, np.sin(u * th) / sth
+        w, x, y, z = fa * a0 + fb * b0, fa * a1 + fb * b1, fa * a2 + fb * b2, fa * a3 + fb * b3
+        nrm = np.sqrt(w * w + x * x + y * y + z * z)
+        q2_out[i, 0], q2_out[i, 1], q2_out[i, 2], q2_out[i, 3] = w / nrm, x / nrm, y / nrm, z / nrm
+
+
+@njit(cache=True, nogil=True)
+def _flexion(q1, q2, z1, z2, delta, delta0, axes, out):  # pragma: no cover - compiled
+    for i in range(q1.shape[0]):
+        if np.isnan(axes[i, 0]):
+            out[i] = np.nan
+            continue
+        # relative_pair: q_rel = conj(q1) (Rz(delta) q2), q_rel0 likewise at the standing pose
+        h, h0 = 0.5 * delta[i], 0.5 * delta0[i]
+        s0, s1, s2, s3 = _qmul(np.cos(h), 0.0, 0.0, np.sin(h), q2[i, 0], q2[i, 1], q2[i, 2], q2[i, 3])
+        r0, r1, r2, r3 = _qmul(q1[i, 0], -q1[i, 1], -q1[i, 2], -q1[i, 3], s0, s1, s2, s3)
+        t0, t1, t2, t3 = _qmul(np.cos(h0), 0.0, 0.0, np.sin(h0), z2[i, 0], z2[i, 1], z2[i, 2], z2[i, 3])
+        p0, p1, p2, p3 = _qmul(z1[i, 0], -z1[i, 1], -z1[i, 2], -z1[i, 3], t0, t1, t2, t3)
+        # flexion_deg: the twist about j1 of q_rel conj(q_rel0)
+        e0, e1, e2, e3 = _qmul(r0, r1, r2, r3, p0, -p1, -p2, -p3)
+        a = 2.0 * np.arctan2(e1 * axes[i, 0] + e2 * axes[i, 1] + e3 * axes[i, 2], e0)
+        out[i] = np.degrees((a + np.pi) % (2 * np.pi) - np.pi)
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+# The live knee's per-sample math as compiled loops: the numpy compositions take ~30 calls per
+# 30 ms live batch, which cost more than the arithmetic. tests/test_fusion_knee.py checks both.
+def interp_compiled(t_s: np.ndarray, q: np.ndarray, t_query_s: np.ndarray) -> np.ndarray:
+    """quat.interp (slerp of a series at query times, clamped at the ends), compiled."""
+    out = np.empty((len(t_query_s), 4))
+    left = np.searchsorted(t_s, t_query_s, side="right") - 1
+    _interp(_f64(t_s), _f64(q), _f64(t_query_s), left, out)
+    return out
+
+
+def flexion_compiled(q1, q2, z1, z2, delta, delta0, axes) -> np.ndarray:
+    """flexion_deg of relative_pair(q1, q2, z1, z2, delta, delta0) about per-sample ``axes``
+    (rows of NaN: NaN), compiled."""
+    out = np.empty(len(q1))
+    _flexion(_f64(q1), _f64(q2), _f64(z1), _f64(z2), _f64(delta), _f64(delta0), _f64(axes), out)
+    return out

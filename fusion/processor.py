@@ -31,7 +31,7 @@ import numpy as np
 
 from acquire.samples import by_sensor
 
-from . import clock, knee, quat, segment
+from . import clock, knee, segment
 from .orientation import FLAG_MAG_DISTURBED, OrientationFilter, Settings
 
 
@@ -171,10 +171,10 @@ class _Sensor:
     def calib_result(self):
         return self.fixed_cal if self.cal is None else self.cal.result()
 
-
     def _dt(self, t):
-        prev = np.r_[t[0] - 1.0 / self.fs if self.last_t is None else self.last_t, t[:-1]]
-        dt = t - prev
+        dt = np.empty_like(t)
+        dt[0] = t[0] - (t[0] - 1.0 / self.fs if self.last_t is None else self.last_t)
+        np.subtract(t[1:], t[:-1], out=dt[1:])
         bad = ~((dt > 0) & (dt <= self.ps.max_dt_s))
         dt[bad] = 1.0 / self.fs
         return dt
@@ -258,19 +258,26 @@ class _Sensor:
                 parts.append(self.filt.update(s["acc_g"][a:b], gyro[a:b], m_used[a:b], dt[a:b]))
         if reopen and reopen[-1] == len(t):
             self.pending_reopen = True
-        q = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 4))
-        bias = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3))
-        flags = np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.uint8)
+        if len(parts) == 1:
+            q, bias, flags = parts[0][:3]
+        else:
+            q = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 4))
+            bias = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3))
+            flags = np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.uint8)
         if len(t):
             self.last_t = float(t[-1])
-        for f, d in zip((flags & FLAG_MAG_DISTURBED) > 0, dt):
-            if f:
-                before = self.rej_s
-                self.rej_s += d
-                if before < self.ps.disturbance_event_s <= self.rej_s:
-                    events.append(f"sensor {self.sid}: magnetic disturbance, field rejected")
-            else:
-                self.rej_s = 0.0
+        disturbed = (flags & FLAG_MAG_DISTURBED) > 0
+        if not disturbed.any():  # the usual batch: no rejected field sample
+            self.rej_s = 0.0
+        else:
+            for f, d in zip(disturbed.tolist(), dt.tolist()):
+                if f:
+                    before = self.rej_s
+                    self.rej_s += d
+                    if before < self.ps.disturbance_event_s <= self.rej_s:
+                        events.append(f"sensor {self.sid}: magnetic disturbance, field rejected")
+                else:
+                    self.rej_s = 0.0
         host = s["host_time_s"].astype(np.float64)
         common = self._clock(t, host) if len(t) else np.zeros(0)
         return SensorOutput(t, host, mag, m_unit, q, bias, flags, common, res)
@@ -351,7 +358,7 @@ class _Knee:
             return empty
         c = tc[:i1]
         q1 = tq[:i1]
-        q2 = quat.interp(sc, sq, c)
+        q2 = knee.interp_compiled(sc, sq, c)  # quat.interp
         j = np.clip(np.searchsorted(sc, c), 0, len(sc) - 1)
         g2 = sg[j]
         g1 = tg[:i1]
@@ -361,8 +368,9 @@ class _Knee:
         fit_n = max(1, int(round(ps.axis_refit_s * self.fs)))
         min_moving = int(round(ps.axis_min_motion_s * self.fs))
         dn = max(1, int(round(ps.heading_refit_s * self.fs)))
-        still = (np.linalg.norm(g1, axis=1) < ps.zero_gyro_dps) & (np.linalg.norm(g2, axis=1) < ps.zero_gyro_dps)
-        moving = np.maximum(np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)) > 30.0
+        w1, w2 = np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)
+        still = (w1 < ps.zero_gyro_dps) & (w2 < ps.zero_gyro_dps)
+        moving = np.maximum(w1, w2) > 30.0
         n = i1
         z1, z2 = np.empty((n, 4)), np.empty((n, 4))
         axes = np.full((n, 3), np.nan)
@@ -434,10 +442,7 @@ class _Knee:
         self.k = k0 + n
         self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:])
         known = np.isfinite(axes[:, 0])
-        q_rel, q_rel0 = knee.relative_pair(q1, q2, z1, z2, delta, delta0)
-        out = np.full(n, np.nan)  # no estimate before the flexion axis is known
-        if known.any():
-            out[known] = knee.flexion_deg(q_rel[known], q_rel0[known], axes[known])
+        out = knee.flexion_compiled(q1, q2, z1, z2, delta, delta0, axes)  # NaN before the flexion axis is known
         res = KneeOutput(tt[:i1].copy(), out, known)
         # drop what no later knee sample needs: done thigh samples, shank samples before them
         keep_s = max(0, int(np.searchsorted(sc, tc[i1 - 1], side="right")) - 2)

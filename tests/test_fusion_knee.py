@@ -128,3 +128,37 @@ def test_pair_window_keeps_every_stride_th_pair_whatever_the_batches():
         got = np.hstack(w.last())
         np.testing.assert_array_equal(got, expect)
         np.testing.assert_array_equal(np.hstack(w.last(7)), expect[-7:])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_knee_series_matches_the_numpy_composition(seed):
+    """knee.interp_compiled + flexion_compiled = quat.interp + relative_pair + flexion_deg, on
+    random orientations, shank times around and beyond the thigh's, and rows without an axis."""
+    from fusion import knee
+
+    rng = np.random.default_rng(seed)
+    m, n = int(rng.integers(1, 40)), int(rng.integers(1, 60))
+    sc = np.sort(rng.uniform(0, 1, m))
+    if seed == 1 and m > 2:
+        sc[1] = sc[0]  # a repeated shank time (dt = 0)
+    sq = quat.normalise(rng.normal(size=(m, 4)))
+    if m > 1:
+        sq[1] = sq[0] * (1 + 1e-9)  # nearly equal neighbours: the small-angle branch of slerp
+    c = np.sort(rng.uniform(-0.2, 1.2, n))
+    q1 = quat.normalise(rng.normal(size=(n, 4)))
+    z1 = np.repeat(quat.normalise(rng.normal(size=(1, 4))), n, 0)
+    z2 = np.repeat(quat.normalise(rng.normal(size=(1, 4))), n, 0)
+    delta, delta0 = rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
+    axes = np.repeat(quat.normalise(rng.normal(size=(1, 3))), n, 0)
+    axes[rng.uniform(size=n) < 0.3] = np.nan
+    q2 = knee.interp_compiled(sc, sq, c)
+    got = knee.flexion_compiled(q1, q2, z1, z2, delta, delta0, axes)
+    want_q2 = quat.interp(sc, sq, c)
+    np.testing.assert_allclose(q2, want_q2, rtol=0, atol=1e-12)
+    known = np.isfinite(axes[:, 0])
+    q_rel, q_rel0 = knee.relative_pair(q1, want_q2, z1, z2, delta, delta0)
+    want = np.full(n, np.nan)
+    if known.any():
+        want[known] = knee.flexion_deg(q_rel[known], q_rel0[known], axes[known])
+    assert np.array_equal(np.isnan(got), ~known)
+    np.testing.assert_allclose(got[known], want[known], rtol=0, atol=1e-9)

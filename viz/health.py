@@ -36,7 +36,7 @@ class LatencyStats:
             return
         self._period.append(lat)
         idx = np.clip((lat / self.BIN_MS).astype(np.int64), 0, self.N_BINS - 1)
-        self.hist += np.bincount(idx, minlength=self.N_BINS)
+        np.add.at(self.hist, idx, 1)
         self.max_ms = max(self.max_ms, float(lat.max()))
         self.count += lat.size
 

@@ -118,11 +118,12 @@ class SensorRings:
             return
         sid = samples["sensor_id"]
         first = int(sid[0])
-        if (sid == first).all():  # the common case of one sensor per chunk: no split
+        mine = sid == first
+        if mine.all():  # one sensor in the chunk: no split
             self._ring(first).push(samples)
             return
-        for s in np.unique(sid).tolist():
-            self._ring(s).push(samples[sid == s])
+        self._ring(first).push(samples[mine])
+        self.push(samples[~mine])  # the other sensor(s), in order of first appearance
 
     def _ring(self, sid: int) -> RingBuffer:
         r = self._rings.get(sid)

@@ -547,8 +547,10 @@ class Processor:
             sh = rest[0] if rest else None
         return th, sh
 
-    def update(self, samples: np.ndarray) -> Output:
+    def update(self, samples: np.ndarray | dict) -> Output:
         """Process one batch; returns this batch's per-sensor outputs, new knee samples and events.
+        ``samples``: a sample table (any sensors, arrival order), or {sensor id: table} already
+        split by sensor (the live rings are per sensor).
 
         With ``threads`` > 1 the knee of the previous batches is computed while the sensor threads
         run this one, so the knee samples (and knee events) come one batch later; their values
@@ -557,7 +559,8 @@ class Processor:
         knee_events: list = []
         knee_done = False
         if samples is not None and len(samples):
-            groups = [(sid, self._sensor(sid), s) for sid, s in by_sensor(samples).items()]
+            split = samples if isinstance(samples, dict) else by_sensor(samples)
+            groups = [(sid, self._sensor(sid), split[sid]) for sid in sorted(split)]
             events = [[] for _ in groups]  # per sensor, merged in sensor order: same for any threads
             if self._threads > 1 and len(groups) > 1:
                 if self._pool is None:

@@ -25,8 +25,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from acquire.samples import SAMPLE_DTYPE
-
 from .health import LatencyStats, LiveHealth, SampleHealth
 
 
@@ -69,12 +67,13 @@ class Step:
         self.processor_cpu_s = 0.0  # CPU time of this thread in Processor.update (s)
         self.sink_cpu_s = 0.0  # CPU time of this thread in the sink (s; rerun's own threads not included)
 
-    def run(self, samples: np.ndarray):
-        """Called once per batch (any sensors, arrival order); returns the Processor's Output."""
+    def run(self, samples: np.ndarray | dict):
+        """Called once per batch (a table of any sensors in arrival order, or {sensor id: table});
+        returns the Processor's Output."""
         c0 = time.thread_time()
         out = self.processor.update(samples)
         c1 = time.thread_time()
-        self.samples_in += int(samples.shape[0])
+        self.samples_in += sum(len(v) for v in samples.values()) if isinstance(samples, dict) else len(samples)
         self.batches += 1
         self._track(out)
         self.sink.log_output(out)
@@ -155,7 +154,7 @@ class LivePipeline:
         ]
         self.health = LiveHealth(self.decoders, self.readers, self.rings)
         self.latency = LatencyStats()
-        self.on_batch = on_batch  # optional callback(now_s, samples) for benchmarks
+        self.on_batch = on_batch  # optional callback(now_s, {sensor id: samples}) for benchmarks
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="gyromag-processing", daemon=True)
         self._error: BaseException | None = None
@@ -180,13 +179,13 @@ class LivePipeline:
         self._thread.start()
 
     # -- processing thread ----------------------------------------------------------------------
-    def _drain(self) -> np.ndarray:
-        parts = []
+    def _drain(self) -> dict[int, np.ndarray]:
+        """New samples per sensor id, from every port's rings (kept split: the Processor works per sensor)."""
+        out: dict[int, np.ndarray] = {}
         for rings in self.rings:
-            parts.extend(rings.read().values())
-        if not parts:
-            return np.zeros(0, SAMPLE_DTYPE)
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+            for sid, a in rings.read().items():
+                out[sid] = np.concatenate((out[sid], a)) if sid in out else a  # one id on two ports: port order
+        return out
 
     def _log_events(self) -> None:
         while True:
@@ -210,12 +209,13 @@ class LivePipeline:
         if rates:
             proc.fs_hz = rates
 
-    def _process(self, samples: np.ndarray) -> None:
+    def _process(self, samples: dict[int, np.ndarray]) -> None:
         self._log_events()
-        if samples.shape[0]:
+        if samples:
             self._rates_from_device_info()
             self.step.run(samples)
-            self.latency.add((self.now_s() - samples["host_time_s"]) * 1e3)
+            host = [a["host_time_s"] for a in samples.values()]
+            self.latency.add((self.now_s() - (host[0] if len(host) == 1 else np.concatenate(host))) * 1e3)
             if self.on_batch is not None:
                 self.on_batch(self.now_s(), samples)
         now = self.now_s()

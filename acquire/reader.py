@@ -231,8 +231,8 @@ class ReaderThread(threading.Thread):
                 self.chunks += 1
             self.protocol.tick(t)
             self.thread_cpu_s = time.thread_time()
-            if self.coalesce_s > 0 and data:
-                self._stop_event.wait(self.coalesce_s)
+            if self.coalesce_s > 0 and data and not self._stop_event.is_set():
+                time.sleep(self.coalesce_s)  # not a timed Event wait (twice the CPU); stop() waits <= coalesce_s more
 
 
 class DecodingProtocol(Protocol):

@@ -11,8 +11,9 @@ Targets: 0 frames lost, 0 ring overruns, p99 <= 50 ms, CPU <= 15 %.
 
     .venv/bin/python benchmarks/bench_live.py [--seconds 60] [--fs 1000] [--flush 0]
 
-``--flush`` is the sink's flush period (s): 0 sends every batch (the live-viewer setting, lowest
-latency); 1 buffers a second per chunk (the setting for --save files).
+``--flush`` is the sink's flush period (s). The default is what ``gyromag live --save`` uses (1 s:
+rows are buffered and handed to rerun once a second, which keeps files small); 0 sends every
+batch, which is what a spawned or connected live viewer gets (lowest latency, about twice the CPU).
 """
 from __future__ import annotations
 
@@ -79,7 +80,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--fs", type=float, default=1000.0)
-    ap.add_argument("--flush", type=float, default=0.0, help="sink flush period (s); 0 = every batch")
+    ap.add_argument("--flush", type=float, default=None,
+                    help="sink flush period (s); default: live --save's (1 s); 0 = every batch (the live-viewer setting)")
     ap.add_argument("--keep", default=None, help="directory to keep live.rrd in")
     ap.add_argument("--coalesce", type=float, default=None, help="reader coalesce time (s); default PipelineSettings'")
     ap.add_argument("--batch", type=float, default=None, help="processing batch period (s); default PipelineSettings'")
@@ -127,7 +129,9 @@ def main() -> int:
     cpu = time.process_time() - started["cpu"]
     dev = mon.device_cpu_s - started["dev"]
     print(out.getvalue().rstrip())
-    print(f"\nbench_live: 2 sensors x {args.fs:g} Hz over a pty for {args.seconds:g} s (sink flush {args.flush:g} s)")
+    flush = steps[-1].sink.settings.flush_period_s
+    mode = "the live-viewer setting" if flush == 0 else "live --save's setting" if args.flush is None else "set"
+    print(f"\nbench_live: 2 sensors x {args.fs:g} Hz over a pty for {args.seconds:g} s (sink flush {flush:g} s, {mode})")
     print(f"  samples processed    {s.samples}  ({s.samples / max(s.duration_s, 1e-9):.0f}/s)")
     print(f"  frames lost          {s.frames_lost}   (target 0)")
     print(f"  ring overruns        {s.ring_overruns}   (target 0)")

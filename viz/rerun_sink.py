@@ -107,6 +107,7 @@ class _SensorState:
         # with a flush period: per-batch (host, device, M, m, unit, q) arrays, made into columns at
         # the flush (one pass over a second of samples instead of ~35 numpy calls per batch)
         self.pending: list[tuple[np.ndarray, ...]] = []
+        self.outlines: tuple | None = None  # (calibration result, its plane outlines)
         self.t0_device_s = math.nan  # first device time (host-time stand-in for inputs without host times)
         self.host_minus_device_s = math.nan  # latest median host - device time (s)
         self.last_device_s = math.nan
@@ -296,6 +297,17 @@ class RerunSink:
             else:
                 rec.log(ent, rr.Transform3D(quaternion=v[-1]))
 
+    def _outlines(self, sid: int, res) -> list[np.ndarray]:
+        """The fitted ellipse's (1, fit_points, 2) outline on each plane. Cached per calibration
+        result: the Processor hands out a new one at most once a second, the slow rows come at 5 Hz."""
+        st = self._sensors[sid]
+        if st.outlines is None or st.outlines[0] is not res:
+            scale = self.settings.raw_scale_uT
+            off = np.asarray(res.offset, dtype=np.float64) / scale
+            mat = np.asarray(res.matrix, dtype=np.float64) * scale
+            st.outlines = (res, [geo.ellipse_outline(off, mat, p, self.settings.fit_points)[None] for p in E.PLANES])
+        return st.outlines[1]
+
     def _log_slow(self, sid: int, t_host: float, t_dev: float, res, unit_last: np.ndarray) -> None:
         rows = [(f"{E.sphere(sid)}/vector", ARROWS3D, np.asarray(unit_last, dtype=np.float64).reshape(1, 3))]
         if res is not None:
@@ -306,11 +318,8 @@ class RerunSink:
                 rows.append((f"{c}/G/{ax}", SCALARS, np.array([[g - sg[k], g, g + sg[k]]])))
                 rows.append((f"{c}/B/{ax}", SCALARS, np.array([[o - sb[k], o, o + sb[k]]])))
             rows.append((f"{c}/state", SCALARS, np.array([[1.0 if res.converged else 0.0, float(res.coverage)]])))
-            scale = self.settings.raw_scale_uT
-            off = np.asarray(res.offset, dtype=np.float64) / scale
-            mat = np.asarray(res.matrix, dtype=np.float64) * scale
-            for p in E.PLANES:
-                rows.append((E.fit(sid, p), STRIPS2D, geo.ellipse_outline(off, mat, p, self.settings.fit_points)[None]))
+            for p, outline in zip(E.PLANES, self._outlines(sid, res)):
+                rows.append((E.fit(sid, p), STRIPS2D, outline))
         if self.settings.flush_period_s > 0:
             # buffered (files, fast replay): these rows go out as columns with the next flush
             times = {E.HOST_TIME: np.array([t_host]), E.device_time(sid): np.array([t_dev])}

@@ -510,7 +510,9 @@ def _prep(acc_g, gyro_dps, mag, dt_s):
     if mag is None:
         mag = np.full((n, 3), np.nan)
     mag = np.ascontiguousarray(mag, dtype=np.float64)
-    dt_s = np.ascontiguousarray(np.broadcast_to(np.asarray(dt_s, dtype=np.float64), (n,)))
+    if not (isinstance(dt_s, np.ndarray) and dt_s.shape == (n,) and dt_s.dtype == np.float64):
+        dt_s = np.broadcast_to(np.asarray(dt_s, dtype=np.float64), (n,))
+    dt_s = np.ascontiguousarray(dt_s)
     return acc_g, gyro_dps, mag, dt_s, n
 
 

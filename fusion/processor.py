@@ -359,7 +359,7 @@ class _Knee:
         c = tc[:i1]
         q1 = tq[:i1]
         q2 = knee.interp_compiled(sc, sq, c)  # quat.interp
-        j = np.clip(np.searchsorted(sc, c), 0, len(sc) - 1)
+        j = np.minimum(np.searchsorted(sc, c), len(sc) - 1)  # searchsorted is >= 0 (np.clip's Python layer costs more)
         g2 = sg[j]
         g1 = tg[:i1]
         ps = self.ps
@@ -368,9 +368,11 @@ class _Knee:
         fit_n = max(1, int(round(ps.axis_refit_s * self.fs)))
         min_moving = int(round(ps.axis_min_motion_s * self.fs))
         dn = max(1, int(round(ps.heading_refit_s * self.fs)))
-        w1, w2 = np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)
-        still = (w1 < ps.zero_gyro_dps) & (w2 < ps.zero_gyro_dps)
-        moving = np.maximum(w1, w2) > 30.0
+        counting = self.next_fit is None  # gait is counted only until the first axis fit
+        if counting or not self.zero_final:
+            w1, w2 = np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)
+            still = (w1 < ps.zero_gyro_dps) & (w2 < ps.zero_gyro_dps)
+            moving = np.maximum(w1, w2) > 30.0
         n = i1
         z1, z2 = np.empty((n, 4)), np.empty((n, 4))
         axes = np.full((n, 3), np.nan)
@@ -398,7 +400,7 @@ class _Knee:
             else:
                 self.still_q1 = q1[last_break[-1] + 1:][-nz:]
                 self.still_q2 = q2[last_break[-1] + 1:][-nz:]
-        cm = self.moving + np.cumsum(moving)
+        cm = self.moving + np.cumsum(moving) if counting else None
         k0 = self.k
         seg_start = 0
         pos = 0
@@ -438,7 +440,8 @@ class _Knee:
             self.next_delta = k0 + kk + dn
             pos = kk + 1
         self._fill(z1, z2, delta, delta0, axes, seg_start, n)
-        self.moving = int(cm[-1])
+        if counting:
+            self.moving = int(cm[-1])
         self.k = k0 + n
         self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:])
         known = np.isfinite(axes[:, 0])

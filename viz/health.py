@@ -35,7 +35,7 @@ class LatencyStats:
         if lat.size == 0:
             return
         self._period.append(lat)
-        idx = np.clip((lat / self.BIN_MS).astype(np.int64), 0, self.N_BINS - 1)
+        idx = np.minimum(np.maximum((lat / self.BIN_MS).astype(np.int64), 0), self.N_BINS - 1)
         np.add.at(self.hist, idx, 1)
         self.max_ms = max(self.max_ms, float(lat.max()))
         self.count += lat.size

@@ -42,11 +42,15 @@ def window_minima(device_time_s: np.ndarray, host_time_s: np.ndarray, window_s: 
     d = np.asarray(device_time_s, dtype=np.float64)
     h = np.asarray(host_time_s, dtype=np.float64)
     ok = np.isfinite(h)
-    d, h = d[ok], h[ok]
+    if not ok.all():
+        d, h = d[ok], h[ok]
     if len(d) == 0:
         return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
     lag = h - d
     w = np.floor(d / window_s).astype(np.int64)
+    if (w == w[0]).all():  # one window (most live batches): its first minimum, as the sort below picks
+        i = int(np.argmin(lag))
+        return w[:1], d[i:i + 1], lag[i:i + 1]
     order = np.lexsort((lag, w))
     w, d, lag = w[order], d[order], lag[order]
     first = np.empty(len(w), dtype=bool)

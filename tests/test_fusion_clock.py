@@ -1,6 +1,7 @@
 """Clock alignment (fusion/clock.py): a known offset and drift are recovered from host receive
 times that are only ever late (exponential latency, occasional long stalls)."""
 import numpy as np
+import pytest
 
 from fusion import clock
 
@@ -30,3 +31,23 @@ def test_two_sensors_on_one_axis_and_no_host_times():
     np.testing.assert_allclose(mapped, dev_b[:: 100], atol=0.002)
     ident = clock.fit_clock(t, np.full(len(t), np.nan))
     assert ident == clock.IDENTITY and ident.to_common(5.0) == 5.0
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_window_minima_one_window_shortcut_matches_the_sort(seed):
+    """A batch inside one window takes a shortcut (argmin); it must pick what the general sort
+    picks, ties (the first of equal lags) and NaN host times included."""
+    rng = np.random.default_rng(seed)
+    for span in (0.5, 3.0):  # one window, several
+        d = np.sort(rng.uniform(10.0, 10.0 + span, 40))
+        h = d + np.round(rng.uniform(0.0, 0.01, 40), 3)  # rounded: equal lags occur
+        h[rng.uniform(size=40) < 0.1] = np.nan
+        got = clock.window_minima(d, h, 1.0)
+        ok = np.isfinite(h)
+        dd, lag = d[ok], (h - d)[ok]
+        w = np.floor(dd / 1.0).astype(np.int64)
+        order = np.lexsort((lag, w))
+        first = np.r_[True, w[order][1:] != w[order][:-1]]
+        want = (w[order][first], dd[order][first], lag[order][first])
+        for g, x in zip(got, want):
+            assert np.array_equal(g, x)

@@ -125,7 +125,7 @@ def _fill_row(buf, p, k0, k1, k2, seq, t_us, host_s, r):  # pragma: no cover - c
 _ST_SEQ_RAW, _ST_SEQ, _ST_TIME_RAW, _ST_TIME_US = range(4)  # _ST_SEQ_RAW < 0: no sample yet
 _COUNTER_NAMES = tuple(f.name for f in fields(SensorCounters))  # ok, samples, info, unknown_type, gaps, duplicates, out_of_order
 _C_OK, _C_SAMPLES, _C_INFO, _C_UNKNOWN, _C_GAPS, _C_DUP, _C_OOO = range(7)
-_D_CRC_FAIL, _D_SKIPPED = 7, 8  # port-level entries after the seven sensor counters
+_D_CRC_FAIL, _D_SKIPPED = 0, 1  # the port-level counters the kernel adds to (the rest are sums over sensors)
 _DEFAULT_K = np.array([DEFAULT_SCALES.acc_lsb_per_g, DEFAULT_SCALES.gyro_lsb_per_dps_x10, DEFAULT_SCALES.mag_nT_per_lsb], float)
 
 
@@ -140,7 +140,7 @@ def _decode_seq(buf, final, chunk_ends, chunk_times, table16, table8, default_k,
     State carried across calls, per sensor id (rows of 256): ``st`` (seq_raw, seq, time_raw,
     time_us), ``k`` (current scales), ``cnt`` (cumulative SensorCounters). Per call: ``touched``
     marks the sensor ids seen, ``out`` receives the samples, ``info_at`` the info frame offsets,
-    ``delta`` the port counter increments. Returns (n_samples, n_info, consumed).
+    ``delta`` the increments of crc_fail and bytes_skipped. Returns (n_samples, n_info, consumed).
     """
     L = buf.shape[0]
     p = 0
@@ -190,13 +190,10 @@ def _decode_seq(buf, final, chunk_ends, chunk_times, table16, table8, default_k,
         is_info = ftype == TYPE_INFO and end - p == INFO_FRAME_BYTES
         if not (is_sample or is_info):
             cnt[sid, _C_UNKNOWN] += 1
-            delta[_C_UNKNOWN] += 1
         else:
             cnt[sid, _C_OK] += 1
-            delta[_C_OK] += 1
         if is_info:
             cnt[sid, _C_INFO] += 1
-            delta[_C_INFO] += 1
             for j in range(3):  # acc LSB per g, gyro LSB per dps x 10, mag nT per LSB; 0 keeps the default
                 v = np.int64(buf[p + 13 + 2 * j]) | (np.int64(buf[p + 14 + 2 * j]) << 8)
                 k[sid, j] = v if v != 0 else default_k[j]
@@ -220,16 +217,12 @@ def _decode_seq(buf, final, chunk_ends, chunk_times, table16, table8, default_k,
             st[sid, _ST_TIME_RAW] = t_raw
             if dseq > 1:
                 cnt[sid, _C_GAPS] += dseq - 1
-                delta[_C_GAPS] += dseq - 1
             elif dseq < 0:
                 cnt[sid, _C_OOO] += 1
-                delta[_C_OOO] += 1
             if dseq == 0 and not first:
                 cnt[sid, _C_DUP] += 1
-                delta[_C_DUP] += 1
             else:
                 cnt[sid, _C_SAMPLES] += 1
-                delta[_C_SAMPLES] += 1
                 while chunk_ends[ci] <= end - 1:  # the chunk that completed this frame
                     ci += 1
                 _fill_row(buf, p, k[sid, 0], k[sid, 1], k[sid, 2], st[sid, _ST_SEQ], st[sid, _ST_TIME_US],
@@ -238,21 +231,6 @@ def _decode_seq(buf, final, chunk_ends, chunk_times, table16, table8, default_k,
         p = end
     delta[_D_SKIPPED] += consumed - framed
     return n_out, n_info, consumed
-
-
-_loaded = False
-
-
-def _load_compiled() -> None:
-    """Load the compiled scan (numba's cache: ~0.4 s, once per process) so that the first chunk a
-    reader thread feeds is not held up by it while the port's bytes wait unstamped. The buffer is
-    read-only, as feed's is: numba compiles one version per array mutability."""
-    global _loaded
-    if not _loaded:
-        _decode_seq(np.frombuffer(b"", np.uint8), True, np.zeros(1, np.int64), np.zeros(1), TABLE16_U16, TABLE8_U16,
-                    _DEFAULT_K, np.zeros((256, 4), np.int64), np.zeros((256, 3)), np.zeros((256, len(_COUNTER_NAMES)), np.int64),
-                    np.zeros(256, np.bool_), np.zeros(0, SAMPLE_DTYPE), np.zeros(0, np.int64), np.zeros(9, np.int64))
-        _loaded = True
 
 
 class FrameDecoder:
@@ -271,7 +249,10 @@ class FrameDecoder:
         self._st[:, _ST_SEQ_RAW] = -1
         self._k = np.tile(_DEFAULT_K, (256, 1))  # per sensor id: current scales
         self._cnt = np.zeros((256, len(_COUNTER_NAMES)), np.int64)  # per sensor id: cumulative counters
-        _load_compiled()
+        # Decode nothing now: this loads the compiled scan (numba's cache, ~0.4 s once per process),
+        # so a reader's first chunk is not held up by it while the port's bytes wait unstamped. The
+        # buffer is read-only, as feed's is (numba compiles one version per array mutability).
+        self._decode(np.frombuffer(b"", np.uint8), np.zeros(1, np.int64), np.zeros(1), final=True)
 
     @property
     def pending_bytes(self) -> int:
@@ -311,17 +292,19 @@ class FrameDecoder:
         out = np.zeros(L // SAMPLE_FRAME_BYTES, SAMPLE_DTYPE)  # zeros: padding bytes defined, so tables compare bytewise
         info_at = np.empty(L // INFO_FRAME_BYTES, np.int64)
         touched = np.zeros(256, np.bool_)
-        delta = np.zeros(len(_COUNTER_NAMES) + 2, np.int64)
+        delta = np.zeros(2, np.int64)
         n_out, n_info, consumed = _decode_seq(buf, final, chunk_ends, chunk_times, TABLE16_U16, TABLE8_U16, _DEFAULT_K,
                                               self._st, self._k, self._cnt, touched, out, info_at, delta)
         c = self.counters
-        for name, d in zip(_COUNTER_NAMES + ("crc_fail", "bytes_skipped"), delta.tolist()):
-            if d:
-                setattr(c, name, getattr(c, name) + d)
-        for s in np.flatnonzero(touched).tolist():
-            sc = self.sensor_counters.setdefault(s, SensorCounters())
-            for name, v in zip(_COUNTER_NAMES, self._cnt[s].tolist()):
-                setattr(sc, name, v)
+        c.crc_fail += int(delta[_D_CRC_FAIL])
+        c.bytes_skipped += int(delta[_D_SKIPPED])
+        if touched.any():
+            for s in np.flatnonzero(touched).tolist():
+                sc = self.sensor_counters.setdefault(s, SensorCounters())
+                for name, v in zip(_COUNTER_NAMES, self._cnt[s].tolist()):
+                    setattr(sc, name, v)
+            for name, v in zip(_COUNTER_NAMES, self._cnt.sum(axis=0).tolist()):  # the port's: sums over its sensors
+                setattr(c, name, v)
         for f in _rows(buf, info_at[:n_info], _INFO_FRAME):
             s = int(f["id"])
             self.info[s] = info = _info_of(f)

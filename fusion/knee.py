@@ -30,6 +30,7 @@ import numpy as np
 from numba import njit
 
 from . import quat
+from .orientation import _qmul  # the filter's per-sample Hamilton product (numba register_jitable)
 
 
 def relative(q_thigh: np.ndarray, q_shank: np.ndarray) -> np.ndarray:
@@ -123,13 +124,6 @@ def orient_axis(q_rel: np.ndarray, q_rel0: np.ndarray, j1: np.ndarray) -> np.nda
 
 
 @njit(cache=True, nogil=True)
-def _qmul(a0, a1, a2, a3, b0, b1, b2, b3):  # pragma: no cover - compiled
-    """Hamilton product of two wxyz quaternions given as scalars (quat.mul's formulas)."""
-    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3, a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
-            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1, a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
-
-
-@njit(cache=True, nogil=True)
 def _interp(sc, sq, c, left, q2_out):  # pragma: no cover - compiled
     m = sc.shape[0]
     for i in range(c.shape[0]):
@@ -157,19 +151,18 @@ def _interp(sc, sq, c, left, q2_out):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _flexion(q1, q2, z1, z2, delta, delta0, axes, out):  # pragma: no cover - compiled
+    conj = np.array([1.0, -1.0, -1.0, -1.0])
     for i in range(q1.shape[0]):
         if np.isnan(axes[i, 0]):
             out[i] = np.nan
             continue
         # relative_pair: q_rel = conj(q1) (Rz(delta) q2), q_rel0 likewise at the standing pose
         h, h0 = 0.5 * delta[i], 0.5 * delta0[i]
-        s0, s1, s2, s3 = _qmul(np.cos(h), 0.0, 0.0, np.sin(h), q2[i, 0], q2[i, 1], q2[i, 2], q2[i, 3])
-        r0, r1, r2, r3 = _qmul(q1[i, 0], -q1[i, 1], -q1[i, 2], -q1[i, 3], s0, s1, s2, s3)
-        t0, t1, t2, t3 = _qmul(np.cos(h0), 0.0, 0.0, np.sin(h0), z2[i, 0], z2[i, 1], z2[i, 2], z2[i, 3])
-        p0, p1, p2, p3 = _qmul(z1[i, 0], -z1[i, 1], -z1[i, 2], -z1[i, 3], t0, t1, t2, t3)
+        r = _qmul(q1[i] * conj, _qmul(np.array([np.cos(h), 0.0, 0.0, np.sin(h)]), q2[i]))
+        r0 = _qmul(z1[i] * conj, _qmul(np.array([np.cos(h0), 0.0, 0.0, np.sin(h0)]), z2[i]))
         # flexion_deg: the twist about j1 of q_rel conj(q_rel0)
-        e0, e1, e2, e3 = _qmul(r0, r1, r2, r3, p0, -p1, -p2, -p3)
-        a = 2.0 * np.arctan2(e1 * axes[i, 0] + e2 * axes[i, 1] + e3 * axes[i, 2], e0)
+        e = _qmul(r, r0 * conj)
+        a = 2.0 * np.arctan2(e[1] * axes[i, 0] + e[2] * axes[i, 1] + e[3] * axes[i, 2], e[0])
         out[i] = np.degrees((a + np.pi) % (2 * np.pi) - np.pi)
 
 

@@ -136,8 +136,12 @@ class RerunSink:
         if g is None:
             g = self._groups[key] = _Group(tuple(times))
         g.add(times, cols)
-        if math.isnan(self._pending_since_s):
-            self._pending_since_s = float(np.min(times[E.HOST_TIME])) if len(times[E.HOST_TIME]) else math.nan
+        self._buffered_since(times[E.HOST_TIME])
+
+    def _buffered_since(self, t_host: np.ndarray) -> None:
+        """Rows at host times ``t_host`` are now buffered: the flush period counts from the first."""
+        if math.isnan(self._pending_since_s) and len(t_host):
+            self._pending_since_s = float(np.min(t_host))
 
     def flush(self, force: bool = False) -> bool:
         """Send the buffered rows if they span flush_period_s (or ``force``); True if anything was sent."""
@@ -244,8 +248,7 @@ class RerunSink:
         q = np.asarray(so.q_world_sensor, dtype=np.float64)
         if self.settings.flush_period_s > 0:
             st.pending.append((t_host, t_dev, M, m, unit, q))
-            if math.isnan(self._pending_since_s):
-                self._pending_since_s = float(np.min(t_host))
+            self._buffered_since(t_host)
         else:
             self._log_samples(sid, st, t_host, t_dev, M, m, unit, q)
         if t_host[-1] >= st.next_slow_s:

@@ -203,8 +203,7 @@ def cmd_export(args: argparse.Namespace) -> int:
                 write_samples_csv(f, rec.samples)
         except OSError as e:
             raise UserError(f"cannot write {args.out}: {e.strerror}") from None
-    if rec.notes:
-        sys.stderr.write(f"gyromag: note: {args.input}: {'; '.join(rec.notes)}\n")
+    rec.print_notes(args.input)
     if args.out != "-":
         print(f"wrote {rec.samples.shape[0]} samples ({rec.kind}) to {args.out}")
     return 0

@@ -6,6 +6,7 @@ file extension. ``load`` is what export, replay and process call.
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,6 +40,12 @@ class Recording:
     @property
     def notes(self) -> list[str]:
         return list(self.meta.get("notes", []))
+
+    def print_notes(self, path: str) -> None:
+        """What the import recovered from (a cut-off tail, CRC failures), as one line on stderr;
+        export, process and replay all say it."""
+        if self.notes:
+            sys.stderr.write(f"gyromag: note: {path}: {'; '.join(self.notes)}\n")
 
 
 def detect_kind(path: str) -> str:

@@ -207,8 +207,7 @@ def cmd_process(args: argparse.Namespace) -> int:
             _write_rows(os.path.join(args.out, "knee.csv"), "time_s,knee_deg", [kn[0], np.round(kn[1], KNEE_DECIMALS)])
     except OSError as e:
         raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
-    if rec.notes:
-        sys.stderr.write(f"gyromag: note: {args.input}: {'; '.join(rec.notes)}\n")
+    rec.print_notes(args.input)
     for e in events[:20]:
         sys.stderr.write(f"gyromag: {e}\n")
     if len(events) > 20:

@@ -92,3 +92,13 @@ def test_cli_errors_are_one_line(tmp_path):
     (tmp_path / "x.log").write_bytes(b"hello")
     r = subprocess.run(exe + ["replay", str(tmp_path / "x.log"), "--speed", "fast"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--speed" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_cut_off_log_replays_what_it_holds_and_says_so(session_log, tmp_path, capsys):
+    cut = tmp_path / "cut.log"
+    data = open(session_log, "rb").read()
+    cut.write_bytes(data[: len(data) // 2 + 7])  # ends inside a record
+    s = _replay(str(cut), tmp_path / "c.rrd")
+    assert 1000 < s.samples < 4000
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"gyromag: note: {cut}: cut at byte")

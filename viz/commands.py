@@ -299,6 +299,7 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
 
     settings = settings or PipelineSettings()
     loaded = load(path)
+    loaded.print_notes(path)
     ids = sorted(int(s) for s in np.unique(loaded.samples["sensor_id"])) if loaded.samples.shape[0] else [1]
     t = data_time_s(loaded.samples)
     total = float(t.max() - t.min()) if t.shape[0] else 0.0

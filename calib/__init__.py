@@ -22,11 +22,13 @@ ONLINE_METHODS = ("ekf", "ekf-prior", "ekf-seed")
 BATCH_METHODS = ("ellipsoid", "ellipsoid-full", "circle")
 
 
-def make_calibrator(method: str = "ekf", fs_hz: float = 100.0, prior: CalibrationResult | None = None, settings=None):
+def make_calibrator(method: str = "ekf", fs_hz: float = 100.0, prior: CalibrationResult | None = None, settings=None,
+                    default_lag_samples: int = 0):
     """An online calibrator for ONE sensor.
 
     - ``ekf``: the production calibrator from arbitrary constants (or from ``prior`` if given);
-      ``settings`` is a ``CalibratorSettings`` (``model="full"`` for a 3x3 soft iron).
+      ``settings`` is a ``CalibratorSettings`` (``model="full"`` for a 3x3 soft iron);
+      ``default_lag_samples`` is the magnetometer lag assumed until the data show it (calib.latency).
     - ``ekf-prior``: the seed's method 2 (paper EKF, G and B from ``prior``, m from the first sample).
     - ``ekf-seed``: the seed's method 3 (paper EKF from arbitrary constants).
     For the seed methods ``settings`` is a ``calib.seed_ekf.SeedSettings``.
@@ -34,7 +36,7 @@ def make_calibrator(method: str = "ekf", fs_hz: float = 100.0, prior: Calibratio
     if method == "ekf":
         from .production import ProductionCalibrator
 
-        return ProductionCalibrator(fs_hz, prior=prior, settings=settings)
+        return ProductionCalibrator(fs_hz, prior=prior, settings=settings, default_lag_samples=default_lag_samples)
     if method in ("ekf-prior", "ekf-seed"):
         from .seed_ekf import SeedCalibrator
 

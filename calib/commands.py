@@ -59,6 +59,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     """Handler of ``gyromag calibrate``."""
     from acquire.samples import by_sensor
 
+    from .result import safe_to_apply
     from .storage import json_output, load_calibration, save_calibration
 
     if args.method == "ekf-prior" and not args.prior:
@@ -74,8 +75,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
             if sid not in priors:
                 raise UserError(f"{args.prior} has no calibration for sensor {sid} (it has {sorted(priors)})")
             prior = priors[sid]
-        results[sid] = calibrate_sensor(args.method, rows["device_time_s"], rows["gyro_dps"], rows["mag_uT"],
-                                        prior=prior, model=args.model)
+        res = calibrate_sensor(args.method, rows["device_time_s"], rows["gyro_dps"], rows["mag_uT"],
+                               prior=prior, model=args.model)
+        results[sid] = safe_to_apply(res, rows["mag_uT"], prior)
     if args.out:
         save_calibration(args.out, results)
     if args.json:
@@ -85,6 +87,12 @@ def run_calibrate(args: argparse.Namespace) -> int:
         state = f"converged at {r.converged_at_s:.1f} s" if r.converged and r.converged_at_s is not None else (
             "fitted" if r.converged else f"NOT converged: {r.reason}")
         print(f"sensor {sid} [{r.method}]: {state}")
+        if not r.converged:
+            est = r.extra.get("unconverged_estimate", {})
+            if est:
+                print(f"  (unconverged estimate, not written as the calibration: gain uT "
+                      f"{np.array2string(np.asarray(est['gain']), precision=2)}, offset uT "
+                      f"{np.array2string(np.asarray(est['offset']), precision=2)})")
         print(f"  gain uT   {np.array2string(r.gain, precision=2)}")
         print(f"  offset uT {np.array2string(r.offset, precision=2)}")
         print(f"  |m| residual RMS {r.residual_norm_rms:.4f}, coverage {100 * r.coverage:.0f}%, rejected {r.n_rejected}")

@@ -21,6 +21,7 @@ import numpy as np
 from acquire.errors import UserError
 
 from . import production_core as core
+from .latency import LatencyEstimator
 from .result import CalibrationResult, from_diag, from_matrix
 from .settings import CalibratorSettings
 
@@ -60,6 +61,9 @@ def settings_to_cfg(s: CalibratorSettings, fs_hz: float, matrix_form: bool = Fal
     cfg[core.C_PARAM_DT] = 1.0 / s.param_rate_hz  # s
     cfg[core.C_SPHERE_N], cfg[core.C_SPHERE_SG], cfg[core.C_SPHERE_SB] = s.sphere_after_points, s.sphere_sigma_gain, s.sphere_sigma_offset_uT
     cfg[core.C_SPHERE_GAP] = s.sphere_eigengap_min
+    cfg[core.C_NOVELTY_RAD] = math.radians(s.novelty_deg)
+    cfg[core.C_GRATIO] = s.gain_ratio_max
+    cfg[core.C_FMIN], cfg[core.C_FMAX] = s.field_min_uT, s.field_max_uT
     return cfg
 
 
@@ -67,7 +71,10 @@ class ProductionCalibrator:
     """Online robust calibrator of one sensor. ``update`` per batch; ``result`` any time."""
 
     def __init__(self, fs_hz: float, prior: CalibrationResult | None = None,
-                 settings: CalibratorSettings | None = None, matrix_form: bool = False):
+                 settings: CalibratorSettings | None = None, matrix_form: bool = False,
+                 default_lag_samples: int = 0):
+        """default_lag_samples: the magnetometer's lag behind the gyro (samples) assumed until the
+        data show it (``calib.latency``); a device profile may know it, the default is 0."""
         self.settings = s = settings or CalibratorSettings()
         if s.model not in ("diag", "full"):
             raise UserError(f"unknown calibration model {s.model!r}; use 'diag' or 'full'")
@@ -100,6 +107,13 @@ class ProductionCalibrator:
         ncell = s.cells_bands * s.cells_sectors
         self.cell_t = np.zeros(ncell)
         self.seen = np.zeros(ncell)
+        # the magnetometer's latency behind the gyro, learnt online; the EKF pairs each field
+        # sample with the gyro sample it was measured with (a delay line of max_lag samples)
+        self.latency = LatencyEstimator()
+        self.default_lag = int(default_lag_samples)
+        if not 0 <= self.default_lag <= self.latency.settings.max_lag:
+            raise UserError(f"magnetometer lag must be 0..{self.latency.settings.max_lag} samples, got {self.default_lag}")
+        self._gyro_hist = None
         if prior is not None:
             self._start_from(prior)
 
@@ -122,10 +136,12 @@ class ProductionCalibrator:
             for r in range(3):
                 self.P[self.iB + r, self.iB + r] = s.handover_sigma_offset_uT**2
         self.st[core.STAGE] = core.S_EKF_WAIT_M
-        self.method = "ekf"
 
-    def update(self, t_s, gyro_dps, mag_uT) -> np.ndarray:
-        """Feed n samples of one sensor in time order; returns (n,3) unit m after each sample."""
+    def update(self, t_s, gyro_dps, mag_uT, lag_samples=None) -> np.ndarray:
+        """Feed n samples of one sensor in time order; returns (n,3) unit m after each sample.
+        lag_samples: (n,) the magnetometer lag in force at each sample (-1: not known), when the
+        caller estimates it (the Processor shares one estimate with its orientation filter);
+        default: this calibrator's own ``latency`` estimator."""
         t = np.ascontiguousarray(t_s, dtype=np.float64).reshape(-1)
         g = np.ascontiguousarray(gyro_dps, dtype=np.float64).reshape(-1, 3)
         M = np.ascontiguousarray(mag_uT, dtype=np.float64).reshape(-1, 3)
@@ -133,9 +149,27 @@ class ProductionCalibrator:
             raise ValueError("t_s, gyro_dps and mag_uT must have the same length")
         out = np.empty((len(t), 3))
         if len(t):
+            lag = self.latency.update(t, g, M) if lag_samples is None else np.asarray(lag_samples, dtype=np.int64)
+            g = self._delayed_gyro(g, lag)
             core.run(t, g, M, out, self.x, self.P, self.st, self.cfg, self.pi, self.pj, self.bn, self.sx,
                      self.sxx, self.cell_t, self.seen, self.full)
         return out
+
+    def _delayed_gyro(self, g: np.ndarray, lag: np.ndarray) -> np.ndarray:
+        """Sample k's gyro delayed by its lag (the estimate in force there, else the default);
+        the first sample stands in before the start. Batch-split invariant."""
+        h = self.latency.settings.max_lag
+        if self._gyro_hist is None:
+            self._gyro_hist = np.repeat(g[:1], h, axis=0)
+        gg = np.concatenate([self._gyro_hist, g])
+        self._gyro_hist = gg[len(gg) - h:]
+        lag = np.where(lag >= 0, lag, self.default_lag)
+        return np.ascontiguousarray(gg[h + np.arange(len(g)) - lag])
+
+    @property
+    def lag_samples(self) -> int:
+        """The magnetometer lag in use now (samples): learnt once seen, else the default."""
+        return int(round(self.latency.lag_samples)) if self.latency.seen else self.default_lag
 
     # ---- quality figures ---------------------------------------------------------------------
     @property
@@ -216,7 +250,9 @@ class ProductionCalibrator:
             "coarse_points": int(st[core.NB_ACC]),
             "coarse_handovers": int(st[core.N_HANDOVERS]),
             "sphere_handovers": int(st[core.N_SPHERE]),
+            "restarts": int(st[core.N_RESTARTS]),
+            "mag_latency_samples": self.latency.lag_samples if self.latency.seen else None,
+            "mag_latency_seen": self.latency.seen,
             "recent_residual_rms": float(math.sqrt(st[core.EMA_R2])),
         }
-        _ = k
         return res

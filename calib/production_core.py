@@ -31,15 +31,18 @@ N_COARSE_TRIES, LAST_PLANARITY, LAST_COARSE_RES, N_NUMERIC, HAVE_T, LAST_SIG_G, 
 PREV_G, PREV_B, COARSE_STABLE = 36, 39, 42  # last coarse solution (diag of A, B) and its agreement flag
 T_PARAM = 43  # time of the last sample allowed to update G, B
 N_SPHERE = 44  # sphere-seeded hand-overs
-ST_SIZE = 46
+Q_ROT = 46  # (4) gyro-integrated rotation q_start_sensor (w, x, y, z): physical excitation, never the estimate
+Q_PT = 50  # (4) Q_ROT at the last coarse point (novelty is rotation since then)
+N_RESTARTS = 54  # degenerate solutions (a bound reached, implausible gains) that restarted the calibrator
+ST_SIZE = 55
 #: stages
 S_COARSE, S_EKF, S_EKF_WAIT_M = 0, 1, 2
 
 # ---- cfg: settings as floats ----------------------------------------------------------------
 (C_FS, C_R_MAG, C_Q_DENS, C_Q_QUANT, C_SF, C_Q_BIAS, C_R_NORM, C_GATE, C_RECOV, C_GMIN, C_GMAX, C_BMAX,
  C_BIASMAX, C_NOVELTY, C_MINPTS, C_EVERY, C_PLANAR, C_FITRES, C_SIG_G, C_SIG_B, C_SIG_M, C_CELLCAP,
- C_NBANDS, C_NSECT, C_CONV_G, C_CONV_B, C_CONV_RES, C_CONV_COV, C_TAU, C_MAXGAP, C_G0, C_B0, C_MATRIX, C_CSIG_G, C_CSIG_B, C_EIGGAP, C_Q_OFF, C_PARAM_DT, C_SPHERE_N, C_SPHERE_SG, C_SPHERE_SB, C_SPHERE_GAP) = range(42)
-CFG_SIZE = 42
+ C_NBANDS, C_NSECT, C_CONV_G, C_CONV_B, C_CONV_RES, C_CONV_COV, C_TAU, C_MAXGAP, C_G0, C_B0, C_MATRIX, C_CSIG_G, C_CSIG_B, C_EIGGAP, C_Q_OFF, C_PARAM_DT, C_SPHERE_N, C_SPHERE_SG, C_SPHERE_SB, C_SPHERE_GAP, C_NOVELTY_RAD, C_GRATIO, C_FMIN, C_FMAX) = range(46)
+CFG_SIZE = 46
 
 #: Scale of the coarse fit's coordinates (uT; conditioning only).
 COARSE_SCALE_UT = 50.0
@@ -365,15 +368,90 @@ def planarity(sx, sxx, npts):
 
 
 @njit(cache=True)
-def _coarse_step(M0, M1, M2, x, P, st, cfg, pi, pj, bn, sx, sxx, seen, full, nb, ns):
+def _integrate_rotation(st, w0, w1, w2, dt):
+    """Q_ROT <- Q_ROT * exp(w dt / 2): the sensor's rotation since the first sample, from the gyro
+    alone, so excitation is measured from what the sensor did, never from the estimate."""
+    a0, a1, a2, a3 = st[Q_ROT], st[Q_ROT + 1], st[Q_ROT + 2], st[Q_ROT + 3]
+    h0, h1, h2 = 0.5 * w0 * dt, 0.5 * w1 * dt, 0.5 * w2 * dt
+    hn = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
+    c = math.cos(hn)
+    sc = math.sin(hn) / hn if hn > 1e-12 else 1.0
+    b0, b1, b2, b3 = c, sc * h0, sc * h1, sc * h2
+    q0 = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3
+    q1 = a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2
+    q2 = a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1
+    q3 = a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0
+    qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    st[Q_ROT], st[Q_ROT + 1], st[Q_ROT + 2], st[Q_ROT + 3] = q0 / qn, q1 / qn, q2 / qn, q3 / qn
+
+
+@njit(cache=True)
+def _rotated_since_point(st):
+    """Angle (rad) between the sensor's attitude now and at the last coarse point."""
+    d = 0.0
+    for r in range(4):
+        d += st[Q_ROT + r] * st[Q_PT + r]
+    return 2.0 * math.acos(min(1.0, abs(d)))
+
+
+@njit(cache=True)
+def _degenerate(x, ia, pi, pj, cfg):
+    """A solution at a bound, with a gain outside the geomagnetic range, or with implausibly unequal
+    gains is degenerate (never reported)."""
+    gmin = math.inf
+    gmax = 0.0
+    for q in range(pi.shape[0]):
+        if pi[q] == pj[q]:
+            g = x[ia + q]
+            if g <= cfg[C_GMIN] * (1.0 + 1e-9) or g >= cfg[C_GMAX] * (1.0 - 1e-9):
+                return True
+            if g < cfg[C_FMIN] or g > cfg[C_FMAX]:
+                return True
+            gmin = min(gmin, g)
+            gmax = max(gmax, g)
+    iB = ia + pi.shape[0]
+    for r in range(3):
+        if abs(x[iB + r]) >= cfg[C_BMAX] * (1.0 - 1e-9):
+            return True
+    return gmax > cfg[C_GRATIO] * gmin
+
+
+@njit(cache=True)
+def _restart(x, P, st, cfg, pi, pj, cell_t):
+    """Back to the coarse stage from the arbitrary constants; the coarse points are kept."""
+    k = pi.shape[0]
+    n = x.shape[0]
+    ia, iB = 3, 3 + k
+    for q in range(k):
+        x[ia + q] = cfg[C_G0] if pi[q] == pj[q] else 0.0
+    for r in range(3):
+        x[iB + r] = cfg[C_B0]
+    for r in range(ia, iB + 3):
+        for c2 in range(n):
+            P[r, c2] = 0.0
+            P[c2, r] = 0.0
+    cell_t[:] = 0.0
+    st[STAGE] = S_COARSE
+    st[CONVERGED] = 0.0
+    st[COARSE_STABLE] = 0.0
+    st[N_RESTARTS] += 1.0
+
+
+@njit(cache=True)
+def _coarse_step(M0, M1, M2, x, P, st, cfg, pi, pj, bn, sx, sxx, full):
     """Add a novel raw point to the coarse fit; every ``coarse_every`` points try it, and on
-    success write its A, B and covariance into (x, P) (cross-covariances to them zeroed)."""
+    success write its A, B and covariance into (x, P) (cross-covariances to them zeroed).
+    A point is novel when the gyro says the sensor turned by ``novelty_deg`` since the last one
+    and the field moved by ``novelty_uT``: noise at rest adds no points."""
     if st[NB_ACC] == 0.0:
         st[C0], st[C0 + 1], st[C0 + 2] = M0, M1, M2
     d0, d1, d2 = M0 - st[LAST_M], M1 - st[LAST_M + 1], M2 - st[LAST_M + 2]
-    if not (st[NB_ACC] == 0.0 or d0 * d0 + d1 * d1 + d2 * d2 >= cfg[C_NOVELTY] ** 2):
+    if not (st[NB_ACC] == 0.0 or (d0 * d0 + d1 * d1 + d2 * d2 >= cfg[C_NOVELTY] ** 2
+                                  and _rotated_since_point(st) >= cfg[C_NOVELTY_RAD])):
         return False
     st[LAST_M], st[LAST_M + 1], st[LAST_M + 2] = M0, M1, M2
+    for r in range(4):
+        st[Q_PT + r] = st[Q_ROT + r]
     d = _design_row(M0, M1, M2, st[C0:C0 + 3], full)
     bn += np.outer(d, d)
     rr = np.array([M0 - st[C0], M1 - st[C0 + 1], M2 - st[C0 + 2]])
@@ -381,11 +459,6 @@ def _coarse_step(M0, M1, M2, x, P, st, cfg, pi, pj, bn, sx, sxx, seen, full, nb,
     sxx += np.outer(rr, rr)
     st[NB_ACC] += 1.0
     st[NB_SINCE] += 1.0
-    if st[NB_ACC] > 10 and st[STAGE] == S_COARSE:
-        mu = sx / st[NB_ACC]
-        c = cell_index(rr[0] - mu[0], rr[1] - mu[1], rr[2] - mu[2], nb, ns)
-        if c >= 0:
-            seen[c] = 1.0
     if not (st[NB_ACC] >= cfg[C_MINPTS] and st[NB_SINCE] >= cfg[C_EVERY]):
         return False
     st[NB_SINCE] = 0.0
@@ -482,6 +555,7 @@ def run(t_s, gyro_dps, mag_uT, out, x, P, st, cfg, pi, pj, bn, sx, sxx, cell_t, 
             continue
         st[N_SAMPLES] += 1.0
         if st[HAVE_T] == 0.0:
+            st[Q_ROT] = st[Q_PT] = 1.0
             dt = 0.0
             st[W_PREV], st[W_PREV + 1], st[W_PREV + 2] = g0, g1, g2
             st[HAVE_T] = 1.0
@@ -496,11 +570,13 @@ def run(t_s, gyro_dps, mag_uT, out, x, P, st, cfg, pi, pj, bn, sx, sxx, cell_t, 
         st[T_PREV] = t
         st[W_PREV], st[W_PREV + 1], st[W_PREV + 2] = g0, g1, g2
         st[ROT_ANGLE] += math.sqrt(w0 * w0 + w1 * w1 + w2 * w2) * dt
+        # excitation from the gyro alone (coarse-point novelty)
+        _integrate_rotation(st, w0 - x[ib], w1 - x[ib + 1], w2 - x[ib + 2], dt)
         stage = int(st[STAGE])
 
         # --- coarse fit: runs until convergence; each valid solution (re)seeds G, B -------------
         if st[CONVERGED] == 0.0:
-            if _coarse_step(M0, M1, M2, x, P, st, cfg, pi, pj, bn, sx, sxx, seen, full, nb, ns):
+            if _coarse_step(M0, M1, M2, x, P, st, cfg, pi, pj, bn, sx, sxx, full):
                 if stage == S_COARSE:
                     stage = S_EKF_WAIT_M
                     st[STAGE] = S_EKF_WAIT_M
@@ -585,7 +661,9 @@ def run(t_s, gyro_dps, mag_uT, out, x, P, st, cfg, pi, pj, bn, sx, sxx, cell_t, 
         else:
             st[WAS_REJ] = 0.0
             st[REJ_RUN] = 0.0
-            c = cell_index(u0, u1, u2, nb, ns)
+            # coverage: the raw field's direction about the estimated centre (never the corrected
+            # field, whose noise a collapsing gain would inflate until it covers the sphere)
+            c = cell_index(e0, e1, e2, nb, ns)
             keep = keep_m
             if c >= 0:
                 seen[c] = 1.0
@@ -641,6 +719,10 @@ def run(t_s, gyro_dps, mag_uT, out, x, P, st, cfg, pi, pj, bn, sx, sxx, cell_t, 
                 for c2 in range(n):
                     P[r, c2] = Ps[r, c2]
             nm = math.sqrt(x[0] ** 2 + x[1] ** 2 + x[2] ** 2)
+        if _degenerate(x, ia, pi, pj, cfg):
+            _restart(x, P, st, cfg, pi, pj, cell_t)
+            out[i, 0], out[i, 1], out[i, 2] = x[0] / nm, x[1] / nm, x[2] / nm
+            continue
         # convergence
         if st[CONVERGED] == 0.0:
             okc = math.sqrt(st[EMA_R2]) <= cfg[C_CONV_RES] and st[R2_N] > 1

@@ -74,3 +74,34 @@ def apply_calibration(res: CalibrationResult, mag_uT: np.ndarray, normalize: boo
         n = np.linalg.norm(m, axis=1, keepdims=True)
         m = m / np.where(n > 0, n, 1.0)
     return m
+
+
+def no_correction(mag_uT: np.ndarray, **kw) -> CalibrationResult:
+    """The calibration that changes nothing: every gain the raw field's mean norm and a zero offset,
+    so ``matrix @ (M - offset)`` is the raw direction at its usual scale (|m| about 1)."""
+    M = np.asarray(mag_uT, dtype=np.float64).reshape(-1, 3)
+    n = np.linalg.norm(M, axis=1)
+    n = n[np.isfinite(n) & (n > 0)]
+    g = float(np.mean(n)) if len(n) else 1.0
+    return from_diag(np.full(3, g), np.zeros(3), **kw)
+
+
+def safe_to_apply(res: CalibrationResult, mag_uT: np.ndarray, prior: CalibrationResult | None = None) -> CalibrationResult:
+    """What a calibration file may hold: ``res`` when it converged; otherwise the last safe
+    parameters (the prior if one was given, else ``no_correction``), still ``converged: false``
+    with the reason, and the unconverged estimate kept under ``extra["unconverged_estimate"]``
+    for diagnosis only."""
+    if res.converged:
+        return res
+    base = prior if prior is not None else no_correction(mag_uT)
+    extra = dict(res.extra)
+    extra["unconverged_estimate"] = {"gain": [float(v) for v in res.gain], "offset": [float(v) for v in res.offset],
+                                     "matrix": [[float(v) for v in r] for r in np.asarray(res.matrix)]}
+    keep = {k: getattr(res, k) for k in ("residual_norm_rms", "coverage", "reason", "method", "t_s", "n_samples",
+                                         "n_rejected", "gyro_bias_dps")}
+    safe = CalibrationResult(gain=base.gain.copy(), offset=base.offset.copy(), matrix=np.asarray(base.matrix).copy(),
+                             converged=False, converged_at_s=None, cov=None if base.cov is None else base.cov.copy(),
+                             field_norm_uT=base.field_norm_uT, model=base.model, extra=extra, **keep)
+    safe.reason = (res.reason or "not converged") + ("; the file holds the prior" if prior is not None
+                                                     else "; the file holds no correction (the raw field)")
+    return safe

@@ -57,11 +57,23 @@ class CalibratorSettings:
     gain_max_uT: float = 500.0
     #: largest allowed |B| per axis (uT). Default 2000 uT.
     offset_max_uT: float = 2000.0
+    #: largest ratio of the largest to the smallest gain (unitless): beyond it, or with any state at
+    #: its bound, the solution is degenerate and the calibrator restarts. Default 3 (a collapsing gain
+    #: runs far past it; a strong real soft iron stays below 2).
+    gain_ratio_max: float = 3.0
+    #: plausible gain range (uT): the geomagnetic field is 22-67 uT at the surface, and a building
+    #: bends it by tens of percent, so a gain outside this range is a degenerate fit (for example the
+    #: offset pulled into a small cluster of samples). Defaults 15 uT / 100 uT.
+    field_min_uT: float = 15.0
+    field_max_uT: float = 100.0
     #: largest allowed |gyro bias| per axis (deg/s). Default 10 deg/s.
     gyro_bias_max_dps: float = 10.0
     # --- coarse fit (online algebraic ellipsoid; each valid solution re-seeds G, B until converged) --
     #: a sample enters the coarse fit when the raw field moved this much since the last one (uT). Default 1.5 uT.
     novelty_uT: float = 1.5
+    #: ... and the gyro says the sensor turned by this much since the last point (deg), so that
+    #: noise at rest, translation or vibration adds no points. Default 1.5 deg.
+    novelty_deg: float = 1.5
     #: points needed before the coarse fit is tried (count). Default 60.
     coarse_min_points: int = 60
     #: the coarse fit is re-tried every this many new points (count). Default 20.

@@ -8,6 +8,10 @@ File layout (``FORMAT``, ``VERSION`` = 1)::
                           "n_rejected": int, "gyro_bias_dps": [3] | null}}}
 
 The ``--json`` output is the same ``sensors`` mapping restricted to the issue's fields.
+
+A file is always safe to apply: an unconverged sensor holds the prior or no correction, with
+"converged": false and the reason (``calib.result.safe_to_apply``); the estimate it did not trust
+sits under "unconverged_estimate", which nothing applies.
 """
 from __future__ import annotations
 
@@ -44,6 +48,9 @@ def to_json_dict(res: CalibrationResult, full: bool = False) -> dict:
         "coverage": float(res.coverage),
         "reason": res.reason,
     }
+    est = res.extra.get("unconverged_estimate") if res.extra else None
+    if est is not None:
+        d["unconverged_estimate"] = est  # diagnostic only: never applied
     if full:
         d.update(
             model=res.model,
@@ -92,6 +99,20 @@ def save_calibration(path, results: dict[int, CalibrationResult]) -> None:
     doc = {"format": FORMAT, "version": VERSION,
            "sensors": {str(int(k)): to_json_dict(v, full=True) for k, v in sorted(results.items())}}
     Path(path).write_text(json.dumps(doc, indent=2) + "\n")
+
+
+def load_for_use(path, warn) -> dict[int, CalibrationResult]:
+    """A calibration file to apply (``process``/``live``/``replay --calibration``): an entry that did
+    not converge is replaced by no correction (the raw field), and ``warn`` gets one line for it."""
+    from .result import from_diag
+
+    cals = load_calibration(path)
+    for sid, r in sorted(cals.items()):
+        if not r.converged:
+            why = f" ({r.reason})" if r.reason else ""
+            warn(f"{path}: the calibration of sensor {sid} did not converge{why}; using the raw field")
+            cals[sid] = from_diag(np.ones(3), np.zeros(3), method="none", reason="calibration file entry not converged")
+    return cals
 
 
 def load_calibration(path) -> dict[int, CalibrationResult]:

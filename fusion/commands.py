@@ -167,10 +167,13 @@ def cmd_process(args: argparse.Namespace) -> int:
     """gyromag process INPUT --out DIR."""
     from acquire.importers import load
 
-    from calib import load_calibration, save_calibration
+    from acquire.samples import by_sensor
+    from calib import save_calibration
+    from calib.result import safe_to_apply
+    from calib.storage import load_for_use
 
     t0 = time.perf_counter()
-    cal = load_calibration(args.calibration) if args.calibration else None
+    cal = load_for_use(args.calibration, lambda line: sys.stderr.write(f"gyromag: {line}\n")) if args.calibration else None
     rec = load(args.input)
     s = rec.samples
     if len(s) == 0:
@@ -198,7 +201,9 @@ def cmd_process(args: argparse.Namespace) -> int:
     bar.close()
     try:
         csv_job.result()
-        save_calibration(os.path.join(args.out, "calibration.json"), cals)
+        per = by_sensor(s)
+        save_calibration(os.path.join(args.out, "calibration.json"),
+                         {sid: safe_to_apply(r, per[sid]["mag_uT"]) for sid, r in cals.items()})
         for sid, (t, q) in orient.items():
             qr = np.round(q, QUAT_DECIMALS)
             _write_rows(os.path.join(args.out, f"orientation_{sid}.csv"), "device_time_s,qw,qx,qy,qz",

@@ -93,15 +93,22 @@ class Settings:
     """tau of the accelerometer low-pass in an inertial frame [eq. A0], whose output the gravity
     update uses: linear acceleration averages out, gravity does not (s; 0 = raw samples); default 3
     (VQF's tau_acc)."""
-    mag_noise_sqrt_s: float = 0.003
-    """sigma_m, noise density of the normalised field direction (sqrt(s); R_m = sigma^2/dt); default 0.003."""
+    mag_noise_sqrt_s: float = 0.006
+    """sigma_m, noise density of the normalised field direction (sqrt(s); R_m = sigma^2/dt); with the
+    gyro noise this sets the heading's time constant, about 15 s; default 0.006 (chosen across the
+    BROAD dev categories, benchmarks/broad.py --loo)."""
     mag_norm_gain_sqrt_s: float = 0.3
     """k_mn, R_m inflation per relative departure of |m| from its reference (sqrt(s)); default 0.3."""
     mag_dip_gain_sqrt_s: float = 0.3
     """k_md, R_m inflation per rad of dip departure (sqrt(s)); default 0.3."""
-    mag_rate_gain_s_sqrt_s: float = 1.0
-    """k_mw, R_m inflation per rad/s of |w| (s*sqrt(s)); default 1 (in effect: little field in fast
-    motion, which hides an unknown magnetometer latency; with ``mag_delay_s`` known, ~0.01)."""
+    mag_rate_gain_s_sqrt_s: float = 0.02
+    """k_mw, R_m inflation per rad/s of |w| (s*sqrt(s)): what is left of the field's timing error once
+    its latency is compensated (the Processor learns it online, calib.latency), and of a field
+    not yet calibrated during fast motion; default 0.02 (0.01 is 0.1-0.3 deg better on BROAD's
+    tapping and magnet trials, 0.03 on its rotation trials, but both cost experiment 2's walking
+    knee with a poorly calibrated field; docs/fusion.md). (1.0
+    switches the field off in fast motion, which hides an unknown latency but lets the heading
+    drift through long motion.)"""
     mag_reject_norm: float = 0.15
     """reject a magnetometer sample when | |m|/ref - 1 | exceeds this (unitless); default 0.15."""
     mag_reject_dip_deg: float = 10.0
@@ -112,7 +119,9 @@ class Settings:
     with the orientation; default 0."""
     mag_bias_coupling: bool = False
     """let the heading update correct the gyro bias (False: a miscalibrated or disturbed field can
-    only move the heading, never the bias and through it roll/pitch); default False."""
+    only move the heading, never the bias and through it roll/pitch); default False (True gains
+    under 0.1 deg on BROAD but lets an uncalibrated field tilt a walking leg: exp2's knee error rose
+    from 1.2 to 2.2 deg)."""
     mag_gate_chi2: float = 16.0
     """innovation gate on the heading, y^2/S (unitless); default 16."""
     mag_recovery_s: float = 20.0
@@ -315,11 +324,12 @@ def _apply(q, b, dx):
 
 
 @register_jitable
-def _run(q, b, P, aux, acc_g, gyro_dps, mag, dt_s, p, q_out, b_out, flags_out):
+def _run(q, b, P, aux, acc_g, gyro_dps, mag, dt_s, mag_delay_s, p, q_out, b_out, flags_out):
     """Filter n samples in place (q, b, P, aux carry the state between calls).
 
     acc_g (n,3) g; gyro_dps (n,3) deg/s; mag (n,3) calibrated field in any unit (NaN row = no
-    magnetometer sample); dt_s (n,) step before each sample (s); p = Settings.to_array().
+    magnetometer sample); dt_s (n,) step before each sample (s); mag_delay_s (n,) the field's
+    latency behind the gyro at each sample (s) [eq. M0]; p = Settings.to_array().
     """
     n = acc_g.shape[0]
     for i in range(n):
@@ -427,8 +437,8 @@ def _run(q, b, P, aux, acc_g, gyro_dps, mag, dt_s, p, q_out, b_out, flags_out):
 
         # ---- heading update [eq. M1, M2] ----
         if has_m:
-            if p[_MDLY] > 0.0:
-                m = _mv(_qmat(_qexp(w * p[_MDLY])).T, m)  # latency: the field as it is now [eq. M0]
+            if mag_delay_s[i] > 0.0:
+                m = _mv(_qmat(_qexp(w * mag_delay_s[i])).T, m)  # latency: the field as it is now [eq. M0]
             mn = np.sqrt(np.sum(m * m))
             mw = _mv(Rm, m) / mn
             dip = np.arcsin(min(1.0, max(-1.0, mw[2])))
@@ -503,6 +513,13 @@ def initial_state(settings: Settings) -> dict:
     return {"q": np.array([1.0, 0.0, 0.0, 0.0]), "b": np.zeros(3), "P": P, "aux": np.zeros(_AUX_N)}
 
 
+def _per_sample(v, n):
+    """A scalar or (n,) float array as a contiguous (n,) float64 array."""
+    if not (isinstance(v, np.ndarray) and v.shape == (n,) and v.dtype == np.float64):
+        v = np.broadcast_to(np.asarray(v, dtype=np.float64), (n,))
+    return np.ascontiguousarray(v)
+
+
 def _prep(acc_g, gyro_dps, mag, dt_s):
     acc_g = np.ascontiguousarray(acc_g, dtype=np.float64)
     gyro_dps = np.ascontiguousarray(gyro_dps, dtype=np.float64)
@@ -510,10 +527,7 @@ def _prep(acc_g, gyro_dps, mag, dt_s):
     if mag is None:
         mag = np.full((n, 3), np.nan)
     mag = np.ascontiguousarray(mag, dtype=np.float64)
-    if not (isinstance(dt_s, np.ndarray) and dt_s.shape == (n,) and dt_s.dtype == np.float64):
-        dt_s = np.broadcast_to(np.asarray(dt_s, dtype=np.float64), (n,))
-    dt_s = np.ascontiguousarray(dt_s)
-    return acc_g, gyro_dps, mag, dt_s, n
+    return acc_g, gyro_dps, mag, _per_sample(dt_s, n), n
 
 
 class OrientationFilter:
@@ -526,18 +540,21 @@ class OrientationFilter:
         self.state = initial_state(self.settings)
         self._run = _run if reference else _run_nb
 
-    def update(self, acc_g, gyro_dps, mag=None, dt_s=0.01):
+    def update(self, acc_g, gyro_dps, mag=None, dt_s=0.01, mag_delay_s=None):
         """Filter a batch. Returns (q_world_sensor (n,4) wxyz, gyro_bias_dps (n,3), flags (n,) uint8).
 
         mag: calibrated field (n,3) (any unit; direction and relative norm are used) or None
         (6-axis); NaN rows mean no field sample. dt_s: scalar or (n,) time step before each sample.
+        mag_delay_s: scalar or (n,) field latency behind the gyro (s); default the settings'
+        ``mag_delay_s`` (the Processor passes the one learnt online, calib.latency).
         """
         acc_g, gyro_dps, mag, dt_s, n = _prep(acc_g, gyro_dps, mag, dt_s)
+        dly = _per_sample(self.settings.mag_delay_s if mag_delay_s is None else mag_delay_s, n)
         q_out = np.empty((n, 4))
         b_out = np.empty((n, 3))
         f_out = np.zeros(n, dtype=np.int64)
         s = self.state
-        self._run(s["q"], s["b"], s["P"], s["aux"], acc_g, gyro_dps, mag, dt_s, self._p, q_out, b_out, f_out)
+        self._run(s["q"], s["b"], s["P"], s["aux"], acc_g, gyro_dps, mag, dt_s, dly, self._p, q_out, b_out, f_out)
         return q_out, b_out / D2R, f_out.astype(np.uint8)
 
 

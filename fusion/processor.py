@@ -32,6 +32,9 @@ import numpy as np
 from acquire.samples import by_sensor
 
 from . import clock, knee, segment
+from calib.latency import LatencyEstimator
+from calib.production import ProductionCalibrator
+
 from .orientation import FLAG_MAG_DISTURBED, OrientationFilter, Settings
 
 
@@ -83,10 +86,11 @@ class ProcessorSettings:
     disturbance_event_s: float = 1.0
     """report a magnetic disturbance once the field has been rejected this long (s); default 1."""
     mag_latency_s: float = 0.0
-    """how far the magnetometer sample lags the gyro sample of the same frame, a property of the
-    device (s); default 0 (the synthetic device). When set, the calibrator gets the gyro delayed by
-    the nearest whole number of samples, and the orientation filter's ``mag_delay_s`` is set to it
-    (unless that is set itself). See fusion/profiles.py for measured devices."""
+    """how far the magnetometer sample lags the gyro sample of the same frame, assumed until the
+    data show it (s); default 0. The lag is learnt online from the motion (calib.latency); once
+    seen, the learnt one is used. The calibrator gets the gyro delayed by the lag in whole samples,
+    and the orientation filter carries the field forward over it (its ``mag_delay_s``, when set,
+    overrides both). See fusion/profiles.py for measured devices."""
 
 
 @dataclass
@@ -116,11 +120,11 @@ class Output:
     events: list = field(default_factory=list)
 
 
-def _make_calibrator(fs_hz: float):
+def _make_calibrator(fs_hz: float, default_lag_samples: int = 0):
     """calib's production calibrator (``make_calibrator("ekf")``)."""
     from calib import make_calibrator
 
-    return make_calibrator("ekf", fs_hz=fs_hz, prior=None)
+    return make_calibrator("ekf", fs_hz=fs_hz, prior=None, default_lag_samples=default_lag_samples)
 
 
 def apply_calibration(res, mag_uT, normalize=False):
@@ -136,37 +140,26 @@ class _Sensor:
         self.sid, self.fs, self.ps = sid, fs_hz, ps
         self.fixed_cal = calibration
         self.cal = None
+        # the magnetometer's lag behind the gyro: learnt online (calib.latency), one estimate for
+        # the calibrator's gyro pairing and the filter's field carry-forward; until it is seen,
+        # the device profile's value (ProcessorSettings.mag_latency_s, default 0)
+        self.latency = LatencyEstimator()
+        self.default_lag = min(self.latency.settings.max_lag, int(round(ps.mag_latency_s * fs_hz)))
         if calibration is None:
-            self.cal = factory(sid, fs_hz) if factory else _make_calibrator(fs_hz)
+            self.cal = factory(sid, fs_hz) if factory else _make_calibrator(fs_hz, self.default_lag)
         self.chunk = max(1, int(round(ps.calib_chunk_s * fs_hz)))
         self.n_cal = 0
         self.cal_params = None  # converged calibration in force for the current chunk
         self.last_res = None  # the calibrator's result at the last chunk boundary (SensorOutput.calib)
         self.pending_reopen = False
-        st = ps.orientation
-        if ps.mag_latency_s > 0 and st.mag_delay_s == 0:
-            st = replace(st, mag_delay_s=ps.mag_latency_s)
-        self.filt = OrientationFilter(st)
-        self.gyro_lag_n = int(round(ps.mag_latency_s * fs_hz))
-        self.gyro_hist = None  # the last gyro_lag_n gyro samples (calibrator input delay line)
+        self.filt = OrientationFilter(ps.orientation)
         self.last_t = None
         self.n = 0
         self.refit_n = max(1, int(round(ps.clock_refit_s * fs_hz)))
         self.minima: dict[int, tuple[float, float]] = {}
         self.fit = None  # None until the first sample
         self.rej_s = 0.0
-
-    def _delayed_gyro(self, gyro: np.ndarray) -> np.ndarray:
-        """The gyro delayed by ``gyro_lag_n`` samples, so each field sample meets the gyro sample it
-        was measured with (the first sample is repeated at the start); batch-split invariant."""
-        n = self.gyro_lag_n
-        if n == 0 or len(gyro) == 0:
-            return gyro
-        if self.gyro_hist is None:
-            self.gyro_hist = np.repeat(gyro[:1], n, axis=0)
-        gg = np.concatenate([self.gyro_hist, gyro])
-        self.gyro_hist = gg[len(gg) - n:]
-        return gg[: len(gyro)]
+        self.lag_event = False
 
     def calib_result(self):
         return self.fixed_cal if self.cal is None else self.cal.result()
@@ -201,7 +194,7 @@ class _Sensor:
                 self.fit = clock.fit_minima(v[:, 0], v[:, 1])
         return out
 
-    def _online_field(self, t, gyro, mag, events):
+    def _online_field(self, t, gyro, mag, lag, events):
         """Run the calibrator in fixed chunks of ``calib_chunk_s`` (counted in this sensor's samples,
         so the boundaries do not depend on the batches). Each chunk's field is corrected with the
         parameters at the end of the previous chunk once they have converged (the raw field
@@ -217,7 +210,10 @@ class _Sensor:
                 out[i:k] = mag[i:k]  # first heading (and, by default, the heading until convergence)
             else:
                 out[i:k] = np.nan
-            self.cal.update(t[i:k], gyro[i:k], mag[i:k])
+            if isinstance(self.cal, ProductionCalibrator):
+                self.cal.update(t[i:k], gyro[i:k], mag[i:k], lag_samples=lag[i:k])
+            else:
+                self.cal.update(t[i:k], gyro[i:k], mag[i:k])
             self.n_cal += k - i
             if self.n_cal % self.chunk == 0:
                 res = self.last_res = self.cal.result()
@@ -234,8 +230,13 @@ class _Sensor:
         t = s["device_time_s"].astype(np.float64)
         mag = s["mag_uT"].astype(np.float64)
         gyro = s["gyro_dps"].astype(np.float64)
+        lag = self.latency.update(t, gyro, mag)
+        if self.latency.seen and not self.lag_event:
+            self.lag_event = True
+            events.append(f"sensor {self.sid}: magnetometer latency {self.latency.lag_samples:.1f} samples "
+                          f"({1e3 * self.latency.lag_samples / self.fs:.1f} ms) behind the gyro, learnt from the motion")
         if self.cal is not None:
-            m_used, reopen = self._online_field(t, self._delayed_gyro(gyro), mag, events)
+            m_used, reopen = self._online_field(t, gyro, mag, lag, events)
             # the snapshot taken at the last chunk boundary (a fresh result() every live batch
             # cost ~1.5 % CPU at 2 x 1 kHz); a fresh one before the first boundary
             res = self.last_res if self.last_res is not None else self.cal.result()
@@ -249,13 +250,15 @@ class _Sensor:
         if self.pending_reopen:
             reopen = [0] + reopen
             self.pending_reopen = False
+        delay_s = np.where(lag >= 0, lag, self.default_lag) / self.fs if self.ps.orientation.mag_delay_s == 0 \
+            else np.full(len(t), self.ps.orientation.mag_delay_s)
         parts = []
         cuts = [0] + [r for r in reopen if 0 < r < len(t)] + [len(t)]
         for j, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
             if j > 0 or (reopen and reopen[0] == 0):
                 self.filt.reopen_heading(self.ps.heading_reopen_sigma_deg)
             if b > a:
-                parts.append(self.filt.update(s["acc_g"][a:b], gyro[a:b], m_used[a:b], dt[a:b]))
+                parts.append(self.filt.update(s["acc_g"][a:b], gyro[a:b], m_used[a:b], dt[a:b], delay_s[a:b]))
         if reopen and reopen[-1] == len(t):
             self.pending_reopen = True
         if len(parts) == 1:

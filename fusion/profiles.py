@@ -8,10 +8,10 @@ SS-WS1792-class sensors), for which nothing is known beyond the defaults.
 - ``default``: ProcessorSettings() as documented.
 - ``myon-aktos-t``: the IMU of the BROAD benchmark (285.7 Hz). Its magnetometer sample lags its
   gyro by 10.5 ms (3 samples), measured on BROAD trials 02, 07 and 30 alike: the world-frame field
-  is tightest when read 4 samples behind the optical truth, the gyro 1 sample behind it. With the
-  latency compensated, the field is also trusted during fast motion (mag rate gain 0.01 s^0.5,
-  field noise 0.03 s^0.5), since the default rate inflation (1.0) is there to hide an unknown
-  latency. Derivation: benchmarks/broad.py's docstring.
+  is tightest when read 4 samples behind the optical truth, the gyro 1 sample behind it. The
+  Processor learns this lag online from the motion (calib.latency finds 3.1-3.2 samples on every
+  dev trial that rotates enough); the profile only supplies it before the data have shown it, and
+  for recordings that never do (little rotation, constant-rate turns).
 """
 from __future__ import annotations
 
@@ -23,8 +23,7 @@ from .processor import ProcessorSettings
 
 PROFILES = {
     "default": {},
-    "myon-aktos-t": {"mag_latency_s": 0.0105,
-                     "orientation": {"mag_rate_gain_s_sqrt_s": 0.01, "mag_noise_sqrt_s": 0.03}},
+    "myon-aktos-t": {"mag_latency_s": 0.0105},
 }
 
 

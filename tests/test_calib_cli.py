@@ -53,3 +53,31 @@ def test_calibrate_errors_are_one_line(tmp_path):
     junk.write_bytes(b"\x00" * 1000)
     r = _run("calibrate", str(junk))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_unconverged_calibration_file_is_safe_to_apply(tmp_path):
+    """A sensor that never turned: the file holds no correction (converged false, the reason, the
+    estimate only as a diagnostic), and `process --calibration` says so in one line and uses the raw field."""
+    from types import SimpleNamespace
+
+    from calib import apply_calibration
+
+    rng = np.random.default_rng(3)
+    n = 3000
+    mag = np.array([20.0, 5.0, -40.0]) + rng.normal(0, 0.4, (n, 3))
+    sim = SimpleNamespace(t_s=np.arange(n) / 100.0, gyro_dps=rng.normal(0, 0.1, (n, 3)), mag_uT=mag)
+    p = _bin(tmp_path, sim, sid=7)
+    out = tmp_path / "cal.json"
+    r = _run("calibrate", str(p), "--out", str(out), "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)["sensors"]["7"]
+    assert s["converged"] is False and s["reason"]
+    assert "rotat" in s["reason"] and "no correction" in s["reason"]
+    assert np.allclose(s["offset"], 0.0) and np.allclose(s["gain"], np.linalg.norm(mag, axis=1).mean(), rtol=1e-3)
+    res = load_calibration(out)[7]
+    m = apply_calibration(res, mag)
+    np.testing.assert_allclose(m, mag / np.linalg.norm(mag, axis=1, keepdims=True), atol=1e-12)  # the raw direction
+    r2 = _run("process", str(p), "--out", str(tmp_path / "proc"), "--calibration", str(out))
+    assert r2.returncode == 0, r2.stderr
+    lines = [ln for ln in r2.stderr.splitlines() if "did not converge" in ln]
+    assert len(lines) == 1 and "sensor 7" in lines[0] and "raw field" in lines[0]

@@ -99,13 +99,20 @@ def test_magnetometer_latency_profile_is_batch_independent_and_delays_the_calibr
     for sid in (1, 2):
         np.testing.assert_array_equal(a[2][sid], b[2][sid])
     # the delay line: the calibrator sees gyro sample i - n at sample i, whatever the batches
+    # (n the profile's lag until the data show one, then the learnt one, sample by sample)
     p = Processor(fs_hz=100.0, settings=ps)
-    sens = p._sensor(1)
-    n = sens.gyro_lag_n
+    cal = p._sensor(1).cal
+    n = cal.default_lag
+    assert n == 1  # 10.5 ms at 100 Hz
     g = np.arange(30.0)[:, None] * np.ones(3)
-    d = np.concatenate([sens._delayed_gyro(g[:7]), sens._delayed_gyro(g[7:])])
+    unknown = np.full(30, -1)
+    d = np.concatenate([cal._delayed_gyro(g[:7], unknown[:7]), cal._delayed_gyro(g[7:], unknown[7:])])
     np.testing.assert_array_equal(d[n:], g[:-n])
     np.testing.assert_array_equal(d[:n], np.repeat(g[:1], n, 0))
+    lag = np.r_[np.full(10, -1), np.full(20, 3)]
+    cal2 = Processor(fs_hz=100.0, settings=ps)._sensor(1).cal
+    d = np.concatenate([cal2._delayed_gyro(g[:12], lag[:12]), cal2._delayed_gyro(g[12:], lag[12:])])
+    np.testing.assert_array_equal(d[13:], g[10:27])
     with pytest.raises(UserError):
         settings_for("nope")
 

@@ -78,8 +78,10 @@ def test_six_axis_mode_keeps_tilt():
 
 
 def test_disturbed_field_cannot_tilt_roll_pitch():
-    """A field rotated 40 deg off (a magnet) may pull the heading, never roll/pitch."""
-    q, acc, gyro, mag = trajectory()
+    """A field rotated 40 deg off (a magnet) may pull the heading, never roll/pitch. The heading
+    recovers once the field is clean: within 35 s, about twice the heading time constant
+    (mag_noise_sqrt_s, ~15 s)."""
+    q, acc, gyro, mag = trajectory(n=6000)
     bad = mag.copy()
     bad[1000:2500] = quat.rotate(quat.from_axis_angle([1, 0, 0], np.radians(40)), mag[1000:2500])
     qe, _, _ = o.run(acc, gyro, bad, 1 / FS)

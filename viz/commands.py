@@ -53,11 +53,11 @@ def _register_live(sub) -> None:
 def _load_calibration(path: str | None):
     if not path:
         return None
-    from calib import load_calibration
+    from calib.storage import load_for_use
 
     if not os.path.exists(path):
         raise UserError(f"{path}: no such calibration file")
-    return load_calibration(path)
+    return load_for_use(path, lambda line: print(f"gyromag: {line}", file=sys.stderr))
 
 
 def _make_processor(calibration, sensor_ids, fs_hz=None):

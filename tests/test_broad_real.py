@@ -1,0 +1,86 @@
+"""The real BROAD dev recordings beside the repository (../shared/data/broad), with the defaults:
+the calibration never harms, an attached magnet is calibrated, the lag is learnt, and the
+orientation beats VQF's mean and stays within 0.3 deg of it in every category. Skipped where the data are absent."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+DIR = os.environ.get("BROAD_DIR", os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "broad"))
+pytestmark = pytest.mark.skipif(not os.path.isdir(DIR), reason="BROAD dev trials not found")
+
+#: trial -> (category, VQF online total RMSE on the same samples, deg; the data's README)
+TRIALS = {
+    "02_undisturbed_slow_rotation_B": ("rotation", 1.37),
+    "07_undisturbed_fast_rotation_B": ("rotation", 1.77),
+    "14_undisturbed_slow_translation_with_breaks_B": ("translation", 0.73),
+    "25_disturbed_tapping_B": ("disturbed", 1.61),
+    "30_disturbed_stationary_magnet_C": ("disturbed", 2.56),
+    "34_disturbed_attached_magnet_3cm": ("attached magnet", 3.34),
+}
+
+
+def _bench():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("broad_bench", os.path.join(os.path.dirname(__file__), "..", "benchmarks", "broad.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def trials():
+    from acquire.importers import load
+
+    return {n: (load(os.path.join(DIR, n + ".bin")).samples, np.load(os.path.join(DIR, n + "_truth.npz"))) for n in TRIALS}
+
+
+def test_calibrate_never_harms_and_calibrates_the_attached_magnet(trials):
+    from calib import apply_calibration
+    from calib.commands import calibrate_sensor
+    from calib.result import safe_to_apply
+
+    b = _bench()
+    for name, (s, tr) in trials.items():
+        M = s["mag_uT"].astype(np.float64)
+        res = safe_to_apply(calibrate_sensor("ekf", s["device_time_s"], s["gyro_dps"], M), M)
+        raw = b.field_spread_deg(M, tr["opt_quat_enu"], tr["movement"])
+        ours = b.field_spread_deg(apply_calibration(res, M), tr["opt_quat_enu"], tr["movement"])
+        assert np.all(np.abs(res.gain - res.gain.mean()) < 0.5 * res.gain.mean()), (name, res.gain)
+        if "attached" in name:
+            assert res.converged and ours < 0.8 * raw, (name, raw, ours)  # raw 11.6, affine limit 7.0
+        else:
+            assert ours <= raw + 0.5, (name, raw, ours, res.reason)
+        if not res.converged:
+            assert np.allclose(res.offset, 0) and np.allclose(res.gain, res.gain[0])  # no correction
+            assert "unconverged_estimate" in res.extra and res.reason
+
+
+def test_magnetometer_lag_is_learnt_where_the_motion_shows_it(trials):
+    from calib.latency import LatencyEstimator
+
+    for name, (s, _) in trials.items():
+        e = LatencyEstimator()
+        e.update(s["device_time_s"], s["gyro_dps"], s["mag_uT"])
+        if "translation" in name:
+            assert not e.seen, name  # too little rotation: said so, the default kept
+        else:
+            assert e.seen and abs(e.lag_samples - 3) <= 1, (name, e.lag_samples)
+
+
+def test_orientation_with_defaults_beats_vqf_and_holds_every_category(trials):
+    from fusion.commands import process_recording
+
+    b = _bench()
+    ours, vqf = {}, {}
+    for name, (s, tr) in trials.items():
+        orient, *_ = process_recording(s)
+        cat, v = TRIALS[name]
+        ours.setdefault(cat, []).append(b.score(orient[1][1], tr["opt_quat_enu"], tr["movement"])[0])
+        vqf.setdefault(cat, []).append(v)
+    for cat in ours:
+        assert np.mean(ours[cat]) <= np.mean(vqf[cat]) + 0.3, (cat, ours[cat], vqf[cat])  # the issue's bound
+    assert np.mean(sum(ours.values(), [])) < np.mean(sum(vqf.values(), []))

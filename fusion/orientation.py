@@ -33,6 +33,11 @@ noise covariance matrices based on sensor output", ROBOMECH J. 7:36; notation of
   R_m = (sigma_m^2 + (k_mn d|m|)^2 + (k_md d_dip)^2 + (k_mw |w|)^2) / (cos(dip)^2 dt), where d|m| and d_dip are the
   departures of |m| and of the dip angle from references learnt from accepted samples; skipped
   beyond ``mag_reject_norm`` / ``mag_reject_dip_deg`` and by an innovation gate. [eq. M2]
+- field consistency: c = EMA of min(d|m|, 0.5)^2 over the samples turning faster than
+  ``mag_consistency_rate_dps`` (tau ``mag_consistency_tau_s``); in eq. M2,
+  k_mw = k_mw0 + k_mc max(0, sqrt(c) - c_free). A field whose norm changes as the sensor turns is
+  not calibrated (or is disturbed, or carries a magnet), so it is kept out of fast motion; a
+  consistent one is trusted there, latency compensated. [eq. M3]
 - rest (low gyro and acc variation for ``rest_time_s``): zero-rate update z = w_m, h = b,
   H = [0, I], R = sigma_r^2 I.  [eq. B1]
 - every update: y = z - h, S = H P H^T + R, K = P H^T S^-1, x <- x (+) K y,
@@ -93,22 +98,19 @@ class Settings:
     """tau of the accelerometer low-pass in an inertial frame [eq. A0], whose output the gravity
     update uses: linear acceleration averages out, gravity does not (s; 0 = raw samples); default 3
     (VQF's tau_acc)."""
-    mag_noise_sqrt_s: float = 0.006
+    mag_noise_sqrt_s: float = 0.003
     """sigma_m, noise density of the normalised field direction (sqrt(s); R_m = sigma^2/dt); with the
-    gyro noise this sets the heading's time constant, about 15 s; default 0.006 (chosen across the
-    BROAD dev categories, benchmarks/broad.py --loo)."""
+    gyro noise this sets the heading's time constant, about 9 s; default 0.003."""
     mag_norm_gain_sqrt_s: float = 0.3
     """k_mn, R_m inflation per relative departure of |m| from its reference (sqrt(s)); default 0.3."""
     mag_dip_gain_sqrt_s: float = 0.3
     """k_md, R_m inflation per rad of dip departure (sqrt(s)); default 0.3."""
     mag_rate_gain_s_sqrt_s: float = 0.02
-    """k_mw, R_m inflation per rad/s of |w| (s*sqrt(s)): what is left of the field's timing error once
-    its latency is compensated (the Processor learns it online, calib.latency), and of a field
-    not yet calibrated during fast motion; default 0.02 (0.01 is 0.1-0.3 deg better on BROAD's
-    tapping and magnet trials, 0.03 on its rotation trials, but both cost experiment 2's walking
-    knee with a poorly calibrated field; docs/fusion.md). (1.0
-    switches the field off in fast motion, which hides an unknown latency but lets the heading
-    drift through long motion.)"""
+    """k_mw0, R_m inflation per rad/s of |w| (s*sqrt(s)) for a consistent field [eq. M2, M3]: what is
+    left of its timing error once the latency is compensated (the Processor learns it online,
+    calib.latency); default 0.02, chosen across the BROAD dev categories and experiment 2
+    (docs/fusion.md). (1.0, the old default, kept every field out of fast motion: it hid an
+    unknown latency but let the heading drift through long motion.)"""
     mag_reject_norm: float = 0.15
     """reject a magnetometer sample when | |m|/ref - 1 | exceeds this (unitless); default 0.15."""
     mag_reject_dip_deg: float = 10.0
@@ -143,6 +145,19 @@ class Settings:
     """initial std of roll/pitch (deg); default 3."""
     init_heading_sigma_deg: float = 5.0
     """initial std of heading (deg); default 5 (the first valid magnetometer sample sets it)."""
+    mag_consistency_tau_s: float = 10.0
+    """time constant of the field's consistency figure: the RMS of |m|'s departure from its
+    reference while the sensor turns [eq. M3] (s); default 10."""
+    mag_consistency_rate_dps: float = 30.0
+    """the consistency figure learns only while the sensor turns faster than this (deg/s); default 30."""
+    mag_consistency_free: float = 0.05
+    """consistency RMS (relative |m| departure) a usable field may show in motion, with no effect
+    below it (unitless); default 0.05 (BROAD's vendor-calibrated fields: 0.017-0.03, 0.14 with the
+    magnet attached and uncalibrated; an uncalibrated synthetic field: 0.08-0.3)."""
+    mag_consistency_gain_s_sqrt_s: float = 40.0
+    """k_mc, rate gain added per unit of consistency RMS above ``mag_consistency_free`` [eq. M3]: an
+    inconsistent field (uncalibrated, disturbed, a magnet) is kept out of fast motion, as
+    ``mag_rate_gain_s_sqrt_s`` = 1 did for every field (s*sqrt(s)); default 40."""
 
     def to_array(self) -> np.ndarray:
         """Pack into the float vector the compiled loop reads (order = field order)."""
@@ -152,12 +167,12 @@ class Settings:
 _P = {f.name: i for i, f in enumerate(fields(Settings))}
 (
     _GN, _GS, _BI, _BW, _AN, _ANG, _ARG, _AHP, _AREJ, _ALPT, _MN, _MNG, _MDG, _MRG, _MRN, _MRD, _MDLY, _MBIAS, _MCHI, _MREC, _MTAU,
-    _RG, _RA, _RT, _RTAU, _RN, _ITS, _IHS,
+    _RG, _RA, _RT, _RTAU, _RN, _ITS, _IHS, _MCT, _MCR, _MCF, _MCG,
 ) = range(len(_P))
 
 # auxiliary state vector layout
-_AUX_N = 17
-(_X_REST_T, _X_GLP, _X_ALP, _X_NREF, _X_DREF, _X_HINIT, _X_GATED_T, _X_INIT, _X_AIN) = (0, 1, 4, 7, 8, 9, 10, 11, 14)
+_AUX_N = 18
+(_X_REST_T, _X_GLP, _X_ALP, _X_NREF, _X_DREF, _X_HINIT, _X_GATED_T, _X_INIT, _X_AIN, _X_CONS) = (0, 1, 4, 7, 8, 9, 10, 11, 14, 17)
 
 
 # ---- small linear algebra: numpy in Python, loops in numba -----------------------------------
@@ -464,13 +479,16 @@ def _run(q, b, P, aux, acc_g, gyro_dps, mag, dt_s, mag_delay_s, p, q_out, b_out,
                     aux[_X_DREF] = dip
                 dn = abs(mn / aux[_X_NREF] - 1.0)
                 dd = abs(dip - aux[_X_DREF])
+                if wn > p[_MCR] * D2R:  # field consistency in motion [eq. M3]
+                    aux[_X_CONS] += min(1.0, dt / p[_MCT]) * (min(dn, 0.5) ** 2 - aux[_X_CONS])
+                k_mw = p[_MRG] + p[_MCG] * max(0.0, np.sqrt(aux[_X_CONS]) - p[_MCF])
                 ok = dn < p[_MRN] and dd < p[_MRD] * D2R and hh > 0.05
                 y0 = 0.0
                 rh = 1.0
                 s0 = 1.0
                 if ok:
                     y0 = np.arctan2(mw[0], mw[1])
-                    rh = (p[_MN] ** 2 + (p[_MNG] * dn) ** 2 + (p[_MDG] * dd) ** 2 + (p[_MRG] * wn) ** 2) / (hh * hh * dt)
+                    rh = (p[_MN] ** 2 + (p[_MNG] * dn) ** 2 + (p[_MDG] * dd) ** 2 + (k_mw * wn) ** 2) / (hh * hh * dt)
                     s0 = P[2, 2] + rh
                     if y0 * y0 / s0 > p[_MCHI] and aux[_X_GATED_T] < p[_MREC]:
                         ok = False
@@ -568,6 +586,7 @@ class OrientationFilter:
         self.state["aux"][_X_GATED_T] = 0.0
         if self.state["aux"][_X_HINIT] != 0.0:
             self.state["aux"][_X_NREF] = np.nan  # re-learn |m| and dip from the new calibration
+            self.state["aux"][_X_CONS] = self.settings.mag_consistency_free ** 2  # and its consistency
 
 
 def run(acc_g, gyro_dps, mag=None, dt_s=0.01, settings: Settings | None = None):

@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit
 
 from . import quat
-from .orientation import _qmul  # the filter's per-sample Hamilton product (numba register_jitable)
+from acquire.jitmath import qmul as _qmul  # the one per-sample Hamilton product (numba register_jitable)
 
 
 def relative(q_thigh: np.ndarray, q_shank: np.ndarray) -> np.ndarray:

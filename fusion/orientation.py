@@ -52,11 +52,14 @@ this size). tests/test_fusion_orientation.py checks that both agree.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
-from numba.extending import overload, register_jitable
+from numba.extending import register_jitable
+
+from acquire.jitmath import inv3, mm, mv, qexp, qfrom_mat, qmat, qmul
 
 D2R = np.pi / 180.0
 
@@ -159,122 +162,79 @@ class Settings:
     inconsistent field (uncalibrated, disturbed, a magnet) is kept out of fast motion, as
     ``mag_rate_gain_s_sqrt_s`` = 1 did for every field (s*sqrt(s)); default 40."""
 
-    def to_array(self) -> np.ndarray:
-        """Pack into the float vector the compiled loop reads (order = field order)."""
-        return np.array([float(v) for v in asdict(self).values()], dtype=np.float64)
+
+class Coefficients(NamedTuple):
+    """The settings in the units the loop uses, derived once (``coefficients``); names follow the
+    equations of the module docstring."""
+
+    sigma_g: float  # rad/sqrt(s) [eq. Q]
+    k_s: float  # sqrt(s) [eq. Q]
+    sigma_bw: float  # rad/s/sqrt(s) [eq. Q]
+    sigma_a: float  # g sqrt(s) [eq. A2]
+    k_n: float
+    k_w: float
+    k_h: float
+    acc_reject_g: float
+    acc_lp_tau_s: float  # [eq. A0]
+    sigma_m: float  # sqrt(s) [eq. M2]
+    k_mn: float
+    k_md: float
+    k_mw0: float  # [eq. M3]
+    mag_reject_norm: float
+    mag_reject_dip_rad: float
+    mag_bias_coupling: bool
+    mag_gate_chi2: float
+    mag_recovery_s: float
+    mag_ref_tau_s: float
+    rest_gyro_rad_s: float  # [eq. B1]
+    rest_acc_g: float
+    rest_time_s: float
+    rest_lp_tau_s: float
+    sigma_r: float  # rad/s
+    init_heading_sigma_rad: float
+    consistency_tau_s: float  # [eq. M3]
+    consistency_rate_rad_s: float
+    consistency_free: float
+    k_mc: float
 
 
-_P = {f.name: i for i, f in enumerate(fields(Settings))}
-(
-    _GN, _GS, _BI, _BW, _AN, _ANG, _ARG, _AHP, _AREJ, _ALPT, _MN, _MNG, _MDG, _MRG, _MRN, _MRD, _MDLY, _MBIAS, _MCHI, _MREC, _MTAU,
-    _RG, _RA, _RT, _RTAU, _RN, _ITS, _IHS, _MCT, _MCR, _MCF, _MCG,
-) = range(len(_P))
-
-# auxiliary state vector layout
-_AUX_N = 18
-(_X_REST_T, _X_GLP, _X_ALP, _X_NREF, _X_DREF, _X_HINIT, _X_GATED_T, _X_INIT, _X_AIN, _X_CONS) = (0, 1, 4, 7, 8, 9, 10, 11, 14, 17)
-
-
-# ---- small linear algebra: numpy in Python, loops in numba -----------------------------------
-def _mm(A, B):
-    return A @ B
-
-
-def _mv(A, v):
-    return A @ v
+def coefficients(s: Settings) -> Coefficients:
+    """Settings -> the loop's coefficients (degrees to radians; nothing else is derived)."""
+    return Coefficients(
+        sigma_g=s.gyro_noise_dps_sqrt_s * D2R, k_s=s.gyro_scale_error_sqrt_s, sigma_bw=s.bias_walk_dps_sqrt_s * D2R,
+        sigma_a=s.acc_noise_g_sqrt_s, k_n=s.acc_norm_gain_sqrt_s, k_w=s.acc_rate_gain_s_sqrt_s,
+        k_h=s.acc_hp_gain_sqrt_s, acc_reject_g=s.acc_reject_g, acc_lp_tau_s=s.acc_lp_tau_s,
+        sigma_m=s.mag_noise_sqrt_s, k_mn=s.mag_norm_gain_sqrt_s, k_md=s.mag_dip_gain_sqrt_s,
+        k_mw0=s.mag_rate_gain_s_sqrt_s, mag_reject_norm=s.mag_reject_norm, mag_reject_dip_rad=s.mag_reject_dip_deg * D2R,
+        mag_bias_coupling=bool(s.mag_bias_coupling), mag_gate_chi2=s.mag_gate_chi2, mag_recovery_s=s.mag_recovery_s,
+        mag_ref_tau_s=s.mag_ref_tau_s, rest_gyro_rad_s=s.rest_gyro_dps * D2R, rest_acc_g=s.rest_acc_g,
+        rest_time_s=s.rest_time_s, rest_lp_tau_s=s.rest_lp_tau_s, sigma_r=s.rest_noise_dps * D2R,
+        init_heading_sigma_rad=s.init_heading_sigma_deg * D2R, consistency_tau_s=s.mag_consistency_tau_s,
+        consistency_rate_rad_s=s.mag_consistency_rate_dps * D2R, consistency_free=s.mag_consistency_free,
+        k_mc=s.mag_consistency_gain_s_sqrt_s)
 
 
-@overload(_mm)
-def _mm_nb(A, B):
-    def impl(A, B):
-        n, k = A.shape
-        m = B.shape[1]
-        C = np.zeros((n, m))
-        for i in range(n):
-            for j in range(m):
-                s = 0.0
-                for t in range(k):
-                    s += A[i, t] * B[t, j]
-                C[i, j] = s
-        return C
-
-    return impl
-
-
-@overload(_mv)
-def _mv_nb(A, v):
-    def impl(A, v):
-        n, k = A.shape
-        out = np.zeros(n)
-        for i in range(n):
-            s = 0.0
-            for t in range(k):
-                s += A[i, t] * v[t]
-            out[i] = s
-        return out
-
-    return impl
-
-
-# ---- scalar quaternion pieces (shared by both executions) ------------------------------------
-@register_jitable
-def _qmul(a, b):
-    return np.array(
-        [
-            a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
-            a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
-            a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
-            a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0],
-        ]
-    )
-
-
-@register_jitable
-def _qexp(v):
-    """Rotation vector (rad) -> unit quaternion."""
-    a = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    if a < 1e-12:
-        q = np.array([1.0, 0.5 * v[0], 0.5 * v[1], 0.5 * v[2]])
-    else:
-        s = np.sin(0.5 * a) / a
-        q = np.array([np.cos(0.5 * a), s * v[0], s * v[1], s * v[2]])
-    return q / np.sqrt(np.sum(q * q))
-
-
-@register_jitable
-def _qmat(q):
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    R = np.empty((3, 3))
-    R[0, 0] = 1 - 2 * (y * y + z * z)
-    R[0, 1] = 2 * (x * y - w * z)
-    R[0, 2] = 2 * (x * z + w * y)
-    R[1, 0] = 2 * (x * y + w * z)
-    R[1, 1] = 1 - 2 * (x * x + z * z)
-    R[1, 2] = 2 * (y * z - w * x)
-    R[2, 0] = 2 * (x * z - w * y)
-    R[2, 1] = 2 * (y * z + w * x)
-    R[2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
-@register_jitable
-def _qfrom_mat(R):
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = 2.0 * np.sqrt(1.0 + tr)
-        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
-    else:
-        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
-    if q[0] < 0:
-        q = -q
-    return q / np.sqrt(np.sum(q * q))
+#: The filter's state, one record per sensor, read from Python as ``OrientationFilter.state.<name>``.
+STATE_DTYPE = np.dtype([
+    ("q", np.float64, 4),  # q_world_sensor (w, x, y, z)
+    ("gyro_bias_rad_s", np.float64, 3),  # b
+    ("P", np.float64, (6, 6)),  # covariance of the error state (dtheta in world axes, db)
+    ("initialised", np.bool_),  # the first sample (tilt from gravity) has been seen
+    ("heading_set", np.bool_),  # the heading has been set from a field sample
+    ("acc_inertial_g", np.float64, 3),  # v, the accelerometer low-passed in an inertial frame [eq. A0]
+    ("gyro_lp_rad_s", np.float64, 3),  # rest detector's low-passed gyro [eq. B1]
+    ("acc_lp_g", np.float64, 3),  # rest detector's low-passed accelerometer
+    ("rest_s", np.float64),  # how long the rest conditions have held
+    ("mag_norm_ref", np.float64),  # reference |m| learnt from accepted samples (NaN: re-learn) [eq. M2]
+    ("dip_ref_rad", np.float64),  # reference dip
+    ("mag_rejected_s", np.float64),  # how long every field sample has been rejected
+    ("mag_consistency", np.float64),  # c, EMA of d|m|^2 in motion [eq. M3]
+    # the last update of each kind, kept for diagnostics (y, S and y'S^-1 y, as filterpy keeps them)
+    ("gravity_innovation", np.float64, 3),
+    ("heading_innovation_rad", np.float64),
+    ("heading_innovation_var", np.float64),
+    ("heading_nis", np.float64),
+])
 
 
 @register_jitable
@@ -297,238 +257,255 @@ def _initial_q(a, m, use_m):
     R[0, :] = e
     R[1, :] = nth
     R[2, :] = up
-    return _qfrom_mat(R)
-
-
-@register_jitable
-def _inv3(S):
-    """3x3 inverse by cofactors (S symmetric positive definite here)."""
-    a, b, c = S[0, 0], S[0, 1], S[0, 2]
-    d, e, f = S[1, 0], S[1, 1], S[1, 2]
-    g, h, k = S[2, 0], S[2, 1], S[2, 2]
-    A = e * k - f * h
-    B = -(d * k - f * g)
-    C = d * h - e * g
-    det = a * A + b * B + c * C
-    out = np.empty((3, 3))
-    out[0, 0] = A / det
-    out[1, 0] = B / det
-    out[2, 0] = C / det
-    out[0, 1] = -(b * k - c * h) / det
-    out[1, 1] = (a * k - c * g) / det
-    out[2, 1] = -(a * h - b * g) / det
-    out[0, 2] = (b * f - c * e) / det
-    out[1, 2] = -(a * f - c * d) / det
-    out[2, 2] = (a * e - b * d) / det
-    return out
+    return qfrom_mat(R)
 
 
 @register_jitable
 def _joseph(P, K, H, R):
     """P <- (I - K H) P (I - K H)^T + K R K^T  [eq. K3']."""
-    IKH = np.eye(P.shape[0]) - _mm(K, H)
-    return _mm(_mm(IKH, P), IKH.T) + _mm(_mm(K, R), K.T)
+    IKH = np.eye(P.shape[0]) - mm(K, H)
+    return mm(mm(IKH, P), IKH.T) + mm(mm(K, R), K.T)
 
 
 @register_jitable
-def _apply(q, b, dx):
+def _apply(st, dx):
     """x <- x (+) dx: q <- exp(dtheta) * q (world-axis error), b <- b + db."""
-    qn = _qmul(_qexp(dx[0:3]), q)
-    q[:] = qn / np.sqrt(np.sum(qn * qn))
-    b[:] = b + dx[3:6]
+    qn = qmul(qexp(dx[0:3]), st.q)
+    st.q[:] = qn / np.sqrt(np.sum(qn * qn))
+    st.gyro_bias_rad_s[:] = st.gyro_bias_rad_s + dx[3:6]
 
 
 @register_jitable
-def _run(q, b, P, aux, acc_g, gyro_dps, mag, dt_s, mag_delay_s, p, q_out, b_out, flags_out):
-    """Filter n samples in place (q, b, P, aux carry the state between calls).
+def _kalman_update(st, H, R, y):
+    """S = H P H^T + R, K = P H^T S^-1, x <- x (+) K y, P <- (I - K H) P  [eq. K1-K3]."""
+    S = mm(mm(H, st.P), H.T) + R
+    K = mm(mm(st.P, H.T), inv3(S))
+    _apply(st, mv(K, y))
+    st.P[:, :] = st.P - mm(K, mm(H, st.P))
+
+
+@register_jitable
+def _initialise(st, a, wm, m, has_m):
+    """First sample: tilt from gravity, heading from the field if present."""
+    st.q[:] = _initial_q(a, m, has_m)
+    st.initialised = True
+    st.gyro_lp_rad_s[:] = wm
+    st.acc_lp_g[:] = a
+    st.acc_inertial_g[:] = a
+    if has_m:
+        mn = np.sqrt(np.sum(m * m))
+        mw = mv(qmat(st.q), m) / mn
+        st.mag_norm_ref = mn
+        st.dip_ref_rad = np.arcsin(min(1.0, max(-1.0, mw[2])))
+        st.heading_set = True
+
+
+@register_jitable
+def _predict(st, c, wm, dt):
+    """q <- q * exp(0.5 (w_m - b) dt), P <- F P F^T + Q [eq. P1, P2, Q]. Returns (w, |w|, dq)."""
+    w = wm - st.gyro_bias_rad_s
+    wn = np.sqrt(np.sum(w * w))
+    dq = qexp(w * dt)
+    qn = qmul(st.q, dq)
+    st.q[:] = qn / np.sqrt(np.sum(qn * qn))
+    F = np.eye(6)
+    F[0:3, 3:6] = -qmat(st.q) * dt
+    Q = np.zeros((6, 6))
+    q_theta = dt * (c.sigma_g * c.sigma_g + (c.k_s * wn) ** 2)
+    q_b = c.sigma_bw ** 2 * dt
+    for k in range(3):
+        Q[k, k] = q_theta
+        Q[3 + k, 3 + k] = q_b
+    st.P[:, :] = mm(mm(F, st.P), F.T) + Q
+    return w, wn, dq
+
+
+@register_jitable
+def _accel_lowpass(st, c, a, dq, dt):
+    """v <- R(dq)^T v, then v <- v + (dt / tau) (a - v) [eq. A0]. Returns |a - v| (g)."""
+    v = mv(qmat(dq).T, st.acc_inertial_g.copy())
+    if c.acc_lp_tau_s > 0.0:
+        v = v + min(1.0, dt / c.acc_lp_tau_s) * (a - v)
+    else:
+        v = a.copy()
+    st.acc_inertial_g[:] = v
+    d = a - v
+    return np.sqrt(np.sum(d * d))
+
+
+@register_jitable
+def _zero_rate_update(st, c, wm, a, dt):
+    """Rest detection, and at rest z = w_m, h = b, H = [0, I], R = sigma_r^2 I [eq. B1]."""
+    al = min(1.0, dt / c.rest_lp_tau_s)
+    st.gyro_lp_rad_s[:] = st.gyro_lp_rad_s + al * (wm - st.gyro_lp_rad_s)
+    st.acc_lp_g[:] = st.acc_lp_g + al * (a - st.acc_lp_g)
+    dg = wm - st.gyro_lp_rad_s
+    da = a - st.acc_lp_g
+    if np.sqrt(np.sum(dg * dg)) < c.rest_gyro_rad_s and np.sqrt(np.sum(da * da)) < c.rest_acc_g:
+        st.rest_s += dt
+    else:
+        st.rest_s = 0.0
+    if st.rest_s < c.rest_time_s:
+        return False
+    H = np.zeros((3, 6))
+    for k in range(3):
+        H[k, 3 + k] = 1.0
+    _kalman_update(st, H, np.eye(3) * c.sigma_r ** 2, wm - st.gyro_bias_rad_s)
+    return True
+
+
+@register_jitable
+def _gravity_update(st, c, anorm, wn, hp, dt):
+    """z = v / |v|, h = R^T e_z, H = [R^T [e_z]x, 0], R_a per eq. A2 [eq. A1, A2]."""
+    v = st.acc_inertial_g.copy()
+    vn = np.sqrt(np.sum(v * v))
+    if not (vn > 1e-9 and abs(anorm - 1.0) < c.acc_reject_g):
+        return False
+    Rm = qmat(st.q)
+    H = np.zeros((3, 6))
+    H[:, 0] = Rm[1, :]  # R^T [e_z]x: columns R^T e_y, -R^T e_x, 0
+    H[:, 1] = -Rm[0, :]
+    dev = abs(vn - 1.0)
+    sa2 = (c.sigma_a ** 2 + (c.k_n * dev) ** 2 + (c.k_w * wn) ** 2 + (c.k_h * hp) ** 2) / dt
+    y = v / vn - Rm[2, :]
+    st.gravity_innovation[:] = y
+    _kalman_update(st, H, np.eye(3) * sa2, y)
+    return True
+
+
+@register_jitable
+def _set_heading(st, c, mw, mn, dip):
+    """First field sample after a 6-axis start: the heading is set directly."""
+    dth = np.zeros(6)
+    dth[2] = np.arctan2(mw[0], mw[1])
+    _apply(st, dth)
+    for k in range(6):
+        st.P[2, k] = 0.0
+        st.P[k, 2] = 0.0
+    st.P[2, 2] = c.init_heading_sigma_rad ** 2
+    st.mag_norm_ref = mn
+    st.dip_ref_rad = dip
+    st.heading_set = True
+
+
+@register_jitable
+def _field_consistency(st, c, dn, wn, dt):
+    """c <- c + (dt / tau) (min(d|m|, 0.5)^2 - c) while turning; returns k_mw [eq. M3]."""
+    if wn > c.consistency_rate_rad_s:
+        st.mag_consistency += min(1.0, dt / c.consistency_tau_s) * (min(dn, 0.5) ** 2 - st.mag_consistency)
+    return c.k_mw0 + c.k_mc * max(0.0, np.sqrt(st.mag_consistency) - c.consistency_free)
+
+
+@register_jitable
+def _heading_update(st, c, m, w, wn, dt, delay_s):
+    """z = atan2(m_w,x, m_w,y), h = dtheta_z, heading-only gain, Joseph form [eq. M0-M3, K3'].
+    Returns the flag of what happened (FLAG_MAG, FLAG_MAG_DISTURBED or 0)."""
+    if delay_s > 0.0:
+        m = mv(qmat(qexp(w * delay_s)).T, m)  # latency: the field as it is now [eq. M0]
+    mn = np.sqrt(np.sum(m * m))
+    mw = mv(qmat(st.q), m) / mn
+    dip = np.arcsin(min(1.0, max(-1.0, mw[2])))
+    hh = np.sqrt(mw[0] * mw[0] + mw[1] * mw[1])
+    if not st.heading_set:
+        if hh > 0.05:
+            _set_heading(st, c, mw, mn, dip)
+        return 0
+    if np.isnan(st.mag_norm_ref) or st.mag_rejected_s >= c.mag_recovery_s:
+        # calibration changed, or every sample rejected for mag_recovery_s: the field as it is now
+        # becomes the reference (a lasting change is the new normal)
+        st.mag_norm_ref = mn
+        st.dip_ref_rad = dip
+    dn = abs(mn / st.mag_norm_ref - 1.0)
+    dd = abs(dip - st.dip_ref_rad)
+    k_mw = _field_consistency(st, c, dn, wn, dt)
+    ok = dn < c.mag_reject_norm and dd < c.mag_reject_dip_rad and hh > 0.05
+    y = 0.0
+    r_h = 1.0
+    S = 1.0
+    if ok:
+        y = np.arctan2(mw[0], mw[1])
+        r_h = (c.sigma_m ** 2 + (c.k_mn * dn) ** 2 + (c.k_md * dd) ** 2 + (k_mw * wn) ** 2) / (hh * hh * dt)  # [eq. M2]
+        S = st.P[2, 2] + r_h
+        st.heading_innovation_rad = y
+        st.heading_innovation_var = S
+        st.heading_nis = y * y / S
+        ok = not (y * y / S > c.mag_gate_chi2 and st.mag_rejected_s < c.mag_recovery_s)
+    if not ok:
+        st.mag_rejected_s += dt
+        return FLAG_MAG_DISTURBED
+    H = np.zeros((1, 6))
+    H[0, 2] = 1.0
+    K = st.P[:, 2:3] / S
+    K[0, 0] = 0.0  # heading only: roll/pitch untouched by the field [eq. M1]
+    K[1, 0] = 0.0
+    if not c.mag_bias_coupling:
+        K[3:6, 0] = 0.0  # and the field may not teach the gyro bias either
+    _apply(st, K[:, 0] * y)
+    st.P[:, :] = _joseph(st.P, K, H, np.full((1, 1), r_h))
+    al = min(1.0, dt / c.mag_ref_tau_s)
+    st.mag_norm_ref += al * (mn - st.mag_norm_ref)
+    st.dip_ref_rad += al * (dip - st.dip_ref_rad)
+    st.mag_rejected_s = 0.0
+    return FLAG_MAG
+
+
+@register_jitable
+def _step(st, c, a, wm, m, dt, delay_s):
+    """One sample, as FusionAhrsUpdate reads: predict, the accelerometer low-pass, the zero-rate,
+    gravity and heading updates. Returns the sample's flags."""
+    has_m = not (np.isnan(m[0]) or np.isnan(m[1]) or np.isnan(m[2]))
+    if has_m and np.sum(m * m) < 1e-18:
+        has_m = False
+    anorm = np.sqrt(np.sum(a * a))
+    if not st.initialised:
+        if anorm >= 1e-9:
+            _initialise(st, a, wm, m, has_m)
+        return 0
+    flags = 0
+    w, wn, dq = _predict(st, c, wm, dt)
+    hp = _accel_lowpass(st, c, a, dq, dt)
+    if _zero_rate_update(st, c, wm, a, dt):
+        flags |= FLAG_REST
+    if _gravity_update(st, c, anorm, wn, hp, dt):
+        flags |= FLAG_ACC
+    if has_m:
+        flags |= _heading_update(st, c, m, w, wn, dt, delay_s)
+    st.P[:, :] = 0.5 * (st.P + st.P.T)
+    return flags
+
+
+@register_jitable
+def _run(state, c, acc_g, gyro_dps, mag, dt_s, mag_delay_s, q_out, b_out, flags_out):
+    """Filter n samples in place; ``state`` (one STATE_DTYPE record) carries over between calls.
 
     acc_g (n,3) g; gyro_dps (n,3) deg/s; mag (n,3) calibrated field in any unit (NaN row = no
     magnetometer sample); dt_s (n,) step before each sample (s); mag_delay_s (n,) the field's
-    latency behind the gyro at each sample (s) [eq. M0]; p = Settings.to_array().
+    latency behind the gyro at each sample (s) [eq. M0]; c = coefficients(settings).
     """
-    n = acc_g.shape[0]
-    for i in range(n):
-        a = acc_g[i].copy()
-        wm = gyro_dps[i] * D2R
-        m = mag[i].copy()
-        dt = dt_s[i]
-        has_m = not (np.isnan(m[0]) or np.isnan(m[1]) or np.isnan(m[2]))
-        if has_m and np.sum(m * m) < 1e-18:
-            has_m = False
-        anorm = np.sqrt(np.sum(a * a))
-        flags = 0
-        if aux[_X_INIT] == 0.0:
-            # first sample: tilt from gravity, heading from the field if present
-            if anorm < 1e-9:
-                q_out[i] = q
-                b_out[i] = b
-                flags_out[i] = 0
-                continue
-            q[:] = _initial_q(a, m, has_m)
-            aux[_X_INIT] = 1.0
-            aux[_X_GLP:_X_GLP + 3] = wm
-            aux[_X_ALP:_X_ALP + 3] = a
-            aux[_X_AIN:_X_AIN + 3] = a
-            if has_m:
-                mn = np.sqrt(np.sum(m * m))
-                mw = _mv(_qmat(q), m) / mn
-                aux[_X_NREF] = mn
-                aux[_X_DREF] = np.arcsin(min(1.0, max(-1.0, mw[2])))
-                aux[_X_HINIT] = 1.0
-            q_out[i] = q
-            b_out[i] = b
-            flags_out[i] = 0
-            continue
-
-        # ---- predict [eq. P1, P2, Q] ----
-        w = wm - b
-        wn = np.sqrt(np.sum(w * w))
-        dq = _qexp(w * dt)
-        qn = _qmul(q, dq)
-        q[:] = qn / np.sqrt(np.sum(qn * qn))
-        Rm = _qmat(q)
-        # accelerometer low-pass in an inertial frame [eq. A0]: carry the filtered vector into the
-        # new sensor axes (v <- R(dq)^T v), then a first-order step towards the new sample
-        ain = _mv(_qmat(dq).T, aux[_X_AIN:_X_AIN + 3].copy())
-        if p[_ALPT] > 0.0:
-            ain = ain + min(1.0, dt / p[_ALPT]) * (a - ain)
-        else:
-            ain = a.copy()
-        aux[_X_AIN:_X_AIN + 3] = ain
-        dhp = a - ain
-        hp = np.sqrt(np.sum(dhp * dhp))
-        F = np.eye(6)
-        F[0:3, 3:6] = -Rm * dt
-        Q = np.zeros((6, 6))
-        sg = p[_GN] * D2R
-        qth = dt * (sg * sg + (p[_GS] * wn) ** 2)
-        qb = (p[_BW] * D2R) ** 2 * dt
-        for k in range(3):
-            Q[k, k] = qth
-            Q[3 + k, 3 + k] = qb
-        P[:, :] = _mm(_mm(F, P), F.T) + Q
-
-        # ---- rest detection and zero-rate update [eq. B1] ----
-        al = min(1.0, dt / p[_RTAU])
-        aux[_X_GLP:_X_GLP + 3] = aux[_X_GLP:_X_GLP + 3] + al * (wm - aux[_X_GLP:_X_GLP + 3])
-        aux[_X_ALP:_X_ALP + 3] = aux[_X_ALP:_X_ALP + 3] + al * (a - aux[_X_ALP:_X_ALP + 3])
-        dg = wm - aux[_X_GLP:_X_GLP + 3]
-        da = a - aux[_X_ALP:_X_ALP + 3]
-        if np.sqrt(np.sum(dg * dg)) < p[_RG] * D2R and np.sqrt(np.sum(da * da)) < p[_RA]:
-            aux[_X_REST_T] += dt
-        else:
-            aux[_X_REST_T] = 0.0
-        if aux[_X_REST_T] >= p[_RT]:
-            H = np.zeros((3, 6))
-            for k in range(3):
-                H[k, 3 + k] = 1.0
-            Rr = np.eye(3) * (p[_RN] * D2R) ** 2
-            y = wm - b
-            S = _mm(_mm(H, P), H.T) + Rr
-            K = _mm(_mm(P, H.T), _inv3(S))
-            _apply(q, b, _mv(K, y))
-            P[:, :] = P - _mm(K, _mm(H, P))
-            flags |= 1
-            Rm = _qmat(q)
-
-        # ---- gravity update [eq. A1, A2] (on the inertial low-pass [eq. A0]) ----
-        ainn = np.sqrt(np.sum(ain * ain))
-        dev = abs(ainn - 1.0)
-        if ainn > 1e-9 and abs(anorm - 1.0) < p[_AREJ]:
-            z = ain / ainn
-            h = Rm[2, :].copy()  # R^T e_z
-            H = np.zeros((3, 6))
-            H[:, 0] = Rm[1, :]  # R^T [e_z]x: columns R^T e_y, -R^T e_x, 0
-            H[:, 1] = -Rm[0, :]
-            sa2 = (p[_AN] ** 2 + (p[_ANG] * dev) ** 2 + (p[_ARG] * wn) ** 2 + (p[_AHP] * hp) ** 2) / dt
-            Ra = np.eye(3) * sa2
-            y = z - h
-            S = _mm(_mm(H, P), H.T) + Ra
-            K = _mm(_mm(P, H.T), _inv3(S))
-            _apply(q, b, _mv(K, y))
-            P[:, :] = P - _mm(K, _mm(H, P))
-            flags |= 2
-            Rm = _qmat(q)
-
-        # ---- heading update [eq. M1, M2] ----
-        if has_m:
-            if mag_delay_s[i] > 0.0:
-                m = _mv(_qmat(_qexp(w * mag_delay_s[i])).T, m)  # latency: the field as it is now [eq. M0]
-            mn = np.sqrt(np.sum(m * m))
-            mw = _mv(Rm, m) / mn
-            dip = np.arcsin(min(1.0, max(-1.0, mw[2])))
-            hh = np.sqrt(mw[0] * mw[0] + mw[1] * mw[1])
-            if aux[_X_HINIT] == 0.0:
-                # first field sample after a 6-axis start: set the heading directly
-                if hh > 0.05:
-                    dth = np.zeros(6)
-                    dth[2] = np.arctan2(mw[0], mw[1])
-                    _apply(q, b, dth)
-                    for k in range(6):
-                        P[2, k] = 0.0
-                        P[k, 2] = 0.0
-                    P[2, 2] = (p[_IHS] * D2R) ** 2
-                    aux[_X_NREF] = mn
-                    aux[_X_DREF] = dip
-                    aux[_X_HINIT] = 1.0
-            else:
-                if np.isnan(aux[_X_NREF]) or aux[_X_GATED_T] >= p[_MREC]:
-                    # calibration changed, or every sample rejected for mag_recovery_s: the field
-                    # as it is now becomes the reference (a lasting change is the new normal)
-                    aux[_X_NREF] = mn
-                    aux[_X_DREF] = dip
-                dn = abs(mn / aux[_X_NREF] - 1.0)
-                dd = abs(dip - aux[_X_DREF])
-                if wn > p[_MCR] * D2R:  # field consistency in motion [eq. M3]
-                    aux[_X_CONS] += min(1.0, dt / p[_MCT]) * (min(dn, 0.5) ** 2 - aux[_X_CONS])
-                k_mw = p[_MRG] + p[_MCG] * max(0.0, np.sqrt(aux[_X_CONS]) - p[_MCF])
-                ok = dn < p[_MRN] and dd < p[_MRD] * D2R and hh > 0.05
-                y0 = 0.0
-                rh = 1.0
-                s0 = 1.0
-                if ok:
-                    y0 = np.arctan2(mw[0], mw[1])
-                    rh = (p[_MN] ** 2 + (p[_MNG] * dn) ** 2 + (p[_MDG] * dd) ** 2 + (k_mw * wn) ** 2) / (hh * hh * dt)
-                    s0 = P[2, 2] + rh
-                    if y0 * y0 / s0 > p[_MCHI] and aux[_X_GATED_T] < p[_MREC]:
-                        ok = False
-                if ok:
-                    H = np.zeros((1, 6))
-                    H[0, 2] = 1.0
-                    Rh = np.full((1, 1), rh)
-                    K = P[:, 2:3] / s0
-                    K[0, 0] = 0.0  # heading only: roll/pitch untouched by the field [eq. M1]
-                    K[1, 0] = 0.0
-                    if p[_MBIAS] == 0.0:
-                        K[3:6, 0] = 0.0  # and the field may not teach the gyro bias either
-                    _apply(q, b, K[:, 0] * y0)
-                    P[:, :] = _joseph(P, K, H, Rh)
-                    al = min(1.0, dt / p[_MTAU])
-                    aux[_X_NREF] += al * (mn - aux[_X_NREF])
-                    aux[_X_DREF] += al * (dip - aux[_X_DREF])
-                    aux[_X_GATED_T] = 0.0
-                    flags |= 4
-                else:
-                    aux[_X_GATED_T] += dt
-                    flags |= 8
-        P[:, :] = 0.5 * (P + P.T)
-        q_out[i] = q
-        b_out[i] = b
-        flags_out[i] = flags
+    st = state[0]
+    for i in range(acc_g.shape[0]):
+        flags_out[i] = _step(st, c, acc_g[i].copy(), gyro_dps[i] * D2R, mag[i].copy(), dt_s[i], mag_delay_s[i])
+        q_out[i] = st.q
+        b_out[i] = st.gyro_bias_rad_s
 
 
 _run_nb = njit(cache=True, nogil=True)(_run)  # nogil: two sensors can run in two threads
 
 
-def initial_state(settings: Settings) -> dict:
-    """A fresh filter state (before the first sample): q, b (rad/s), P, aux."""
-    P = np.zeros((6, 6))
+def initial_state(settings: Settings) -> np.recarray:
+    """A fresh filter state (before the first sample): a one-record array of STATE_DTYPE."""
+    st = np.zeros(1, dtype=STATE_DTYPE).view(np.recarray)
+    st.q[0] = (1.0, 0.0, 0.0, 0.0)
     t = (settings.init_tilt_sigma_deg * D2R) ** 2
+    P = st.P[0]
     P[0, 0] = P[1, 1] = t
     P[2, 2] = (settings.init_heading_sigma_deg * D2R) ** 2
     bs = (settings.bias_sigma_init_dps * D2R) ** 2
     P[3, 3] = P[4, 4] = P[5, 5] = bs
-    return {"q": np.array([1.0, 0.0, 0.0, 0.0]), "b": np.zeros(3), "P": P, "aux": np.zeros(_AUX_N)}
+    for name in ("heading_innovation_rad", "heading_innovation_var", "heading_nis"):
+        st[name] = np.nan
+    st.gravity_innovation[0] = np.nan
+    return st
 
 
 def _per_sample(v, n):
@@ -550,13 +527,20 @@ def _prep(acc_g, gyro_dps, mag, dt_s):
 
 class OrientationFilter:
     """One sensor's online filter. ``update`` is called with each new batch of that sensor's samples;
-    any batch split gives identical output (the state carries over exactly)."""
+    any batch split gives identical output (the state carries over exactly). ``state`` is the
+    filter's STATE_DTYPE record, readable and writable by name (``state.q``, ``state.P``,
+    ``state.gyro_bias_rad_s``, ``state.heading_nis``, ...)."""
 
     def __init__(self, settings: Settings | None = None, reference: bool = False):
         self.settings = settings or Settings()
-        self._p = self.settings.to_array()
-        self.state = initial_state(self.settings)
-        self._run = _run if reference else _run_nb
+        self.coefficients = coefficients(self.settings)
+        self._state = initial_state(self.settings)
+        self._reference = reference
+
+    @property
+    def state(self) -> np.record:
+        """The state record now (a view: writing a field changes the filter)."""
+        return self._state[0]
 
     def update(self, acc_g, gyro_dps, mag=None, dt_s=0.01, mag_delay_s=None):
         """Filter a batch. Returns (q_world_sensor (n,4) wxyz, gyro_bias_dps (n,3), flags (n,) uint8).
@@ -571,22 +555,23 @@ class OrientationFilter:
         q_out = np.empty((n, 4))
         b_out = np.empty((n, 3))
         f_out = np.zeros(n, dtype=np.int64)
-        s = self.state
-        self._run(s["q"], s["b"], s["P"], s["aux"], acc_g, gyro_dps, mag, dt_s, dly, self._p, q_out, b_out, f_out)
+        if self._reference:  # plain Python on the record array (attribute access)
+            _run(self._state, self.coefficients, acc_g, gyro_dps, mag, dt_s, dly, q_out, b_out, f_out)
+        else:
+            _run_nb(self._state.view(np.ndarray), self.coefficients, acc_g, gyro_dps, mag, dt_s, dly, q_out, b_out, f_out)
         return q_out, b_out / D2R, f_out.astype(np.uint8)
-
 
     def reopen_heading(self, sigma_deg: float) -> None:
         """Called when the field's calibration changes abruptly (online calibration converged):
         the heading becomes uncertain, so the next field samples re-set it (no innovation gate)."""
-        P = self.state["P"]
-        P[2, :] = 0.0
-        P[:, 2] = 0.0
-        P[2, 2] = (sigma_deg * D2R) ** 2
-        self.state["aux"][_X_GATED_T] = 0.0
-        if self.state["aux"][_X_HINIT] != 0.0:
-            self.state["aux"][_X_NREF] = np.nan  # re-learn |m| and dip from the new calibration
-            self.state["aux"][_X_CONS] = self.settings.mag_consistency_free ** 2  # and its consistency
+        st = self.state
+        st.P[2, :] = 0.0
+        st.P[:, 2] = 0.0
+        st.P[2, 2] = (sigma_deg * D2R) ** 2
+        st.mag_rejected_s = 0.0
+        if st.heading_set:
+            st.mag_norm_ref = np.nan  # re-learn |m| and dip from the new calibration
+            st.mag_consistency = self.settings.mag_consistency_free ** 2  # and its consistency
 
 
 def run(acc_g, gyro_dps, mag=None, dt_s=0.01, settings: Settings | None = None):

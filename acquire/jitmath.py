@@ -1,0 +1,145 @@
+"""Small per-sample math for the compiled loops of every package: the one home of it.
+
+It lives in acquire/ because that is the bottom layer: calib/ and fusion/ may import it, and the
+simulator uses it too. Each function is ``register_jitable``: called from numba code it is
+compiled inline, called from Python it runs as plain numpy (the loops' reference executions).
+The vectorised numpy twins over arrays are in fusion/quat.py.
+
+Conventions: quaternions scalar-first (w, x, y, z), Hamilton product; ``qmat(q)`` is R with
+v_world = R @ v_sensor for q = q_world_sensor.
+
+``mm``/``mv`` are numpy ``@`` in Python and explicit loops in numba: numba's ``@`` calls BLAS,
+whose per-call overhead dominates at 3x3 and 6x6 (why by hand).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba.extending import overload, register_jitable
+
+
+def mm(A, B):
+    """Matrix product A @ B."""
+    return A @ B
+
+
+def mv(A, v):
+    """Matrix-vector product A @ v."""
+    return A @ v
+
+
+@overload(mm)
+def _mm_nb(A, B):
+    def impl(A, B):
+        n, k = A.shape
+        m = B.shape[1]
+        C = np.zeros((n, m))
+        for i in range(n):
+            for j in range(m):
+                s = 0.0
+                for t in range(k):
+                    s += A[i, t] * B[t, j]
+                C[i, j] = s
+        return C
+
+    return impl
+
+
+@overload(mv)
+def _mv_nb(A, v):
+    def impl(A, v):
+        n, k = A.shape
+        out = np.zeros(n)
+        for i in range(n):
+            s = 0.0
+            for t in range(k):
+                s += A[i, t] * v[t]
+            out[i] = s
+        return out
+
+    return impl
+
+
+@register_jitable
+def qmul(a, b):
+    """Hamilton product a * b of two quaternions (4,)."""
+    return np.array(
+        [
+            a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+            a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+            a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
+            a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0],
+        ]
+    )
+
+
+@register_jitable
+def qexp(v):
+    """Rotation vector (rad) -> unit quaternion."""
+    a = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if a < 1e-12:
+        q = np.array([1.0, 0.5 * v[0], 0.5 * v[1], 0.5 * v[2]])
+    else:
+        s = np.sin(0.5 * a) / a
+        q = np.array([np.cos(0.5 * a), s * v[0], s * v[1], s * v[2]])
+    return q / np.sqrt(np.sum(q * q))
+
+
+@register_jitable
+def qmat(q):
+    """Unit quaternion -> rotation matrix R (v_world = R v_sensor)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    R = np.empty((3, 3))
+    R[0, 0] = 1 - 2 * (y * y + z * z)
+    R[0, 1] = 2 * (x * y - w * z)
+    R[0, 2] = 2 * (x * z + w * y)
+    R[1, 0] = 2 * (x * y + w * z)
+    R[1, 1] = 1 - 2 * (x * x + z * z)
+    R[1, 2] = 2 * (y * z - w * x)
+    R[2, 0] = 2 * (x * z - w * y)
+    R[2, 1] = 2 * (y * z + w * x)
+    R[2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+@register_jitable
+def qfrom_mat(R):
+    """Rotation matrix -> unit quaternion with w >= 0 (Shepperd's method)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
+    if q[0] < 0:
+        q = -q
+    return q / np.sqrt(np.sum(q * q))
+
+
+@register_jitable
+def inv3(S):
+    """3x3 inverse by cofactors (callers pass well-conditioned matrices: bounded gains, S > 0)."""
+    a, b, c = S[0, 0], S[0, 1], S[0, 2]
+    d, e, f = S[1, 0], S[1, 1], S[1, 2]
+    g, h, k = S[2, 0], S[2, 1], S[2, 2]
+    A = e * k - f * h
+    B = -(d * k - f * g)
+    C = d * h - e * g
+    det = a * A + b * B + c * C
+    out = np.empty((3, 3))
+    out[0, 0] = A / det
+    out[1, 0] = B / det
+    out[2, 0] = C / det
+    out[0, 1] = -(b * k - c * h) / det
+    out[1, 1] = (a * k - c * g) / det
+    out[2, 1] = -(a * h - b * g) / det
+    out[0, 2] = (b * f - c * e) / det
+    out[1, 2] = -(a * f - c * d) / det
+    out[2, 2] = (a * e - b * d) / det
+    return out

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from acquire.errors import UserError
@@ -25,50 +26,44 @@ from .latency import LatencyEstimator
 from .result import CalibrationResult, from_diag, from_matrix
 from .settings import CalibratorSettings
 
+# compiled: plain structured arrays (numba types a recarray argument ~3x slower per call);
+# NUMBA_DISABLE_JIT (the reference run): recarrays, whose records have attribute access
+_arg = (lambda a: a) if numba.config.DISABLE_JIT else (lambda a: a.view(np.ndarray))
 _DIAG_IDX = (np.array([0, 1, 2]), np.array([0, 1, 2]))
 _FULL_IDX = (np.repeat(np.arange(3), 3), np.tile(np.arange(3), 3))
 
 
-def settings_to_cfg(s: CalibratorSettings, fs_hz: float, matrix_form: bool = False) -> np.ndarray:
-    """Derive the covariances (documented in CalibratorSettings) into the core's float vector."""
+def coefficients(s: CalibratorSettings, fs_hz: float, matrix_form: bool = False) -> core.Coefficients:
+    """Derive the covariances (documented in CalibratorSettings) and the loop's units, once."""
     d2r = math.pi / 180.0
-    cfg = np.zeros(core.CFG_SIZE)
-    cfg[core.C_FS] = fs_hz
     # the model error is correlated in time: above param_rate_hz more samples carry no more
     # information about it, so its variance is scaled by the oversampling factor
     over = max(1.0, fs_hz / s.param_rate_hz)
-    cfg[core.C_R_MAG] = s.mag_noise_uT**2 + s.mag_lsb_uT**2 / 12.0 + s.model_error_uT**2 * over  # uT^2
-    cfg[core.C_Q_DENS] = (s.gyro_noise_density_dps_rthz * d2r) ** 2  # rad^2/s
-    cfg[core.C_Q_QUANT] = s.gyro_lsb_dps * d2r / math.sqrt(12.0)  # rad/s
-    cfg[core.C_SF] = s.gyro_scale_error
-    cfg[core.C_Q_BIAS] = (s.gyro_bias_rw_dps_rts * d2r) ** 2  # (rad/s)^2/s
-    cfg[core.C_R_NORM] = s.norm_sigma**2
-    cfg[core.C_GATE] = s.gate_chi2
-    cfg[core.C_RECOV] = s.recovery_s
-    cfg[core.C_GMIN], cfg[core.C_GMAX], cfg[core.C_BMAX] = s.gain_min_uT, s.gain_max_uT, s.offset_max_uT
-    cfg[core.C_BIASMAX] = s.gyro_bias_max_dps * d2r
-    cfg[core.C_NOVELTY], cfg[core.C_MINPTS], cfg[core.C_EVERY] = s.novelty_uT, s.coarse_min_points, s.coarse_every
-    cfg[core.C_PLANAR], cfg[core.C_FITRES] = s.planarity_min, s.coarse_residual_max
-    cfg[core.C_SIG_G], cfg[core.C_SIG_B], cfg[core.C_SIG_M] = s.handover_sigma_gain, s.handover_sigma_offset_uT, s.handover_sigma_m
-    cfg[core.C_CELLCAP], cfg[core.C_NBANDS], cfg[core.C_NSECT] = s.cell_cap_s, s.cells_bands, s.cells_sectors
-    cfg[core.C_CONV_G], cfg[core.C_CONV_B] = s.conv_gain_frac, s.conv_offset_uT
-    cfg[core.C_CONV_RES], cfg[core.C_CONV_COV], cfg[core.C_TAU] = s.conv_residual, s.conv_coverage, s.residual_tau_s
-    cfg[core.C_MAXGAP], cfg[core.C_G0], cfg[core.C_B0] = s.max_gap_s, s.init_gain_uT, s.init_offset_uT
-    cfg[core.C_MATRIX] = 1.0 if matrix_form else 0.0
-    cfg[core.C_CSIG_G], cfg[core.C_CSIG_B] = s.coarse_sigma_gain, s.coarse_sigma_offset_uT
-    cfg[core.C_EIGGAP] = s.coarse_eigengap_min
-    cfg[core.C_Q_OFF] = s.offset_rw_uT_rts**2  # uT^2/s
-    cfg[core.C_PARAM_DT] = 1.0 / s.param_rate_hz  # s
-    cfg[core.C_SPHERE_N], cfg[core.C_SPHERE_SG], cfg[core.C_SPHERE_SB] = s.sphere_after_points, s.sphere_sigma_gain, s.sphere_sigma_offset_uT
-    cfg[core.C_SPHERE_GAP] = s.sphere_eigengap_min
-    cfg[core.C_NOVELTY_RAD] = math.radians(s.novelty_deg)
-    cfg[core.C_GRATIO] = s.gain_ratio_max
-    cfg[core.C_FMIN], cfg[core.C_FMAX] = s.field_min_uT, s.field_max_uT
-    return cfg
+    return core.Coefficients(
+        r_mag=s.mag_noise_uT**2 + s.mag_lsb_uT**2 / 12.0 + s.model_error_uT**2 * over,  # uT^2
+        q_dens=(s.gyro_noise_density_dps_rthz * d2r) ** 2, q_quant=s.gyro_lsb_dps * d2r / math.sqrt(12.0),
+        gyro_scale_error=s.gyro_scale_error, q_bias=(s.gyro_bias_rw_dps_rts * d2r) ** 2,
+        q_offset=s.offset_rw_uT_rts**2, r_norm=s.norm_sigma**2, gate_chi2=s.gate_chi2, recovery_s=s.recovery_s,
+        max_gap_s=s.max_gap_s, gain_min_uT=s.gain_min_uT, gain_max_uT=s.gain_max_uT, offset_max_uT=s.offset_max_uT,
+        gyro_bias_max_rad_s=s.gyro_bias_max_dps * d2r, gain_ratio_max=s.gain_ratio_max,
+        field_min_uT=s.field_min_uT, field_max_uT=s.field_max_uT, init_gain_uT=s.init_gain_uT,
+        init_offset_uT=s.init_offset_uT, novelty_uT=s.novelty_uT, novelty_rad=math.radians(s.novelty_deg),
+        coarse_min_points=int(s.coarse_min_points), coarse_every=int(s.coarse_every), planarity_min=s.planarity_min,
+        coarse_residual_max=s.coarse_residual_max, coarse_sigma_gain=s.coarse_sigma_gain,
+        coarse_sigma_offset_uT=s.coarse_sigma_offset_uT, coarse_eigengap_min=s.coarse_eigengap_min,
+        sphere_after_points=int(s.sphere_after_points), sphere_sigma_gain=s.sphere_sigma_gain,
+        sphere_sigma_offset_uT=s.sphere_sigma_offset_uT, sphere_eigengap_min=s.sphere_eigengap_min,
+        handover_sigma_gain=s.handover_sigma_gain, handover_sigma_offset_uT=s.handover_sigma_offset_uT,
+        handover_sigma_m=s.handover_sigma_m, param_dt_s=1.0 / s.param_rate_hz, n_bands=int(s.cells_bands),
+        n_sectors=int(s.cells_sectors), cell_cap_s=s.cell_cap_s, conv_gain_frac=s.conv_gain_frac,
+        conv_offset_uT=s.conv_offset_uT, conv_residual=s.conv_residual, conv_coverage=s.conv_coverage,
+        residual_tau_s=s.residual_tau_s, matrix_form=bool(matrix_form))
 
 
 class ProductionCalibrator:
-    """Online robust calibrator of one sensor. ``update`` per batch; ``result`` any time."""
+    """Online robust calibrator of one sensor. ``update`` per batch; ``result`` any time; ``state``
+    is the loop's record (``state.x``, ``state.P``, ``state.n_points``, ...) and ``m``,
+    ``gain_uT``, ``A_uT``, ``offset_uT``, ``gyro_bias_rad_s`` name the parts of x."""
 
     def __init__(self, fs_hz: float, prior: CalibrationResult | None = None,
                  settings: CalibratorSettings | None = None, matrix_form: bool = False,
@@ -82,31 +77,23 @@ class ProductionCalibrator:
             raise UserError(f"sample rate must be positive, got {fs_hz}")
         self.fs_hz = float(fs_hz)
         self.full = s.model == "full"
-        self.pi, self.pj = (_FULL_IDX if self.full else _DIAG_IDX)
-        self.pi, self.pj = self.pi.astype(np.int64), self.pj.astype(np.int64)
-        k = len(self.pi)
-        self.n = n = 9 + k
-        self.ia, self.iB, self.ib = 3, 3 + k, 6 + k
-        self.cfg = settings_to_cfg(s, fs_hz, matrix_form)
+        pi, pj = (_FULL_IDX if self.full else _DIAG_IDX)
+        k = len(pi)
+        self.layout = core.Layout(self.full, k, 3, 3 + k, 6 + k, pi.astype(np.int64), pj.astype(np.int64))
+        self.coefficients = coefficients(s, fs_hz, matrix_form)
+        self._coef = core.as_record(self.coefficients).view(np.recarray)
         self.method = "ekf"
+        n = 9 + k
+        self._state = np.zeros(1, core.state_dtype(n, 10 if self.full else 7, s.cells_bands * s.cells_sectors))
+        self._state = self._state.view(np.recarray)
+        st, lay = self.state, self.layout
         # arbitrary, data-independent initial state (documented in CalibratorSettings)
-        self.x = np.zeros(n)
-        self.x[0] = 1.0
+        st.x[0] = 1.0
         for q in range(k):
-            self.x[self.ia + q] = s.init_gain_uT if self.pi[q] == self.pj[q] else 0.0
-        self.x[self.iB:self.iB + 3] = s.init_offset_uT
-        self.P = np.zeros((n, n))
-        bias_var = (s.gyro_bias_sigma_dps * math.pi / 180.0) ** 2
+            st.x[lay.ia + q] = s.init_gain_uT if pi[q] == pj[q] else 0.0
+        st.x[lay.iB:lay.iB + 3] = s.init_offset_uT
         for r in range(3):
-            self.P[self.ib + r, self.ib + r] = bias_var
-        self.st = np.zeros(core.ST_SIZE)
-        nb = 10 if self.full else 7
-        self.bn = np.zeros((nb, nb))
-        self.sx = np.zeros(3)
-        self.sxx = np.zeros((3, 3))
-        ncell = s.cells_bands * s.cells_sectors
-        self.cell_t = np.zeros(ncell)
-        self.seen = np.zeros(ncell)
+            st.P[lay.ib + r, lay.ib + r] = (s.gyro_bias_sigma_dps * math.pi / 180.0) ** 2
         # the magnetometer's latency behind the gyro, learnt online; the EKF pairs each field
         # sample with the gyro sample it was measured with (a delay line of max_lag samples)
         self.latency = LatencyEstimator()
@@ -117,25 +104,41 @@ class ProductionCalibrator:
         if prior is not None:
             self._start_from(prior)
 
+    @property
+    def state(self) -> np.record:
+        """The loop's state record now (a view: writing a field changes the calibrator)."""
+        return self._state[0]
+
+    m = property(lambda self: self.state.x[0:3].copy(), doc="unit field direction in the sensor frame")
+    gain_uT = property(lambda self: self.A_uT.diagonal().copy(), doc="G: the diagonal of A (uT)")
+    offset_uT = property(lambda self: self.state.x[self.layout.iB:self.layout.ib].copy(), doc="B (uT)")
+    gyro_bias_rad_s = property(lambda self: self.state.x[self.layout.ib:].copy(), doc="b (rad/s)")
+
+    @property
+    def A_uT(self) -> np.ndarray:
+        """The distortion matrix A (uT): diag(G) for the paper's model."""
+        lay = self.layout
+        A = np.zeros((3, 3))
+        A[lay.pi, lay.pj] = self.state.x[lay.ia:lay.iB]
+        return A
+
     def _start_from(self, prior: CalibrationResult) -> None:
         """Skip the coarse stage: G (or A), B and their covariance from a saved calibration."""
+        st, lay, s = self.state, self.layout, self.settings
         A = prior.A
         if not self.full and prior.model == "full":
             A = np.diag(np.diag(A))
-        for q in range(len(self.pi)):
-            self.x[self.ia + q] = A[self.pi[q], self.pj[q]]
-        self.x[self.iB:self.iB + 3] = prior.offset
-        k = len(self.pi)
+        st.x[lay.ia:lay.iB] = A[lay.pi, lay.pj]
+        st.x[lay.iB:lay.ib] = prior.offset
         cov = prior.cov
-        s = self.settings
-        if cov is not None and cov.shape == (k + 3, k + 3) and np.all(np.isfinite(cov)):
-            self.P[self.ia:self.ib, self.ia:self.ib] = cov
+        if cov is not None and cov.shape == (lay.k + 3, lay.k + 3) and np.all(np.isfinite(cov)):
+            st.P[lay.ia:lay.ib, lay.ia:lay.ib] = cov
         else:
-            for q in range(k):
-                self.P[self.ia + q, self.ia + q] = (s.handover_sigma_gain * prior.field_norm_uT) ** 2
+            for q in range(lay.k):
+                st.P[lay.ia + q, lay.ia + q] = (s.handover_sigma_gain * prior.field_norm_uT) ** 2
             for r in range(3):
-                self.P[self.iB + r, self.iB + r] = s.handover_sigma_offset_uT**2
-        self.st[core.STAGE] = core.S_EKF_WAIT_M
+                st.P[lay.iB + r, lay.iB + r] = s.handover_sigma_offset_uT**2
+        st.stage = core.S_EKF_WAIT_M
 
     def update(self, t_s, gyro_dps, mag_uT, lag_samples=None) -> np.ndarray:
         """Feed n samples of one sensor in time order; returns (n,3) unit m after each sample.
@@ -151,8 +154,7 @@ class ProductionCalibrator:
         if len(t):
             lag = self.latency.update(t, g, M) if lag_samples is None else np.asarray(lag_samples, dtype=np.int64)
             g = self._delayed_gyro(g, lag)
-            core.run(t, g, M, out, self.x, self.P, self.st, self.cfg, self.pi, self.pj, self.bn, self.sx,
-                     self.sxx, self.cell_t, self.seen, self.full)
+            core.run(t, g, M, out, _arg(self._state), _arg(self._coef), self.layout)
         return out
 
     def _delayed_gyro(self, g: np.ndarray, lag: np.ndarray) -> np.ndarray:
@@ -175,84 +177,84 @@ class ProductionCalibrator:
     @property
     def stage(self) -> str:
         """'coarse' (collecting points for the first fit) or 'ekf'."""
-        return "coarse" if self.st[core.STAGE] == core.S_COARSE else "ekf"
+        return "coarse" if self.state.stage == core.S_COARSE else "ekf"
 
     def coverage(self) -> float:
-        """Fraction of sphere cells the field direction visited."""
-        return float(self.seen.mean())
+        """Fraction of sphere cells the raw field's direction about the centre visited."""
+        return float(self.state.seen.mean())
 
     def _reason(self) -> str | None:
-        st, s = self.st, self.settings
-        if st[core.CONVERGED]:
+        st, s = self.state, self.settings
+        if st.converged:
             return None
-        if st[core.N_SAMPLES] == 0:
+        if st.n_samples == 0:
             return "no samples yet"
         if self.stage == "coarse":
-            lmax = 0.0
-            if st[core.NB_ACC] >= 3:
-                pl, lmax = core.planarity.py_func(self.sx, self.sxx, st[core.NB_ACC])
-            else:
-                pl = 0.0
-            if st[core.ROT_ANGLE] < math.radians(30) or lmax < (3 * s.novelty_uT) ** 2:
-                return "sensor has barely moved; rotate it slowly through many orientations"
-            if st[core.NB_ACC] < s.coarse_min_points:
-                return f"collecting distinct field directions ({int(st[core.NB_ACC])}/{s.coarse_min_points}); keep rotating"
-            if pl < s.planarity_min:
-                return "rotated about one axis only; rotate about another"
-            res = st[core.LAST_COARSE_RES]
-            if math.isfinite(res) and res > s.coarse_residual_max:
-                hint = "try the full soft-iron model (--model full) or " if not self.full else ""
-                return (f"field samples fit the {s.model} model poorly (|m| residual {100 * res:.1f}%); "
-                        f"{hint}move away from metal")
-            return "field samples do not fit a unique ellipsoid yet; keep rotating through new orientations"
+            return self._coarse_reason()
         sg = self.param_sigma()
-        k = len(self.pi)
-        gfrac = float(np.max(sg[:k][self.pi == self.pj] / np.abs(self.x[self.ia:self.iB][self.pi == self.pj])))
+        k = self.layout.k
+        diag = self.layout.pi == self.layout.pj
+        gfrac = float(np.max(sg[:k][diag] / np.abs(st.x[self.layout.ia:self.layout.iB][diag])))
         bsig = float(np.max(sg[k:]))
         if self.coverage() < s.conv_coverage:
             return f"direction coverage {100 * self.coverage():.0f}% < {100 * s.conv_coverage:.0f}%; rotate through more orientations"
-        if math.sqrt(st[core.EMA_R2]) > s.conv_residual:
-            return f"|m| residual {math.sqrt(st[core.EMA_R2]):.3f} too high (magnetic disturbance?); move away from metal"
+        if math.sqrt(st.ema_r2) > s.conv_residual:
+            return f"|m| residual {math.sqrt(st.ema_r2):.3f} too high (magnetic disturbance?); move away from metal"
         return (f"parameter uncertainty still high (gain 1-sigma {100 * gfrac:.1f}%, offset 1-sigma {bsig:.2f} uT); "
                 "keep rotating through new orientations")
 
+    def _coarse_reason(self) -> str:
+        st, s = self.state, self.settings
+        lmax = 0.0
+        if st.n_points >= 3:
+            pl, lmax = core.planarity.py_func(st.sum_x, st.sum_xx, st.n_points)
+        else:
+            pl = 0.0
+        if st.rotation_rad < math.radians(30) or lmax < (3 * s.novelty_uT) ** 2:
+            return "sensor has barely moved; rotate it slowly through many orientations"
+        if st.n_points < s.coarse_min_points:
+            return f"collecting distinct field directions ({int(st.n_points)}/{s.coarse_min_points}); keep rotating"
+        if pl < s.planarity_min:
+            return "rotated about one axis only; rotate about another"
+        res = st.last_coarse_residual
+        if math.isfinite(res) and res > s.coarse_residual_max:
+            hint = "try the full soft-iron model (--model full) or " if not self.full else ""
+            return (f"field samples fit the {s.model} model poorly (|m| residual {100 * res:.1f}%); "
+                    f"{hint}move away from metal")
+        return "field samples do not fit a unique ellipsoid yet; keep rotating through new orientations"
+
     def param_sigma(self) -> np.ndarray:
         """1-sigma of [a, B] (uT)."""
-        return np.sqrt(np.clip(np.diag(self.P)[self.ia:self.ib], 0, None))
+        return np.sqrt(np.clip(np.diag(self.state.P)[self.layout.ia:self.layout.ib], 0, None))
 
     def result(self) -> CalibrationResult:
         """The calibration now; ``cov`` is P's [a, B] block."""
-        st = self.st
-        k = len(self.pi)
-        a = self.x[self.ia:self.iB]
-        B = self.x[self.iB:self.ib].copy()
-        cov = self.P[self.ia:self.ib, self.ia:self.ib].copy()
-        if self.full:
-            res = from_matrix(a.reshape(3, 3), B, cov=cov)
-        else:
-            res = from_diag(a, B, cov=cov)
+        st, lay = self.state, self.layout
+        B = self.offset_uT
+        cov = st.P[lay.ia:lay.ib, lay.ia:lay.ib].copy()
+        res = from_matrix(self.A_uT, B, cov=cov) if self.full else from_diag(self.gain_uT, B, cov=cov)
         res.method = self.method
-        res.converged = bool(st[core.CONVERGED])
-        res.converged_at_s = float(st[core.CONV_AT]) if res.converged else None
-        res.residual_norm_rms = float(math.sqrt(st[core.R2_SUM] / st[core.R2_N])) if st[core.R2_N] else float("nan")
+        res.converged = bool(st.converged)
+        res.converged_at_s = float(st.converged_at_s) if res.converged else None
+        res.residual_norm_rms = float(math.sqrt(st.r2_sum / st.r2_n)) if st.r2_n else float("nan")
         res.coverage = self.coverage()
         res.reason = self._reason()
-        res.t_s = float(st[core.T_PREV]) if st[core.HAVE_T] else float("nan")
-        res.n_samples = int(st[core.N_SAMPLES])
-        res.n_rejected = int(st[core.N_REJ])
-        res.gyro_bias_dps = np.rad2deg(self.x[self.ib:self.ib + 3])
+        res.t_s = float(st.t_prev_s) if st.have_t else float("nan")
+        res.n_samples = int(st.n_samples)
+        res.n_rejected = int(st.n_rejected)
+        res.gyro_bias_dps = np.rad2deg(self.gyro_bias_rad_s)
         res.extra = {
             "stage": self.stage,
-            "rejection_episodes": int(st[core.N_EPISODES]),
-            "recoveries": int(st[core.N_RECOV]),
-            "frozen_updates": int(st[core.N_FROZEN]),
-            "numeric_restores": int(st[core.N_NUMERIC]),
-            "coarse_points": int(st[core.NB_ACC]),
-            "coarse_handovers": int(st[core.N_HANDOVERS]),
-            "sphere_handovers": int(st[core.N_SPHERE]),
-            "restarts": int(st[core.N_RESTARTS]),
+            "rejection_episodes": int(st.n_episodes),
+            "recoveries": int(st.n_recoveries),
+            "frozen_updates": int(st.n_frozen),
+            "numeric_restores": int(st.n_numeric),
+            "coarse_points": int(st.n_points),
+            "coarse_handovers": int(st.n_handovers),
+            "sphere_handovers": int(st.n_sphere),
+            "restarts": int(st.n_restarts),
+            "recent_residual_rms": float(math.sqrt(st.ema_r2)),
             "mag_latency_samples": self.latency.lag_samples if self.latency.seen else None,
             "mag_latency_seen": self.latency.seen,
-            "recent_residual_rms": float(math.sqrt(st[core.EMA_R2])),
         }
         return res

@@ -1,7 +1,7 @@
 """Per-sample core of the production calibrator (numba-compiled; the same source runs as plain
 Python + numpy when ``NUMBA_DISABLE_JIT=1``, which is how the reference path is tested).
 
-Two EKF implementations live side by side and are selected by ``cfg[C_MATRIX]``:
+Two EKF implementations live side by side and are selected by ``Coefficients.matrix_form``:
 - matrix form (reference): textbook equations with full F, H, K matrices (numpy);
 - structured form (fast): the same equations exploiting that F differs from I only in the m
   rows and H has 7-13 non-zeros per row (why by hand: numpy's per-call overhead on 12x12
@@ -14,38 +14,126 @@ b gyro bias (rad/s). Equations (Simon, "Optimal State Estimation", 2006):
 - update (eq. 13.48): y = z - h(x), S = H P H' + R, K = P H' S^-1, x = x + K y;
 - Joseph form (eq. 5.19): P = (I - K H) P (I - K H)' + K R K', valid for any K, which is what
   makes the Schmidt "consider" update (rows of K for a, B zeroed when a cell is saturated) safe.
+
+Everything that persists between samples is one record of ``state_dtype`` (x, P, the coarse fit's
+normal matrix, coverage cells, counters), read from Python as ``ProductionCalibrator.state.<name>``;
+the settings enter as ``Coefficients`` (a NamedTuple derived once by calib.production) and the
+state vector's layout as ``Layout``. The loop is ``run``: the time step, the coarse stage, then
+``_ekf_step`` (propagate, field update, norm update, clip or restore, degeneracy and convergence).
 """
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
+from acquire.jitmath import inv3
+
 from .coverage import cell_index
 
-# ---- st: persistent scalar state (float64 array) ------------------------------------------------
-T_PREV, W_PREV, STAGE, CONV_AT, REJ_RUN, R2_SUM, R2_N, EMA_R2, ROT_ANGLE, LAST_M = 0, 1, 4, 5, 6, 7, 8, 9, 10, 11
-C0, NB_ACC, N_REJ, N_SAMPLES, N_RECOV, CONVERGED, N_FROZEN, N_EPISODES, NB_SINCE, WAS_REJ = 14, 17, 18, 19, 20, 21, 22, 23, 24, 25
-N_COARSE_TRIES, LAST_PLANARITY, LAST_COARSE_RES, N_NUMERIC, HAVE_T, LAST_SIG_G, LAST_SIG_B, N_HANDOVERS = 26, 27, 28, 29, 30, 31, 32, 33
-PREV_G, PREV_B, COARSE_STABLE = 36, 39, 42  # last coarse solution (diag of A, B) and its agreement flag
-T_PARAM = 43  # time of the last sample allowed to update G, B
-N_SPHERE = 44  # sphere-seeded hand-overs
-Q_ROT = 46  # (4) gyro-integrated rotation q_start_sensor (w, x, y, z): physical excitation, never the estimate
-Q_PT = 50  # (4) Q_ROT at the last coarse point (novelty is rotation since then)
-N_RESTARTS = 54  # degenerate solutions (a bound reached, implausible gains) that restarted the calibrator
-ST_SIZE = 55
 #: stages
 S_COARSE, S_EKF, S_EKF_WAIT_M = 0, 1, 2
 
-# ---- cfg: settings as floats ----------------------------------------------------------------
-(C_FS, C_R_MAG, C_Q_DENS, C_Q_QUANT, C_SF, C_Q_BIAS, C_R_NORM, C_GATE, C_RECOV, C_GMIN, C_GMAX, C_BMAX,
- C_BIASMAX, C_NOVELTY, C_MINPTS, C_EVERY, C_PLANAR, C_FITRES, C_SIG_G, C_SIG_B, C_SIG_M, C_CELLCAP,
- C_NBANDS, C_NSECT, C_CONV_G, C_CONV_B, C_CONV_RES, C_CONV_COV, C_TAU, C_MAXGAP, C_G0, C_B0, C_MATRIX, C_CSIG_G, C_CSIG_B, C_EIGGAP, C_Q_OFF, C_PARAM_DT, C_SPHERE_N, C_SPHERE_SG, C_SPHERE_SB, C_SPHERE_GAP, C_NOVELTY_RAD, C_GRATIO, C_FMIN, C_FMAX) = range(46)
-CFG_SIZE = 46
-
 #: Scale of the coarse fit's coordinates (uT; conditioning only).
 COARSE_SCALE_UT = 50.0
+
+
+class Layout(NamedTuple):
+    """Where the parts of x are: m at 0..2, a at ia.., B at iB.., b at ib..; a[q] is A[pi[q], pj[q]]."""
+
+    full: bool
+    k: int
+    ia: int
+    iB: int
+    ib: int
+    pi: np.ndarray
+    pj: np.ndarray
+
+
+class Coefficients(NamedTuple):
+    """The settings (calib.settings.CalibratorSettings) in the loop's units, derived once."""
+
+    r_mag: float  # uT^2, R of each magnetometer row
+    q_dens: float  # rad^2/s
+    q_quant: float  # rad/s
+    gyro_scale_error: float
+    q_bias: float  # (rad/s)^2/s
+    q_offset: float  # uT^2/s
+    r_norm: float
+    gate_chi2: float
+    recovery_s: float
+    max_gap_s: float
+    gain_min_uT: float
+    gain_max_uT: float
+    offset_max_uT: float
+    gyro_bias_max_rad_s: float
+    gain_ratio_max: float
+    field_min_uT: float
+    field_max_uT: float
+    init_gain_uT: float
+    init_offset_uT: float
+    novelty_uT: float
+    novelty_rad: float
+    coarse_min_points: int
+    coarse_every: int
+    planarity_min: float
+    coarse_residual_max: float
+    coarse_sigma_gain: float
+    coarse_sigma_offset_uT: float
+    coarse_eigengap_min: float
+    sphere_after_points: int
+    sphere_sigma_gain: float
+    sphere_sigma_offset_uT: float
+    sphere_eigengap_min: float
+    handover_sigma_gain: float
+    handover_sigma_offset_uT: float
+    handover_sigma_m: float
+    param_dt_s: float
+    n_bands: int
+    n_sectors: int
+    cell_cap_s: float
+    conv_gain_frac: float
+    conv_offset_uT: float
+    conv_residual: float
+    conv_coverage: float
+    residual_tau_s: float
+    matrix_form: bool
+
+
+def as_record(c: Coefficients) -> np.ndarray:
+    """The coefficients as a one-record array: numba reads its fields as fast as a NamedTuple's,
+    but receives it as one pointer (a 45-field tuple cost ~15 us to unbox on every call)."""
+    kind = {bool: np.bool_, int: np.int64, float: np.float64}
+    dt = np.dtype([(name, kind[type(v)]) for name, v in zip(Coefficients._fields, c)])
+    return np.array([tuple(c)], dtype=dt)
+
+
+def state_dtype(n: int, n_normal: int, n_cells: int) -> np.dtype:
+    """The calibrator's state record for an n-state EKF, an n_normal-term coarse fit, n_cells cells."""
+    f8, i8 = np.float64, np.int64
+    return np.dtype([
+        ("x", f8, n), ("P", f8, (n, n)),  # the EKF
+        ("stage", i8), ("converged", np.bool_), ("converged_at_s", f8),
+        ("have_t", np.bool_), ("t_prev_s", f8), ("w_prev_rad_s", f8, 3),
+        ("rotation_rad", f8),  # gyro-integrated |w| dt
+        ("q_rot", f8, 4), ("q_point", f8, 4),  # attitude since the start, and at the last coarse point
+        # the coarse fit
+        ("centre0_uT", f8, 3), ("last_point_uT", f8, 3), ("normal", f8, (n_normal, n_normal)),
+        ("sum_x", f8, 3), ("sum_xx", f8, (3, 3)), ("n_points", i8), ("points_since_try", i8),
+        ("n_coarse_tries", i8), ("last_planarity", f8), ("last_coarse_residual", f8),
+        ("last_sigma_gain", f8), ("last_sigma_offset_uT", f8),
+        ("prev_gain_uT", f8, 3), ("prev_offset_uT", f8, 3), ("coarse_stable", np.bool_),
+        ("n_handovers", i8), ("n_sphere", i8), ("n_restarts", i8),
+        # excitation awareness and coverage
+        ("t_param_s", f8), ("cell_s", f8, n_cells), ("seen", f8, n_cells),
+        # gating, residuals and counters
+        ("last_nis", f8), ("was_rejected", np.bool_), ("rejected_run_s", f8),
+        ("r2_sum", f8), ("r2_n", i8), ("ema_r2", f8),
+        ("n_samples", i8), ("n_rejected", i8), ("n_episodes", i8), ("n_recoveries", i8),
+        ("n_frozen", i8), ("n_numeric", i8),
+    ])
 
 
 @njit(cache=True)
@@ -77,21 +165,6 @@ def _amat(x: np.ndarray, ia: int, pi: np.ndarray, pj: np.ndarray) -> np.ndarray:
     for q in range(pi.shape[0]):
         A[pi[q], pj[q]] = x[ia + q]
     return A
-
-
-@njit(cache=True)
-def _inv3(A: np.ndarray) -> np.ndarray:
-    """3x3 inverse by cofactors (A is well conditioned: bounded gains)."""
-    a, b, c = A[0, 0], A[0, 1], A[0, 2]
-    d, e, f = A[1, 0], A[1, 1], A[1, 2]
-    g, h, i = A[2, 0], A[2, 1], A[2, 2]
-    co00, co01, co02 = e * i - f * h, -(d * i - f * g), d * h - e * g
-    det = a * co00 + b * co01 + c * co02
-    out = np.empty((3, 3))
-    out[0, 0], out[1, 0], out[2, 0] = co00 / det, co01 / det, co02 / det
-    out[0, 1], out[1, 1], out[2, 1] = -(b * i - c * h) / det, (a * i - c * g) / det, -(a * h - b * g) / det
-    out[0, 2], out[1, 2], out[2, 2] = (b * f - c * e) / det, -(a * f - c * d) / det, (a * e - b * d) / det
-    return out
 
 
 # ---- the EKF, matrix form (reference) -------------------------------------------------------
@@ -218,7 +291,7 @@ def _update_fast(x, P, H, y, R, keep):
         Si = np.empty((1, 1))
         Si[0, 0] = 1.0 / S[0, 0]
     elif p == 3:
-        Si = _inv3(S)
+        Si = inv3(S)
     else:
         Si = np.linalg.inv(S)
     K = np.zeros((n, p))
@@ -368,10 +441,10 @@ def planarity(sx, sxx, npts):
 
 
 @njit(cache=True)
-def _integrate_rotation(st, w0, w1, w2, dt):
-    """Q_ROT <- Q_ROT * exp(w dt / 2): the sensor's rotation since the first sample, from the gyro
-    alone, so excitation is measured from what the sensor did, never from the estimate."""
-    a0, a1, a2, a3 = st[Q_ROT], st[Q_ROT + 1], st[Q_ROT + 2], st[Q_ROT + 3]
+def _integrate_rotation(q, w0, w1, w2, dt):
+    """q <- q * exp(w dt / 2): the sensor's rotation since the first sample, from the gyro alone,
+    so excitation is measured from what the sensor did, never from the estimate."""
+    a0, a1, a2, a3 = q[0], q[1], q[2], q[3]
     h0, h1, h2 = 0.5 * w0 * dt, 0.5 * w1 * dt, 0.5 * w2 * dt
     hn = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
     c = math.cos(hn)
@@ -382,7 +455,7 @@ def _integrate_rotation(st, w0, w1, w2, dt):
     q2 = a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1
     q3 = a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0
     qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-    st[Q_ROT], st[Q_ROT + 1], st[Q_ROT + 2], st[Q_ROT + 3] = q0 / qn, q1 / qn, q2 / qn, q3 / qn
+    q[0], q[1], q[2], q[3] = q0 / qn, q1 / qn, q2 / qn, q3 / qn
 
 
 @njit(cache=True)
@@ -390,354 +463,425 @@ def _rotated_since_point(st):
     """Angle (rad) between the sensor's attitude now and at the last coarse point."""
     d = 0.0
     for r in range(4):
-        d += st[Q_ROT + r] * st[Q_PT + r]
+        d += st.q_rot[r] * st.q_point[r]
     return 2.0 * math.acos(min(1.0, abs(d)))
 
 
 @njit(cache=True)
-def _degenerate(x, ia, pi, pj, cfg):
+def _zero_param_cov(P, lay):
+    """Rows and columns of the parameters (a, B) in P set to 0: they are seeded afresh."""
+    n = P.shape[0]
+    for r in range(lay.ia, lay.ib):
+        for c2 in range(n):
+            P[r, c2] = 0.0
+            P[c2, r] = 0.0
+
+
+@njit(cache=True)
+def _degenerate(x, c, lay):
     """A solution at a bound, with a gain outside the geomagnetic range, or with implausibly unequal
     gains is degenerate (never reported)."""
     gmin = math.inf
     gmax = 0.0
-    for q in range(pi.shape[0]):
-        if pi[q] == pj[q]:
-            g = x[ia + q]
-            if g <= cfg[C_GMIN] * (1.0 + 1e-9) or g >= cfg[C_GMAX] * (1.0 - 1e-9):
+    for q in range(lay.k):
+        if lay.pi[q] == lay.pj[q]:
+            g = x[lay.ia + q]
+            if g <= c.gain_min_uT * (1.0 + 1e-9) or g >= c.gain_max_uT * (1.0 - 1e-9):
                 return True
-            if g < cfg[C_FMIN] or g > cfg[C_FMAX]:
+            if g < c.field_min_uT or g > c.field_max_uT:
                 return True
             gmin = min(gmin, g)
             gmax = max(gmax, g)
-    iB = ia + pi.shape[0]
     for r in range(3):
-        if abs(x[iB + r]) >= cfg[C_BMAX] * (1.0 - 1e-9):
+        if abs(x[lay.iB + r]) >= c.offset_max_uT * (1.0 - 1e-9):
             return True
-    return gmax > cfg[C_GRATIO] * gmin
+    return gmax > c.gain_ratio_max * gmin
 
 
 @njit(cache=True)
-def _restart(x, P, st, cfg, pi, pj, cell_t):
+def _restart(st, c, lay):
     """Back to the coarse stage from the arbitrary constants; the coarse points are kept."""
-    k = pi.shape[0]
-    n = x.shape[0]
-    ia, iB = 3, 3 + k
-    for q in range(k):
-        x[ia + q] = cfg[C_G0] if pi[q] == pj[q] else 0.0
+    for q in range(lay.k):
+        st.x[lay.ia + q] = c.init_gain_uT if lay.pi[q] == lay.pj[q] else 0.0
     for r in range(3):
-        x[iB + r] = cfg[C_B0]
-    for r in range(ia, iB + 3):
-        for c2 in range(n):
-            P[r, c2] = 0.0
-            P[c2, r] = 0.0
-    cell_t[:] = 0.0
-    st[STAGE] = S_COARSE
-    st[CONVERGED] = 0.0
-    st[COARSE_STABLE] = 0.0
-    st[N_RESTARTS] += 1.0
+        st.x[lay.iB + r] = c.init_offset_uT
+    _zero_param_cov(st.P, lay)
+    st.cell_s[:] = 0.0
+    st.stage = S_COARSE
+    st.converged = False
+    st.coarse_stable = False
+    st.n_restarts += 1
 
 
 @njit(cache=True)
-def _coarse_step(M0, M1, M2, x, P, st, cfg, pi, pj, bn, sx, sxx, full):
-    """Add a novel raw point to the coarse fit; every ``coarse_every`` points try it, and on
-    success write its A, B and covariance into (x, P) (cross-covariances to them zeroed).
-    A point is novel when the gyro says the sensor turned by ``novelty_deg`` since the last one
-    and the field moved by ``novelty_uT``: noise at rest adds no points."""
-    if st[NB_ACC] == 0.0:
-        st[C0], st[C0 + 1], st[C0 + 2] = M0, M1, M2
-    d0, d1, d2 = M0 - st[LAST_M], M1 - st[LAST_M + 1], M2 - st[LAST_M + 2]
-    if not (st[NB_ACC] == 0.0 or (d0 * d0 + d1 * d1 + d2 * d2 >= cfg[C_NOVELTY] ** 2
-                                  and _rotated_since_point(st) >= cfg[C_NOVELTY_RAD])):
+def _add_point(st, c, lay, M0, M1, M2):
+    """Add the sample to the coarse fit's normal matrix if it is novel: the gyro says the sensor
+    turned by ``novelty_deg`` since the last point and the field moved by ``novelty_uT`` (noise at
+    rest adds no points). Returns whether it was added."""
+    if st.n_points == 0:
+        st.centre0_uT[0], st.centre0_uT[1], st.centre0_uT[2] = M0, M1, M2
+    d0, d1, d2 = M0 - st.last_point_uT[0], M1 - st.last_point_uT[1], M2 - st.last_point_uT[2]
+    if not (st.n_points == 0 or (d0 * d0 + d1 * d1 + d2 * d2 >= c.novelty_uT ** 2
+                                 and _rotated_since_point(st) >= c.novelty_rad)):
         return False
-    st[LAST_M], st[LAST_M + 1], st[LAST_M + 2] = M0, M1, M2
-    for r in range(4):
-        st[Q_PT + r] = st[Q_ROT + r]
-    d = _design_row(M0, M1, M2, st[C0:C0 + 3], full)
-    bn += np.outer(d, d)
-    rr = np.array([M0 - st[C0], M1 - st[C0 + 1], M2 - st[C0 + 2]])
-    sx += rr
-    sxx += np.outer(rr, rr)
-    st[NB_ACC] += 1.0
-    st[NB_SINCE] += 1.0
-    if not (st[NB_ACC] >= cfg[C_MINPTS] and st[NB_SINCE] >= cfg[C_EVERY]):
-        return False
-    st[NB_SINCE] = 0.0
-    st[N_COARSE_TRIES] += 1.0
-    pl, _lmax = planarity(sx, sxx, st[NB_ACC])
-    st[LAST_PLANARITY] = pl
-    if pl < cfg[C_PLANAR]:
-        return False
-    ok, A, B, res, sgf, sgb = coarse_solve(bn, st[NB_ACC], st[C0:C0 + 3], full, cfg[C_GMIN], cfg[C_GMAX], cfg[C_EIGGAP])
-    st[LAST_COARSE_RES] = res
-    st[LAST_SIG_G] = sgf
-    st[LAST_SIG_B] = sgb
-    if not (ok and res <= cfg[C_FITRES] and sgf <= cfg[C_CSIG_G] and sgb <= cfg[C_CSIG_B]):
-        # fallback: a sphere seed once enough points are in and the EKF has not started
-        if full or st[STAGE] != S_COARSE or cfg[C_SPHERE_N] <= 0.0 or st[NB_ACC] < cfg[C_SPHERE_N]:
-            return False
-        oks, Gs, Bs = sphere_solve(bn, st[NB_ACC], st[C0:C0 + 3], cfg[C_SPHERE_GAP])
-        if not (oks and Gs >= cfg[C_GMIN] and Gs <= cfg[C_GMAX]):
-            return False
-        k = pi.shape[0]
-        n = x.shape[0]
-        ia, iB, ib = 3, 3 + k, 6 + k
-        for r in range(ia, ib):
-            for c2 in range(n):
-                P[r, c2] = 0.0
-                P[c2, r] = 0.0
-        for q in range(k):
-            x[ia + q] = Gs
-            P[ia + q, ia + q] = (cfg[C_SPHERE_SG] * Gs) ** 2
-        for r in range(3):
-            x[iB + r] = Bs[r]
-            P[iB + r, iB + r] = cfg[C_SPHERE_SB] ** 2
-        st[N_SPHERE] += 1.0
-        return True
-    # stable when this solution agrees with the previous one within the convergence limits
-    stable = st[N_HANDOVERS] > 0.0
-    for r in range(3):
-        stable = stable and abs(A[r, r] - st[PREV_G + r]) <= cfg[C_CONV_G] * A[r, r]
-        stable = stable and abs(B[r] - st[PREV_B + r]) <= cfg[C_CONV_B]
-        st[PREV_G + r] = A[r, r]
-        st[PREV_B + r] = B[r]
-    st[COARSE_STABLE] = 1.0 if stable else 0.0
-    k = pi.shape[0]
-    n = x.shape[0]
-    ia, iB, ib = 3, 3 + k, 6 + k
-    for q in range(k):
-        x[ia + q] = A[pi[q], pj[q]]
-    for r in range(3):
-        x[iB + r] = B[r]
-    gmean = (A[0, 0] + A[1, 1] + A[2, 2]) / 3.0
-    for r in range(ia, ib):
-        for c2 in range(n):
-            P[r, c2] = 0.0
-            P[c2, r] = 0.0
-    # hand-over covariance: 1.5 x the fit's own 1-sigma, floored by the settings
-    sgf2 = max(1.5 * sgf, cfg[C_SIG_G])
-    sgb2 = max(1.5 * sgb, cfg[C_SIG_B])
-    for q in range(k):
-        sg = sgf2 * (A[pi[q], pj[q]] if pi[q] == pj[q] else gmean)
-        P[ia + q, ia + q] = sg * sg
-    for r in range(3):
-        P[iB + r, iB + r] = sgb2 * sgb2
-    st[N_HANDOVERS] += 1.0
+    st.last_point_uT[0], st.last_point_uT[1], st.last_point_uT[2] = M0, M1, M2
+    st.q_point[:] = st.q_rot
+    d = _design_row(M0, M1, M2, st.centre0_uT, lay.full)
+    normal = st.normal
+    normal += np.outer(d, d)
+    rr = np.array([M0 - st.centre0_uT[0], M1 - st.centre0_uT[1], M2 - st.centre0_uT[2]])
+    sum_x = st.sum_x
+    sum_x += rr
+    sum_xx = st.sum_xx
+    sum_xx += np.outer(rr, rr)
+    st.n_points += 1
+    st.points_since_try += 1
     return True
+
+
+@njit(cache=True)
+def _seed_from_sphere(st, c, lay):
+    """Fallback once ``sphere_after_points`` are in and the EKF has not started: one gain for all
+    axes from a sphere fit, which needs much less excitation; the EKF resolves the rest."""
+    if lay.full or st.stage != S_COARSE or c.sphere_after_points <= 0 or st.n_points < c.sphere_after_points:
+        return False
+    oks, Gs, Bs = sphere_solve(st.normal, st.n_points, st.centre0_uT, c.sphere_eigengap_min)
+    if not (oks and Gs >= c.gain_min_uT and Gs <= c.gain_max_uT):
+        return False
+    _zero_param_cov(st.P, lay)
+    for q in range(lay.k):
+        st.x[lay.ia + q] = Gs
+        st.P[lay.ia + q, lay.ia + q] = (c.sphere_sigma_gain * Gs) ** 2
+    for r in range(3):
+        st.x[lay.iB + r] = Bs[r]
+        st.P[lay.iB + r, lay.iB + r] = c.sphere_sigma_offset_uT ** 2
+    st.n_sphere += 1
+    return True
+
+
+@njit(cache=True)
+def _seed_from_ellipsoid(st, c, lay, A, B, sgf, sgb):
+    """Hand the coarse solution to the EKF: A, B with 1.5 x the fit's own 1-sigma, floored by the
+    settings; it is stable when it agrees with the previous one within the convergence limits."""
+    stable = st.n_handovers > 0
+    for r in range(3):
+        stable = stable and abs(A[r, r] - st.prev_gain_uT[r]) <= c.conv_gain_frac * A[r, r]
+        stable = stable and abs(B[r] - st.prev_offset_uT[r]) <= c.conv_offset_uT
+        st.prev_gain_uT[r] = A[r, r]
+        st.prev_offset_uT[r] = B[r]
+    st.coarse_stable = stable
+    for q in range(lay.k):
+        st.x[lay.ia + q] = A[lay.pi[q], lay.pj[q]]
+    for r in range(3):
+        st.x[lay.iB + r] = B[r]
+    gmean = (A[0, 0] + A[1, 1] + A[2, 2]) / 3.0
+    _zero_param_cov(st.P, lay)
+    sgf2 = max(1.5 * sgf, c.handover_sigma_gain)
+    sgb2 = max(1.5 * sgb, c.handover_sigma_offset_uT)
+    for q in range(lay.k):
+        sg = sgf2 * (A[lay.pi[q], lay.pj[q]] if lay.pi[q] == lay.pj[q] else gmean)
+        st.P[lay.ia + q, lay.ia + q] = sg * sg
+    for r in range(3):
+        st.P[lay.iB + r, lay.iB + r] = sgb2 * sgb2
+    st.n_handovers += 1
+
+
+@njit(cache=True)
+def _coarse_step(st, c, lay, M0, M1, M2):
+    """The coarse stage: add a novel point; every ``coarse_every`` points try the fit, and on
+    success seed G, B of the EKF from it (or from a sphere). Returns whether it seeded."""
+    if not _add_point(st, c, lay, M0, M1, M2):
+        return False
+    if not (st.n_points >= c.coarse_min_points and st.points_since_try >= c.coarse_every):
+        return False
+    st.points_since_try = 0
+    st.n_coarse_tries += 1
+    pl, _lmax = planarity(st.sum_x, st.sum_xx, st.n_points)
+    st.last_planarity = pl
+    if pl < c.planarity_min:
+        return False
+    ok, A, B, res, sgf, sgb = coarse_solve(st.normal, st.n_points, st.centre0_uT, lay.full, c.gain_min_uT,
+                                           c.gain_max_uT, c.coarse_eigengap_min)
+    st.last_coarse_residual = res
+    st.last_sigma_gain = sgf
+    st.last_sigma_offset_uT = sgb
+    if not (ok and res <= c.coarse_residual_max and sgf <= c.coarse_sigma_gain and sgb <= c.coarse_sigma_offset_uT):
+        return _seed_from_sphere(st, c, lay)
+    _seed_from_ellipsoid(st, c, lay, A, B, sgf, sgb)
+    return True
+
+
+# ---- the EKF's named steps ------------------------------------------------------------------------
+@njit(cache=True)
+def _time_step(st, c, t, g0, g1, g2):
+    """dt since the last sample (0 across a gap or a step back) and the mid-point rate (rad/s)."""
+    st.n_samples += 1
+    if not st.have_t:
+        st.q_rot[0] = 1.0
+        st.q_point[0] = 1.0
+        dt = 0.0
+        st.w_prev_rad_s[0], st.w_prev_rad_s[1], st.w_prev_rad_s[2] = g0, g1, g2
+        st.have_t = True
+    else:
+        dt = t - st.t_prev_s
+    gap = dt > c.max_gap_s
+    if not dt > 0.0 or gap:
+        dt = 0.0
+    w0 = 0.5 * (st.w_prev_rad_s[0] + g0)
+    w1 = 0.5 * (st.w_prev_rad_s[1] + g1)
+    w2 = 0.5 * (st.w_prev_rad_s[2] + g2)
+    st.t_prev_s = t
+    st.w_prev_rad_s[0], st.w_prev_rad_s[1], st.w_prev_rad_s[2] = g0, g1, g2
+    st.rotation_rad += math.sqrt(w0 * w0 + w1 * w1 + w2 * w2) * dt
+    return dt, gap, w0, w1, w2
+
+
+@njit(cache=True)
+def _corrected(x, lay, M0, M1, M2):
+    """e = M - B (raw field about the centre) and u = A^-1 e with |u|."""
+    Ai = inv3(_amat(x, lay.ia, lay.pi, lay.pj))
+    e0, e1, e2 = M0 - x[lay.iB], M1 - x[lay.iB + 1], M2 - x[lay.iB + 2]
+    u0 = Ai[0, 0] * e0 + Ai[0, 1] * e1 + Ai[0, 2] * e2
+    u1 = Ai[1, 0] * e0 + Ai[1, 1] * e1 + Ai[1, 2] * e2
+    u2 = Ai[2, 0] * e0 + Ai[2, 1] * e1 + Ai[2, 2] * e2
+    return e0, e1, e2, u0, u1, u2, math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+
+
+@njit(cache=True)
+def _reinit_m(st, c, u0, u1, u2, nu):
+    """m from the field itself, its covariance reset: after a hand-over, a gap, or ``recovery_s``
+    of continuous rejection (counted as a recovery)."""
+    if st.stage == S_EKF and st.rejected_run_s > c.recovery_s:
+        st.n_recoveries += 1
+    st.rejected_run_s = 0.0
+    st.x[0], st.x[1], st.x[2] = u0 / nu, u1 / nu, u2 / nu
+    n = st.P.shape[0]
+    for r in range(n):
+        for c2 in range(3):
+            st.P[r, c2] = 0.0
+            st.P[c2, r] = 0.0
+    for r in range(3):
+        st.P[r, r] = c.handover_sigma_m ** 2
+    st.stage = S_EKF
+
+
+@njit(cache=True)
+def _propagate(st, c, lay, w0, w1, w2, dt):
+    """Predict: m_t = exp(-[(w - b) dt x]) m_{t-1}, P = F P F' + Q (eq. 13.47)."""
+    x = st.x
+    wb0, wb1, wb2 = w0 - x[lay.ib], w1 - x[lay.ib + 1], w2 - x[lay.ib + 2]
+    wn = math.sqrt(wb0 * wb0 + wb1 * wb1 + wb2 * wb2)
+    Rm = _rot_exp_neg(wb0 * dt, wb1 * dt, wb2 * dt)
+    sq = c.q_quant * dt
+    sf = c.gyro_scale_error * wn * dt
+    q_ang = c.q_dens * dt + sq * sq + sf * sf
+    if dt > 0.0:
+        if c.matrix_form:
+            _predict_matrix(x, st.P, Rm, dt, q_ang, c.q_bias * dt, c.q_offset * dt, 0, lay.ib)
+        else:
+            _predict_fast(x, st.P, Rm, dt, q_ang, c.q_bias * dt, c.q_offset * dt, 0, lay.ib)
+
+
+@njit(cache=True)
+def _field_model(x, lay, M0, M1, M2):
+    """h = A m + B, its Jacobian H (3 x n) and the innovation y = M - h."""
+    H = np.zeros((3, x.shape[0]))
+    y = np.empty(3)
+    Mv = (M0, M1, M2)
+    for r in range(3):
+        hr = x[lay.iB + r]
+        for q in range(lay.k):
+            if lay.pi[q] == r:
+                hr += x[lay.ia + q] * x[lay.pj[q]]
+                H[r, lay.pj[q]] += x[lay.ia + q]
+                H[r, lay.ia + q] = x[lay.pj[q]]
+        H[r, lay.iB + r] = 1.0
+        y[r] = Mv[r] - hr
+    return H, y
+
+
+@njit(cache=True)
+def _gate(st, c, H, y, R_mag, dt):
+    """Chi-square gate on y' S^-1 y (3 dof); a rejected sample is counted and only propagates m.
+    Returns whether the sample is accepted."""
+    if c.matrix_form:
+        S = H @ st.P @ H.T + R_mag
+    else:
+        S = _innov_cov_fast(st.P, H, R_mag)
+    Si = inv3(S)
+    nis = 0.0
+    for r in range(3):
+        for c2 in range(3):
+            nis += y[r] * Si[r, c2] * y[c2]
+    st.last_nis = nis
+    if nis > c.gate_chi2:
+        st.n_rejected += 1
+        if not st.was_rejected:
+            st.n_episodes += 1
+        st.was_rejected = True
+        st.rejected_run_s += dt
+        return False
+    st.was_rejected = False
+    st.rejected_run_s = 0.0
+    return True
+
+
+@njit(cache=True)
+def _learning_mask(st, c, t, e0, e1, e2, keep_m, keep_all):
+    """Which states this sample may update: G, B at most every ``param_dt`` (their information per
+    second does not grow with the sample rate) and for ``cell_cap_s`` per direction cell
+    (excitation awareness); otherwise m and the gyro bias only (Schmidt consider update).
+    Coverage: the raw field's direction about the estimated centre, never the corrected field
+    (whose noise a collapsing gain would inflate until it covers the sphere)."""
+    cell = cell_index(e0, e1, e2, c.n_bands, c.n_sectors)
+    if cell < 0:
+        return keep_m
+    st.seen[cell] = 1.0
+    if not t - st.t_param_s >= c.param_dt_s * 0.999:
+        return keep_m
+    if st.cell_s[cell] >= c.cell_cap_s:
+        st.n_frozen += 1
+        return keep_m
+    st.cell_s[cell] += c.param_dt_s
+    st.t_param_s = t
+    return keep_all
+
+
+@njit(cache=True)
+def _field_update(st, c, H, y, R_mag, keep):
+    """The magnetometer rows h = A m + B (eq. 13.48, Joseph form)."""
+    if c.matrix_form:
+        _update_matrix(st.x, st.P, H, y, R_mag, keep)
+    else:
+        _update_fast(st.x, st.P, H, y, R_mag, keep)
+
+
+@njit(cache=True)
+def _norm_update(st, c, keep, nu, dt):
+    """The |m| residual statistics, then the paper's 4th observation row |m|^2 = 1."""
+    r1 = nu - 1.0
+    st.r2_sum += r1 * r1
+    st.r2_n += 1
+    alpha = dt / (c.residual_tau_s + dt) if st.r2_n > 1 else 1.0
+    st.ema_r2 += alpha * (r1 * r1 - st.ema_r2)
+    x = st.x
+    Hn = np.zeros((1, x.shape[0]))
+    Hn[0, 0], Hn[0, 1], Hn[0, 2] = 2 * x[0], 2 * x[1], 2 * x[2]
+    yn = np.array([1.0 - (x[0] ** 2 + x[1] ** 2 + x[2] ** 2)])
+    Rn = np.eye(1) * c.r_norm
+    if c.matrix_form:
+        _update_matrix(x, st.P, Hn, yn, Rn, keep)
+    else:
+        _update_fast(x, st.P, Hn, yn, Rn, keep)
+
+
+@njit(cache=True)
+def _clip_or_restore(st, c, lay, xs, Ps):
+    """States clipped to their bounds, P symmetrised; a non-finite or lost state is replaced by the
+    last good one (counted). Returns |m|."""
+    x, P = st.x, st.P
+    for q in range(lay.k):
+        lo = c.gain_min_uT if lay.pi[q] == lay.pj[q] else -c.gain_max_uT
+        x[lay.ia + q] = min(max(x[lay.ia + q], lo), c.gain_max_uT)
+    for r in range(3):
+        x[lay.iB + r] = min(max(x[lay.iB + r], -c.offset_max_uT), c.offset_max_uT)
+        x[lay.ib + r] = min(max(x[lay.ib + r], -c.gyro_bias_max_rad_s), c.gyro_bias_max_rad_s)
+    n = x.shape[0]
+    nm = math.sqrt(x[0] ** 2 + x[1] ** 2 + x[2] ** 2)
+    ok = nm > 0.5 and nm < 2.0
+    for r in range(n):
+        ok = ok and math.isfinite(x[r]) and P[r, r] >= 0.0
+        for c2 in range(r + 1, n):
+            v = 0.5 * (P[r, c2] + P[c2, r])
+            P[r, c2] = v
+            P[c2, r] = v
+            ok = ok and math.isfinite(v)
+    if not ok:
+        st.n_numeric += 1
+        x[:] = xs
+        P[:, :] = Ps
+        nm = math.sqrt(x[0] ** 2 + x[1] ** 2 + x[2] ** 2)
+    return nm
+
+
+@njit(cache=True)
+def _check_convergence(st, c, lay, t):
+    """Converged: the |m| residual, every gain and offset 1-sigma and the coverage within the
+    settings, and two successive ellipsoid solutions agreeing (not needed from a prior or sphere)."""
+    okc = math.sqrt(st.ema_r2) <= c.conv_residual and st.r2_n > 1
+    okc = okc and (st.coarse_stable or st.n_handovers == 0)
+    for q in range(lay.k):
+        if lay.pi[q] == lay.pj[q]:
+            okc = okc and math.sqrt(st.P[lay.ia + q, lay.ia + q]) <= c.conv_gain_frac * st.x[lay.ia + q]
+    for r in range(3):
+        okc = okc and math.sqrt(st.P[lay.iB + r, lay.iB + r]) <= c.conv_offset_uT
+    if okc:
+        cov = 0.0
+        for c2 in range(st.seen.shape[0]):
+            cov += st.seen[c2]
+        okc = cov / st.seen.shape[0] >= c.conv_coverage
+    if okc:
+        st.converged = True
+        st.converged_at_s = t
+
+
+@njit(cache=True)
+def _ekf_step(st, c, lay, t, M0, M1, M2, w0, w1, w2, dt, gap, R_mag, keep_m, keep_all, xs, Ps, out_i):
+    """One sample of the EKF stage: propagate, the field update, the norm update, clip or restore,
+    the degeneracy and convergence checks."""
+    e0, e1, e2, u0, u1, u2, nu = _corrected(st.x, lay, M0, M1, M2)
+    if st.stage == S_EKF_WAIT_M or gap or st.rejected_run_s > c.recovery_s:
+        _reinit_m(st, c, u0, u1, u2, nu)
+        out_i[0], out_i[1], out_i[2] = st.x[0], st.x[1], st.x[2]
+        return
+    xs[:] = st.x
+    Ps[:, :] = st.P
+    _propagate(st, c, lay, w0, w1, w2, dt)
+    H, y = _field_model(st.x, lay, M0, M1, M2)
+    if _gate(st, c, H, y, R_mag, dt):
+        keep = _learning_mask(st, c, t, e0, e1, e2, keep_m, keep_all)
+        _field_update(st, c, H, y, R_mag, keep)
+        _norm_update(st, c, keep, nu, dt)
+    nm = _clip_or_restore(st, c, lay, xs, Ps)
+    if _degenerate(st.x, c, lay):
+        _restart(st, c, lay)
+    elif not st.converged:
+        _check_convergence(st, c, lay, t)
+    out_i[0], out_i[1], out_i[2] = st.x[0] / nm, st.x[1] / nm, st.x[2] / nm
 
 
 # ---- the per-sample loop ------------------------------------------------------------------------
 @njit(cache=True, nogil=True)  # nogil: two sensors can run in two threads
-def run(t_s, gyro_dps, mag_uT, out, x, P, st, cfg, pi, pj, bn, sx, sxx, cell_t, seen, full):
-    """Process samples in order; all state persists in the arrays, so any batch split is identical."""
-    n = x.shape[0]
-    k = pi.shape[0]
-    im, ia, iB, ib = 0, 3, 3 + k, 6 + k
+def run(t_s, gyro_dps, mag_uT, out, state, coef, lay):
+    """Process samples in order; all state persists in ``state`` (one record of ``state_dtype``),
+    so any batch split gives identical results. ``coef`` is ``as_record(Coefficients)``."""
+    st = state[0]
+    c = coef[0]
     d2r = math.pi / 180.0
-    nb, ns = int(cfg[C_NBANDS]), int(cfg[C_NSECT])
-    matrix = cfg[C_MATRIX] != 0.0
-    Rmag = np.eye(3) * cfg[C_R_MAG]
-    Rn = np.eye(1) * cfg[C_R_NORM]
+    n = st.x.shape[0]
+    R_mag = np.eye(3) * c.r_mag
     keep_all = np.ones(n)
     keep_m = np.ones(n)
-    for q in range(ia, ib):
-        keep_m[q] = 0.0
-    xs = x.copy()
-    Ps = P.copy()
+    keep_m[lay.ia:lay.ib] = 0.0
+    xs = st.x.copy()
+    Ps = st.P.copy()
     for i in range(t_s.shape[0]):
         t = t_s[i]
         M0, M1, M2 = mag_uT[i, 0], mag_uT[i, 1], mag_uT[i, 2]
         g0, g1, g2 = gyro_dps[i, 0] * d2r, gyro_dps[i, 1] * d2r, gyro_dps[i, 2] * d2r
-        finite = math.isfinite(M0 + M1 + M2 + g0 + g1 + g2 + t)
-        if not finite:
-            nm = math.sqrt(x[0] ** 2 + x[1] ** 2 + x[2] ** 2)
+        if not math.isfinite(M0 + M1 + M2 + g0 + g1 + g2 + t):
+            nm = math.sqrt(st.x[0] ** 2 + st.x[1] ** 2 + st.x[2] ** 2)
             for r in range(3):
-                out[i, r] = x[r] / nm if nm > 0 else math.nan
+                out[i, r] = st.x[r] / nm if nm > 0 else math.nan
             continue
-        st[N_SAMPLES] += 1.0
-        if st[HAVE_T] == 0.0:
-            st[Q_ROT] = st[Q_PT] = 1.0
-            dt = 0.0
-            st[W_PREV], st[W_PREV + 1], st[W_PREV + 2] = g0, g1, g2
-            st[HAVE_T] = 1.0
-        else:
-            dt = t - st[T_PREV]
-        gap = dt > cfg[C_MAXGAP]
-        if not dt > 0.0 or gap:
-            dt = 0.0
-        w0 = 0.5 * (st[W_PREV] + g0)
-        w1 = 0.5 * (st[W_PREV + 1] + g1)
-        w2 = 0.5 * (st[W_PREV + 2] + g2)
-        st[T_PREV] = t
-        st[W_PREV], st[W_PREV + 1], st[W_PREV + 2] = g0, g1, g2
-        st[ROT_ANGLE] += math.sqrt(w0 * w0 + w1 * w1 + w2 * w2) * dt
-        # excitation from the gyro alone (coarse-point novelty)
-        _integrate_rotation(st, w0 - x[ib], w1 - x[ib + 1], w2 - x[ib + 2], dt)
-        stage = int(st[STAGE])
-
-        # --- coarse fit: runs until convergence; each valid solution (re)seeds G, B -------------
-        if st[CONVERGED] == 0.0:
-            if _coarse_step(M0, M1, M2, x, P, st, cfg, pi, pj, bn, sx, sxx, full):
-                if stage == S_COARSE:
-                    stage = S_EKF_WAIT_M
-                    st[STAGE] = S_EKF_WAIT_M
-        if stage == S_COARSE:
-            Ai = _inv3(_amat(x, ia, pi, pj))
-            u0 = Ai[0, 0] * (M0 - x[iB]) + Ai[0, 1] * (M1 - x[iB + 1]) + Ai[0, 2] * (M2 - x[iB + 2])
-            u1 = Ai[1, 0] * (M0 - x[iB]) + Ai[1, 1] * (M1 - x[iB + 1]) + Ai[1, 2] * (M2 - x[iB + 2])
-            u2 = Ai[2, 0] * (M0 - x[iB]) + Ai[2, 1] * (M1 - x[iB + 1]) + Ai[2, 2] * (M2 - x[iB + 2])
-            nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+        dt, gap, w0, w1, w2 = _time_step(st, c, t, g0, g1, g2)
+        _integrate_rotation(st.q_rot, w0 - st.x[lay.ib], w1 - st.x[lay.ib + 1], w2 - st.x[lay.ib + 2], dt)
+        if not st.converged and _coarse_step(st, c, lay, M0, M1, M2) and st.stage == S_COARSE:
+            st.stage = S_EKF_WAIT_M
+        if st.stage == S_COARSE:
+            _e0, _e1, _e2, u0, u1, u2, nu = _corrected(st.x, lay, M0, M1, M2)
             if nu > 0:
-                x[0], x[1], x[2] = u0 / nu, u1 / nu, u2 / nu
-            out[i, 0], out[i, 1], out[i, 2] = x[0], x[1], x[2]
+                st.x[0], st.x[1], st.x[2] = u0 / nu, u1 / nu, u2 / nu
+            out[i, 0], out[i, 1], out[i, 2] = st.x[0], st.x[1], st.x[2]
             continue
-
-        # --- EKF stages ------------------------------------------------------------------------
-        A = _amat(x, ia, pi, pj)
-        Ai = _inv3(A)
-        e0, e1, e2 = M0 - x[iB], M1 - x[iB + 1], M2 - x[iB + 2]
-        u0 = Ai[0, 0] * e0 + Ai[0, 1] * e1 + Ai[0, 2] * e2
-        u1 = Ai[1, 0] * e0 + Ai[1, 1] * e1 + Ai[1, 2] * e2
-        u2 = Ai[2, 0] * e0 + Ai[2, 1] * e1 + Ai[2, 2] * e2
-        nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
-        if stage == S_EKF_WAIT_M or gap or st[REJ_RUN] > cfg[C_RECOV]:
-            if stage == S_EKF and st[REJ_RUN] > cfg[C_RECOV]:
-                st[N_RECOV] += 1.0
-            st[REJ_RUN] = 0.0
-            x[0], x[1], x[2] = u0 / nu, u1 / nu, u2 / nu
-            for r in range(n):
-                for c2 in range(3):
-                    P[r, c2] = 0.0
-                    P[c2, r] = 0.0
-            for r in range(3):
-                P[r, r] = cfg[C_SIG_M] ** 2
-            st[STAGE] = S_EKF
-            out[i, 0], out[i, 1], out[i, 2] = x[0], x[1], x[2]
-            continue
-
-        for r in range(n):
-            xs[r] = x[r]
-            for c2 in range(n):
-                Ps[r, c2] = P[r, c2]
-        # predict
-        wb0, wb1, wb2 = w0 - x[ib], w1 - x[ib + 1], w2 - x[ib + 2]
-        wn = math.sqrt(wb0 * wb0 + wb1 * wb1 + wb2 * wb2)
-        Rm = _rot_exp_neg(wb0 * dt, wb1 * dt, wb2 * dt)
-        sq = cfg[C_Q_QUANT] * dt
-        sf = cfg[C_SF] * wn * dt
-        q_ang = cfg[C_Q_DENS] * dt + sq * sq + sf * sf
-        if dt > 0.0:
-            if matrix:
-                _predict_matrix(x, P, Rm, dt, q_ang, cfg[C_Q_BIAS] * dt, cfg[C_Q_OFF] * dt, im, ib)
-            else:
-                _predict_fast(x, P, Rm, dt, q_ang, cfg[C_Q_BIAS] * dt, cfg[C_Q_OFF] * dt, im, ib)
-        # magnetometer update: h = A m + B
-        H = np.zeros((3, n))
-        y = np.empty(3)
-        Mv = (M0, M1, M2)
-        for r in range(3):
-            hr = x[iB + r]
-            for q in range(k):
-                if pi[q] == r:
-                    hr += x[ia + q] * x[pj[q]]
-                    H[r, pj[q]] += x[ia + q]
-                    H[r, ia + q] = x[pj[q]]
-            H[r, iB + r] = 1.0
-            y[r] = Mv[r] - hr
-        if matrix:
-            S = H @ P @ H.T + Rmag
-        else:
-            S = _innov_cov_fast(P, H, Rmag)
-        Si = _inv3(S)
-        nis = 0.0
-        for r in range(3):
-            for c2 in range(3):
-                nis += y[r] * Si[r, c2] * y[c2]
-        if nis > cfg[C_GATE]:
-            st[N_REJ] += 1.0
-            if st[WAS_REJ] == 0.0:
-                st[N_EPISODES] += 1.0
-            st[WAS_REJ] = 1.0
-            st[REJ_RUN] += dt
-        else:
-            st[WAS_REJ] = 0.0
-            st[REJ_RUN] = 0.0
-            # coverage: the raw field's direction about the estimated centre (never the corrected
-            # field, whose noise a collapsing gain would inflate until it covers the sphere)
-            c = cell_index(e0, e1, e2, nb, ns)
-            keep = keep_m
-            if c >= 0:
-                seen[c] = 1.0
-                # G, B learn at most every param_dt (their information per second does not grow
-                # with the sample rate: the field errors are correlated in time) and at most
-                # cell_cap_s per cell (excitation awareness)
-                if t - st[T_PARAM] >= cfg[C_PARAM_DT] * 0.999:
-                    if cell_t[c] >= cfg[C_CELLCAP]:
-                        st[N_FROZEN] += 1.0
-                    else:
-                        keep = keep_all
-                        cell_t[c] += cfg[C_PARAM_DT]
-                        st[T_PARAM] = t
-            if matrix:
-                _update_matrix(x, P, H, y, Rmag, keep)
-            else:
-                _update_fast(x, P, H, y, Rmag, keep)
-            r1 = nu - 1.0
-            st[R2_SUM] += r1 * r1
-            st[R2_N] += 1.0
-            alpha = dt / (cfg[C_TAU] + dt) if st[R2_N] > 1 else 1.0
-            st[EMA_R2] += alpha * (r1 * r1 - st[EMA_R2])
-            # |m|^2 = 1 pseudo-measurement (the paper's 4th observation row)
-            Hn = np.zeros((1, n))
-            Hn[0, 0], Hn[0, 1], Hn[0, 2] = 2 * x[0], 2 * x[1], 2 * x[2]
-            yn = np.array([1.0 - (x[0] ** 2 + x[1] ** 2 + x[2] ** 2)])
-            if matrix:
-                _update_matrix(x, P, Hn, yn, Rn, keep)
-            else:
-                _update_fast(x, P, Hn, yn, Rn, keep)
-        # bounds, symmetry, finiteness
-        for q in range(k):
-            if pi[q] == pj[q]:
-                x[ia + q] = min(max(x[ia + q], cfg[C_GMIN]), cfg[C_GMAX])
-            else:
-                x[ia + q] = min(max(x[ia + q], -cfg[C_GMAX]), cfg[C_GMAX])
-        for r in range(3):
-            x[iB + r] = min(max(x[iB + r], -cfg[C_BMAX]), cfg[C_BMAX])
-            x[ib + r] = min(max(x[ib + r], -cfg[C_BIASMAX]), cfg[C_BIASMAX])
-        nm = math.sqrt(x[0] ** 2 + x[1] ** 2 + x[2] ** 2)
-        ok = nm > 0.5 and nm < 2.0
-        for r in range(n):
-            ok = ok and math.isfinite(x[r]) and P[r, r] >= 0.0
-            for c2 in range(r + 1, n):
-                v = 0.5 * (P[r, c2] + P[c2, r])
-                P[r, c2] = v
-                P[c2, r] = v
-                ok = ok and math.isfinite(v)
-        if not ok:  # numerically lost: restore the last good state, count it
-            st[N_NUMERIC] += 1.0
-            for r in range(n):
-                x[r] = xs[r]
-                for c2 in range(n):
-                    P[r, c2] = Ps[r, c2]
-            nm = math.sqrt(x[0] ** 2 + x[1] ** 2 + x[2] ** 2)
-        if _degenerate(x, ia, pi, pj, cfg):
-            _restart(x, P, st, cfg, pi, pj, cell_t)
-            out[i, 0], out[i, 1], out[i, 2] = x[0] / nm, x[1] / nm, x[2] / nm
-            continue
-        # convergence
-        if st[CONVERGED] == 0.0:
-            okc = math.sqrt(st[EMA_R2]) <= cfg[C_CONV_RES] and st[R2_N] > 1
-            okc = okc and (st[COARSE_STABLE] != 0.0 or st[N_HANDOVERS] == 0.0)  # (no ellipsoid hand-over: prior or sphere start)
-            for q in range(k):
-                if pi[q] == pj[q]:
-                    okc = okc and math.sqrt(P[ia + q, ia + q]) <= cfg[C_CONV_G] * x[ia + q]
-            for r in range(3):
-                okc = okc and math.sqrt(P[iB + r, iB + r]) <= cfg[C_CONV_B]
-            if okc:
-                cov = 0.0
-                for c2 in range(seen.shape[0]):
-                    cov += seen[c2]
-                okc = cov / seen.shape[0] >= cfg[C_CONV_COV]
-            if okc:
-                st[CONVERGED] = 1.0
-                st[CONV_AT] = t
-        out[i, 0], out[i, 1], out[i, 2] = x[0] / nm, x[1] / nm, x[2] / nm
+        _ekf_step(st, c, lay, t, M0, M1, M2, w0, w1, w2, dt, gap, R_mag, keep_m, keep_all, xs, Ps, out[i])

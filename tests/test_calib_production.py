@@ -154,7 +154,7 @@ sim = jigsim.jig_site("jig-park", seed=3)
 n = int(sys.argv[1])
 c = ProductionCalibrator(sim.fs_hz, matrix_form=sys.argv[2] == "1")
 out = c.update(sim.t_s[:n], sim.gyro_dps[:n], sim.mag_uT[:n])
-np.save(sys.argv[3], np.concatenate([out.ravel(), c.x, c.P.ravel()]))
+np.save(sys.argv[3], np.concatenate([out.ravel(), c.state.x, c.state.P.ravel()]))
 """
 
 

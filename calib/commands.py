@@ -96,6 +96,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
         print(f"  gain uT   {np.array2string(r.gain, precision=2)}")
         print(f"  offset uT {np.array2string(r.offset, precision=2)}")
         print(f"  |m| residual RMS {r.residual_norm_rms:.4f}, coverage {100 * r.coverage:.0f}%, rejected {r.n_rejected}")
+        if r.converged and r.extra.get("warning"):
+            print(f"  warning: {r.extra['warning']}")
     if args.out:
         print(f"wrote {args.out}")
     return 0

@@ -16,7 +16,9 @@ minimum. Once seen, the lag is kept (a device constant) and refined whenever the
 again; stretches that show nothing (rest, constant-rate turns) leave it as it is.
 
 The lag is *seen* once the minimum is distinct: the residual curve's relative second difference
-at the best lag is at least ``contrast_min``, and the sensor turned enough to show it
+at the best lag is at least ``contrast_min``, the best lag held within half a sample for
+``hold_s`` of used samples, the rotation was about more than one axis (``conditioning_min``),
+and the sensor turned enough to show it
 (``rotation_min_deg`` of gyro-integrated rotation within the forgetting window). Until then
 ``seen`` is False and the caller keeps its default.
 """
@@ -45,21 +47,38 @@ class LatencySettings:
     """the residual curve's second difference at the best lag, relative to its minimum, must be at
     least this (unitless): a sharp minimum, not a flat one (constant-rate rotation carries no timing
     and gives about 0.0003 on the synthetic jig; BROAD's trials 0.0014-0.039); default 0.001."""
+    hold_s: float = 1.0
+    """the best lag must stay distinct and within half a sample of itself for this long of used
+    samples before it counts as seen (s): a start-up transient, when B and the lag are still
+    confounded, is not taken for the lag; default 1."""
+    conditioning_min: float = 0.05
+    """smallest / largest eigenvalue of sum [w]x' [w]x the best lag's fit needs (unitless): rotation
+    about one axis only leaves the offset along it, and with it the lag, undetermined; default 0.05."""
     rotation_min_deg: float = 360.0
     """gyro-integrated rotation of the used samples, within the forgetting window, needed before
     the lag counts as seen (deg); default 360."""
 
 
-# state vector layout: per lag [N (6: xx, yy, zz, xy, xz, yz), b (3), yy (1)] then scalars
-_PER = 10
-_ROT, _FILLED, _HEAD, _BEST, _SEEN, _FRAC = 0, 1, 2, 3, 4, 5
-_NSCAL = 6
+def state_dtype(n_lags: int, n_ring: int) -> np.dtype:
+    """The estimator's state: per lag the normal equations of y = [w]x B (N' = [w]x' [w]x as its six
+    distinct entries, b = [w]x' y, y'y), and the ring of the last samples."""
+    f8 = np.float64
+    return np.dtype([
+        ("N", f8, (n_lags, 6)),  # xx, yy, zz, xy, xz, yz
+        ("b", f8, (n_lags, 3)), ("yy", f8, n_lags),
+        ("ring_t_s", f8, n_ring), ("ring_w_rad_s", f8, (n_ring, 3)), ("ring_mag_uT", f8, (n_ring, 3)),
+        ("head", np.int64), ("filled", np.int64),
+        ("rotation_deg", f8),  # gyro-integrated rotation of the used samples, forgetting-weighted
+        ("best_lag", np.int64),  # the lag with the smallest residual (-1 before any usable sample)
+        ("candidate_lag", f8), ("candidate_s", f8),  # the distinct lag being held, and for how long
+        ("seen", np.bool_), ("lag_samples", f8),  # latched once held; the fractional lag
+    ])
 
 
 @njit(cache=True)
-def _solve_residual(acc):
+def _solve_residual(N, b, yy):
     """Residual sum y'y - b' N^-1 b of one lag's accumulators (inf when N is singular)."""
-    n00, n11, n22, n01, n02, n12 = acc[0], acc[1], acc[2], acc[3], acc[4], acc[5]
+    n00, n11, n22, n01, n02, n12 = N[0], N[1], N[2], N[3], N[4], N[5]
     c00 = n11 * n22 - n12 * n12
     c01 = -(n01 * n22 - n12 * n02)
     c02 = n01 * n12 - n11 * n02
@@ -69,48 +88,66 @@ def _solve_residual(acc):
     c11 = n00 * n22 - n02 * n02
     c12 = -(n00 * n12 - n01 * n02)
     c22 = n00 * n11 - n01 * n01
-    b0, b1, b2 = acc[6], acc[7], acc[8]
+    b0, b1, b2 = b[0], b[1], b[2]
     q = (b0 * (c00 * b0 + c01 * b1 + c02 * b2) + b1 * (c01 * b0 + c11 * b1 + c12 * b2)
          + b2 * (c02 * b0 + c12 * b1 + c22 * b2)) / det
-    return acc[9] - q
+    return yy - q
 
 
 @njit(cache=True)
-def _accumulate(acc, w0, w1, w2, y0, y1, y2, decay):
-    """acc <- decay * acc + ([w]x' [w]x, [w]x' y, y'y) for one sample and one lag."""
-    for r in range(_PER):
-        acc[r] *= decay
+def _accumulate(st, L, w0, w1, w2, y0, y1, y2, decay):
+    """Lag L's accumulators <- decay * them + ([w]x' [w]x, [w]x' y, y'y) of one sample."""
+    N, b = st.N[L], st.b[L]
+    for r in range(6):
+        N[r] *= decay
+    for r in range(3):
+        b[r] *= decay
+    st.yy[L] *= decay
     # [w]x' [w]x = |w|^2 I - w w'
     ww = w0 * w0 + w1 * w1 + w2 * w2
-    acc[0] += ww - w0 * w0
-    acc[1] += ww - w1 * w1
-    acc[2] += ww - w2 * w2
-    acc[3] -= w0 * w1
-    acc[4] -= w0 * w2
-    acc[5] -= w1 * w2
+    N[0] += ww - w0 * w0
+    N[1] += ww - w1 * w1
+    N[2] += ww - w2 * w2
+    N[3] -= w0 * w1
+    N[4] -= w0 * w2
+    N[5] -= w1 * w2
     # [w]x' y = -(w x y)
-    acc[6] -= w1 * y2 - w2 * y1
-    acc[7] -= w2 * y0 - w0 * y2
-    acc[8] -= w0 * y1 - w1 * y0
-    acc[9] += y0 * y0 + y1 * y1 + y2 * y2
+    b[0] -= w1 * y2 - w2 * y1
+    b[1] -= w2 * y0 - w0 * y2
+    b[2] -= w0 * y1 - w1 * y0
+    st.yy[L] += y0 * y0 + y1 * y1 + y2 * y2
 
 
 @njit(cache=True)
-def _decide(state, acc, max_lag, contrast_min, rot_min):
+def _conditioning(N):
+    """Smallest / largest eigenvalue of the lag's normal matrix [w]x' [w]x: near 0 when the rotation
+    was about one axis only, which leaves B along it, and so the lag, undetermined."""
+    A = np.empty((3, 3))
+    A[0, 0], A[1, 1], A[2, 2] = N[0], N[1], N[2]
+    A[0, 1] = A[1, 0] = N[3]
+    A[0, 2] = A[2, 0] = N[4]
+    A[1, 2] = A[2, 1] = N[5]
+    ev = np.linalg.eigvalsh(A)
+    return ev[0] / ev[2] if ev[2] > 0.0 else 0.0
+
+
+@njit(cache=True)
+def _decide(st, max_lag, contrast_min, rot_min, hold_s, conditioning_min, dt_s):
     """Best lag, its fractional refinement and whether it is seen, from the residual curve."""
     best = -1
     rbest = math.inf
     res = np.empty(max_lag + 1)
     for L in range(max_lag + 1):
-        res[L] = _solve_residual(acc[L])
+        res[L] = _solve_residual(st.N[L], st.b[L], st.yy[L])
         if res[L] < rbest:
             rbest = res[L]
             best = L
     if best < 0 or not math.isfinite(rbest):
         return
     if best == max_lag:
-        state[_SEEN] = 0.0  # the minimum is not inside the tried range
-        return
+        st.best_lag = best
+        st.candidate_s = 0.0
+        return  # the minimum is not inside the tried range
     hi = res[best + 1]
     frac = float(best)
     if best > 0:
@@ -120,71 +157,99 @@ def _decide(state, acc, max_lag, contrast_min, rot_min):
             frac = best + 0.5 * (lo - hi) / curv
     else:
         curv = 2.0 * (hi - rbest)  # one-sided: a parabola with its vertex at lag 0
-    state[_BEST] = best
-    if curv >= contrast_min * max(rbest, 1e-300) and state[_ROT] >= rot_min:
+    st.best_lag = best
+    if not (curv >= contrast_min * max(rbest, 1e-300) and st.rotation_deg >= rot_min
+            and _conditioning(st.N[best]) >= conditioning_min):
+        st.candidate_s = 0.0
+        return
+    if abs(frac - st.candidate_lag) <= 0.5:
+        st.candidate_s += dt_s
+    else:
+        st.candidate_lag = frac
+        st.candidate_s = 0.0
+    if st.candidate_s >= hold_s or st.seen:
         # latched: a device constant, kept through later stretches that show nothing
-        state[_SEEN] = 1.0
-        state[_FRAC] = frac
+        st.seen = True
+        st.lag_samples = frac
+
+
+@njit(cache=True)
+def _push(st, t, g, M):
+    """The newest sample into the ring; returns its slot."""
+    nring = st.ring_t_s.shape[0]
+    h = st.head % nring
+    st.ring_t_s[h] = t
+    for r in range(3):
+        st.ring_w_rad_s[h, r] = g[r] * (math.pi / 180.0)
+        st.ring_mag_uT[h, r] = M[r]
+    st.head = h + 1
+    st.filled = min(st.filled + 1, nring)
+    return h
+
+
+@njit(cache=True)
+def _use_centre(st, h, max_lag, half_span, tau_s, rate_min_rad_s):
+    """Sample c = newest - half_span, with dM/dt from the central difference, into every lag's
+    normal equations (its gyro taken at c - L). Returns its time step (s), 0 when not used."""
+    nring = st.ring_t_s.shape[0]
+    c = (h - half_span) % nring
+    a = (h - 2 * half_span) % nring
+    span = st.ring_t_s[h] - st.ring_t_s[a]
+    ok = span > 0.0 and math.isfinite(span)
+    for r in range(3):
+        ok = ok and math.isfinite(st.ring_mag_uT[h, r] + st.ring_mag_uT[a, r] + st.ring_mag_uT[c, r])
+    if not ok:
+        return 0.0
+    w = st.ring_w_rad_s
+    wn = math.sqrt(w[c, 0] * w[c, 0] + w[c, 1] * w[c, 1] + w[c, 2] * w[c, 2])
+    dtc = span / (2 * half_span)
+    if not (wn >= rate_min_rad_s and math.isfinite(wn)):
+        return 0.0
+    decay = math.exp(-dtc / tau_s)
+    st.rotation_deg = st.rotation_deg * decay + wn * dtc / (math.pi / 180.0)
+    m = st.ring_mag_uT
+    d0, d1, d2 = (m[h, 0] - m[a, 0]) / span, (m[h, 1] - m[a, 1]) / span, (m[h, 2] - m[a, 2]) / span
+    M0, M1, M2 = m[c, 0], m[c, 1], m[c, 2]
+    for L in range(max_lag + 1):
+        g = (c - L) % nring
+        w0, w1, w2 = w[g, 0], w[g, 1], w[g, 2]
+        # y = dM/dt + w x M
+        _accumulate(st, L, w0, w1, w2, d0 + (w1 * M2 - w2 * M1), d1 + (w2 * M0 - w0 * M2),
+                    d2 + (w0 * M1 - w1 * M0), decay)
+    return dtc
 
 
 @njit(cache=True, nogil=True)
-def run(t_s, gyro_dps, mag_uT, ring_t, ring_w, ring_m, acc, state, max_lag, half_span, tau_s,
-        rate_min, contrast_min, rot_min, best_out):
-    """Feed samples in order; best_out[i] gets the lag (samples) in force after sample i
-    (-1 until seen). The ring buffers hold the last ``len(ring_t)`` samples."""
-    d2r = math.pi / 180.0
-    nring = ring_t.shape[0]
+def run(t_s, gyro_dps, mag_uT, state, max_lag, half_span, tau_s, rate_min_dps, contrast_min, rot_min, hold_s,
+        conditioning_min, lag_out):
+    """Feed samples in order; lag_out[i] gets the lag (samples) in force after sample i (-1 until
+    seen). ``state`` is one record of ``state_dtype``."""
+    st = state[0]
+    rate_min = rate_min_dps * (math.pi / 180.0)
     for i in range(t_s.shape[0]):
-        h = int(state[_HEAD]) % nring
-        ring_t[h] = t_s[i]
-        for r in range(3):
-            ring_w[h, r] = gyro_dps[i, r] * d2r
-            ring_m[h, r] = mag_uT[i, r]
-        state[_HEAD] = h + 1
-        state[_FILLED] = min(state[_FILLED] + 1.0, float(nring))
-        if state[_FILLED] >= nring:
-            # centre sample c = newest - half_span; its gyro at c - L for each lag
-            c = (h - half_span) % nring
-            a = (h - 2 * half_span) % nring
-            span = ring_t[h] - ring_t[a]
-            ok = span > 0.0 and math.isfinite(span)
-            for r in range(3):
-                ok = ok and math.isfinite(ring_m[h, r] + ring_m[a, r] + ring_m[c, r])
-            if ok:
-                wc0, wc1, wc2 = ring_w[c, 0], ring_w[c, 1], ring_w[c, 2]
-                wn = math.sqrt(wc0 * wc0 + wc1 * wc1 + wc2 * wc2)
-                dtc = span / (2 * half_span)
-                if wn >= rate_min * d2r and math.isfinite(wn):
-                    decay = math.exp(-dtc / tau_s)
-                    state[_ROT] = state[_ROT] * decay + wn * dtc / d2r
-                    d0 = (ring_m[h, 0] - ring_m[a, 0]) / span
-                    d1 = (ring_m[h, 1] - ring_m[a, 1]) / span
-                    d2 = (ring_m[h, 2] - ring_m[a, 2]) / span
-                    M0, M1, M2 = ring_m[c, 0], ring_m[c, 1], ring_m[c, 2]
-                    for L in range(max_lag + 1):
-                        g = (c - L) % nring
-                        w0, w1, w2 = ring_w[g, 0], ring_w[g, 1], ring_w[g, 2]
-                        # y = dM/dt + w x M
-                        y0 = d0 + (w1 * M2 - w2 * M1)
-                        y1 = d1 + (w2 * M0 - w0 * M2)
-                        y2 = d2 + (w0 * M1 - w1 * M0)
-                        _accumulate(acc[L], w0, w1, w2, y0, y1, y2, decay)
-                    _decide(state, acc, max_lag, contrast_min, rot_min)
-        best_out[i] = math.floor(state[_FRAC] + 0.5) if state[_SEEN] != 0.0 else -1.0
+        h = _push(st, t_s[i], gyro_dps[i], mag_uT[i])
+        if st.filled >= st.ring_t_s.shape[0]:
+            dt_used = _use_centre(st, h, max_lag, half_span, tau_s, rate_min)
+            if dt_used > 0.0:
+                _decide(st, max_lag, contrast_min, rot_min, hold_s, conditioning_min, dt_used)
+        lag_out[i] = math.floor(st.lag_samples + 0.5) if st.seen else -1.0
 
 
 class LatencyEstimator:
-    """Online magnetometer-latency estimate of one sensor; ``update`` per batch, any split."""
+    """Online magnetometer-latency estimate of one sensor; ``update`` per batch, any split.
+    ``state`` is its record (``state.N``, ``state.rotation_deg``, ``state.best_lag``, ...)."""
 
     def __init__(self, settings: LatencySettings | None = None):
         self.settings = s = settings or LatencySettings()
-        nring = 2 * s.half_span + s.max_lag + 1
-        self._ring_t = np.zeros(nring)
-        self._ring_w = np.zeros((nring, 3))
-        self._ring_m = np.zeros((nring, 3))
-        self._acc = np.zeros((s.max_lag + 1, _PER))
-        self._state = np.zeros(_NSCAL)
-        self._state[_BEST] = -1.0
+        self._state = np.zeros(1, state_dtype(s.max_lag + 1, 2 * s.half_span + s.max_lag + 1)).view(np.recarray)
+        self._state.best_lag = -1
+        self._state.lag_samples = np.nan
+        self._state.candidate_lag = np.nan
+
+    @property
+    def state(self) -> np.record:
+        """The state record now (a view)."""
+        return self._state[0]
 
     def update(self, t_s, gyro_dps, mag_uT) -> np.ndarray:
         """Feed a batch (device time s, gyro deg/s, raw field uT); returns the lag in samples in
@@ -195,25 +260,26 @@ class LatencyEstimator:
         M = np.ascontiguousarray(mag_uT, dtype=np.float64).reshape(-1, 3)
         out = np.empty(len(t))
         if len(t):
-            run(t, g, M, self._ring_t, self._ring_w, self._ring_m, self._acc, self._state, s.max_lag,
-                s.half_span, s.tau_s, s.rate_min_dps, s.contrast_min, s.rotation_min_deg, out)
+            run(t, g, M, self._state.view(np.ndarray), s.max_lag, s.half_span, s.tau_s, s.rate_min_dps,
+                s.contrast_min, s.rotation_min_deg, s.hold_s, s.conditioning_min, out)
         return out.astype(np.int64)
 
     @property
     def seen(self) -> bool:
         """Whether the data have shown the lag yet."""
-        return bool(self._state[_SEEN])
+        return bool(self.state.seen)
 
     @property
     def lag_samples(self) -> float:
         """Fractional lag (samples) last seen; NaN until the data have shown it."""
-        return float(self._state[_FRAC]) if self.seen else math.nan
+        return float(self.state.lag_samples) if self.seen else math.nan
 
     @property
     def best_lag_samples(self) -> int:
         """The lag with the smallest residual so far, seen or not (-1 before any usable sample)."""
-        return int(self._state[_BEST])
+        return int(self.state.best_lag)
 
     def residuals(self) -> np.ndarray:
         """Residual per candidate lag (uT^2/s^2, forgetting-weighted): the curve the lag is read from."""
-        return np.array([_solve_residual(a) for a in self._acc])
+        st = self.state
+        return np.array([_solve_residual.py_func(st.N[L], st.b[L], st.yy[L]) for L in range(len(st.yy))])

@@ -101,6 +101,8 @@ class ProductionCalibrator:
         if not 0 <= self.default_lag <= self.latency.settings.max_lag:
             raise UserError(f"magnetometer lag must be 0..{self.latency.settings.max_lag} samples, got {self.default_lag}")
         self._gyro_hist = None
+        self._lag_in_force = self.default_lag
+        self.n_saturated = 0  # field samples at the sensor's full scale (not used)
         if prior is not None:
             self._start_from(prior)
 
@@ -152,20 +154,33 @@ class ProductionCalibrator:
             raise ValueError("t_s, gyro_dps and mag_uT must have the same length")
         out = np.empty((len(t), 3))
         if len(t):
+            saturated = np.abs(M).max(axis=1) >= self.settings.mag_saturation_uT
+            if saturated.any():  # a clipped sample has no direction: skipped like a missing one
+                self.n_saturated += int(saturated.sum())
+                M = M.copy()
+                M[saturated] = np.nan
             lag = self.latency.update(t, g, M) if lag_samples is None else np.asarray(lag_samples, dtype=np.int64)
+            lag = np.where(lag >= 0, lag, self.default_lag)
             g = self._delayed_gyro(g, lag)
-            core.run(t, g, M, out, _arg(self._state), _arg(self._coef), self.layout)
+            # where the lag in force changes, what was learnt with the old pairing is re-examined
+            prev = np.r_[self._lag_in_force, lag[:-1]]
+            cuts = np.flatnonzero(lag != prev).tolist()
+            self._lag_in_force = int(lag[-1])
+            for a, b in zip([0] + cuts, cuts + [len(t)]):
+                if a in cuts:
+                    core.relearn(_arg(self._state))
+                if b > a:
+                    core.run(t[a:b], g[a:b], M[a:b], out[a:b], _arg(self._state), _arg(self._coef), self.layout)
         return out
 
     def _delayed_gyro(self, g: np.ndarray, lag: np.ndarray) -> np.ndarray:
-        """Sample k's gyro delayed by its lag (the estimate in force there, else the default);
-        the first sample stands in before the start. Batch-split invariant."""
+        """Sample k's gyro delayed by lag[k] samples (the lag in force there); the first sample
+        stands in before the start. Batch-split invariant."""
         h = self.latency.settings.max_lag
         if self._gyro_hist is None:
             self._gyro_hist = np.repeat(g[:1], h, axis=0)
         gg = np.concatenate([self._gyro_hist, g])
         self._gyro_hist = gg[len(gg) - h:]
-        lag = np.where(lag >= 0, lag, self.default_lag)
         return np.ascontiguousarray(gg[h + np.arange(len(g)) - lag])
 
     @property
@@ -256,5 +271,22 @@ class ProductionCalibrator:
             "recent_residual_rms": float(math.sqrt(st.ema_r2)),
             "mag_latency_samples": self.latency.lag_samples if self.latency.seen else None,
             "mag_latency_seen": self.latency.seen,
+            "saturated_samples": self.n_saturated,
         }
+        warn = self._field_warning(res)
+        if warn:
+            res.extra["warning"] = warn
+            if res.reason:
+                res.reason += f"; {warn}"
         return res
+
+    def _field_warning(self, res: CalibrationResult) -> str | None:
+        """A very strong magnet: samples at full scale, or a field no affine map fits."""
+        s = self.settings
+        if self.n_saturated:
+            return (f"{self.n_saturated} field samples at the sensor's full scale ({s.mag_saturation_uT:.0f} uT) were "
+                    "not used: a magnet too close to the sensor")
+        if res.converged and res.residual_norm_rms > s.affine_fit_residual_max:
+            return (f"the field fits an affine calibration poorly (|m| residual {100 * res.residual_norm_rms:.0f}%): "
+                    "a strong magnet or iron near the sensor bends it")
+        return None

@@ -514,6 +514,16 @@ def _restart(st, c, lay):
 
 
 @njit(cache=True)
+def relearn(state):
+    """The gyro pairing changed (the magnetometer lag was learnt, or moved): what was learnt with
+    the old pairing is kept as the estimate, but every cell may update G, B again and convergence
+    is decided afresh on the new pairing."""
+    st = state[0]
+    st.cell_s[:] = 0.0
+    st.converged = False
+
+
+@njit(cache=True)
 def _add_point(st, c, lay, M0, M1, M2):
     """Add the sample to the coarse fit's normal matrix if it is novel: the gyro says the sensor
     turned by ``novelty_deg`` since the last point and the field moved by ``novelty_uT`` (noise at

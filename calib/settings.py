@@ -51,6 +51,13 @@ class CalibratorSettings:
     recovery_s: float = 5.0
     #: a time step longer than this is a gap: m re-initialised, no gyro propagation (s). Default 0.5 s.
     max_gap_s: float = 0.5
+    #: a field sample with any axis at or beyond this is saturated (a magnet too close to the
+    #: sensor): it carries no direction and is not used (uT). Default 4900 uT (the AK09916-class
+    #: full scale; the wire format's int16 at 0.15 uT ends at 4915 uT).
+    mag_saturation_uT: float = 4900.0
+    #: a converged calibration whose |m| residual RMS exceeds this is reported as a poor affine fit
+    #: (the field bends non-affinely: a strong magnet or nearby iron) (unitless). Default 0.1.
+    affine_fit_residual_max: float = 0.1
     # --- bounds (states are clipped to these) ---------------------------------------------------
     #: smallest / largest allowed G (uT). Defaults 5 uT / 500 uT.
     gain_min_uT: float = 5.0

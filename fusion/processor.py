@@ -34,8 +34,13 @@ from acquire.samples import by_sensor
 from . import clock, knee, segment
 from calib.latency import LatencyEstimator
 from calib.production import ProductionCalibrator
+from calib.settings import CalibratorSettings
 
 from .orientation import FLAG_MAG_DISTURBED, OrientationFilter, Settings
+
+
+#: field samples with an axis at or beyond this are saturated (calib.settings documents it)
+_SATURATION_UT = CalibratorSettings().mag_saturation_uT
 
 
 @dataclass
@@ -160,6 +165,7 @@ class _Sensor:
         self.fit = None  # None until the first sample
         self.rej_s = 0.0
         self.lag_event = False
+        self.saturation_event = False
 
     def calib_result(self):
         return self.fixed_cal if self.cal is None else self.cal.result()
@@ -230,6 +236,14 @@ class _Sensor:
         t = s["device_time_s"].astype(np.float64)
         mag = s["mag_uT"].astype(np.float64)
         gyro = s["gyro_dps"].astype(np.float64)
+        saturated = np.abs(mag).max(axis=1) >= _SATURATION_UT
+        if saturated.any():  # a field sample at full scale has no direction: not used
+            mag = mag.copy()
+            mag[saturated] = np.nan
+            if not self.saturation_event:
+                self.saturation_event = True
+                events.append(f"sensor {self.sid}: magnetometer at its full scale ({_SATURATION_UT:.0f} uT): "
+                              "a magnet too close to the sensor; those field samples are not used")
         lag = self.latency.update(t, gyro, mag)
         if self.latency.seen and not self.lag_event:
             self.lag_event = True
@@ -283,7 +297,7 @@ class _Sensor:
                     self.rej_s = 0.0
         host = s["host_time_s"].astype(np.float64)
         common = self._clock(t, host) if len(t) else np.zeros(0)
-        return SensorOutput(t, host, mag, m_unit, q, bias, flags, common, res)
+        return SensorOutput(t, host, s["mag_uT"].astype(np.float64), m_unit, q, bias, flags, common, res)
 
 
 class _PairWindow:

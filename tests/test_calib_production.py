@@ -166,3 +166,29 @@ def test_numba_matches_pure_numpy_reference(tmp_path):
     subprocess.run([sys.executable, "-c", _REF, str(n), "0", str(fast)], check=True, timeout=300)
     a, b = np.load(ref), np.load(fast)
     assert np.allclose(a, b, rtol=1e-9, atol=1e-9)
+
+
+def test_saturating_magnet_is_detected_reported_and_not_used(jig):
+    """A magnet held against the sensor drives the field to full scale: those samples are counted,
+    reported, and left out, so the calibration is the same as without them."""
+    from fusion.processor import Processor
+
+    M = jig.mag_uT.copy()
+    M[2000:2100] = np.clip(M[2000:2100] * 200, -4915, 4915)
+    cal, _ = _run(jig)
+    clean = cal.result()
+    cal2 = make_calibrator("ekf", jig.fs_hz)
+    cal2.update(jig.t_s, jig.gyro_dps, M)
+    res = cal2.result()
+    assert res.extra["saturated_samples"] == 100 and "full scale" in res.extra["warning"]
+    assert res.converged and _final_dir_err(res, jig) < 1.5 and np.allclose(res.gain, clean.gain, rtol=0.02)
+    n = len(jig.t_s)
+    from acquire.samples import SAMPLE_DTYPE
+
+    s = np.zeros(n, SAMPLE_DTYPE)
+    s["sensor_id"], s["device_time_s"], s["gyro_dps"], s["mag_uT"] = 4, jig.t_s, jig.gyro_dps, M
+    s["acc_g"] = (0.0, 0.0, 1.0)
+    s["host_time_s"] = np.nan
+    out = Processor(fs_hz=jig.fs_hz).update(s)
+    assert sum("full scale" in e for e in out.events) == 1
+    assert np.isfinite(out.sensors[4].q_world_sensor).all()

@@ -105,11 +105,11 @@ def test_magnetometer_latency_profile_is_batch_independent_and_delays_the_calibr
     n = cal.default_lag
     assert n == 1  # 10.5 ms at 100 Hz
     g = np.arange(30.0)[:, None] * np.ones(3)
-    unknown = np.full(30, -1)
+    unknown = np.full(30, n)  # the profile's lag is in force until the data show one
     d = np.concatenate([cal._delayed_gyro(g[:7], unknown[:7]), cal._delayed_gyro(g[7:], unknown[7:])])
     np.testing.assert_array_equal(d[n:], g[:-n])
     np.testing.assert_array_equal(d[:n], np.repeat(g[:1], n, 0))
-    lag = np.r_[np.full(10, -1), np.full(20, 3)]
+    lag = np.r_[np.full(10, n), np.full(20, 3)]
     cal2 = Processor(fs_hz=100.0, settings=ps)._sensor(1).cal
     d = np.concatenate([cal2._delayed_gyro(g[:12], lag[:12]), cal2._delayed_gyro(g[12:], lag[12:])])
     np.testing.assert_array_equal(d[13:], g[10:27])

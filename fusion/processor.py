@@ -233,22 +233,12 @@ class _Sensor:
         return out, reopen
 
     def update(self, s: np.ndarray, events: list) -> SensorOutput:
+        """One batch of this sensor: the usable field, its latency, the calibrated field, the
+        filter, the disturbance events and the common time."""
         t = s["device_time_s"].astype(np.float64)
-        mag = s["mag_uT"].astype(np.float64)
         gyro = s["gyro_dps"].astype(np.float64)
-        saturated = np.abs(mag).max(axis=1) >= _SATURATION_UT
-        if saturated.any():  # a field sample at full scale has no direction: not used
-            mag = mag.copy()
-            mag[saturated] = np.nan
-            if not self.saturation_event:
-                self.saturation_event = True
-                events.append(f"sensor {self.sid}: magnetometer at its full scale ({_SATURATION_UT:.0f} uT): "
-                              "a magnet too close to the sensor; those field samples are not used")
-        lag = self.latency.update(t, gyro, mag)
-        if self.latency.seen and not self.lag_event:
-            self.lag_event = True
-            events.append(f"sensor {self.sid}: magnetometer latency {self.latency.lag_samples:.1f} samples "
-                          f"({1e3 * self.latency.lag_samples / self.fs:.1f} ms) behind the gyro, learnt from the motion")
+        mag = self._usable_field(s["mag_uT"].astype(np.float64), events)
+        lag = self._latency(t, gyro, mag, events)
         if self.cal is not None:
             m_used, reopen = self._online_field(t, gyro, mag, lag, events)
             # the snapshot taken at the last chunk boundary (a fresh result() every live batch
@@ -261,43 +251,72 @@ class _Sensor:
         if not self.ps.use_magnetometer:
             m_used = np.full_like(mag, np.nan)
         dt = self._dt(t)
+        delay_s = np.where(lag >= 0, lag, self.default_lag) / self.fs if self.ps.orientation.mag_delay_s == 0 \
+            else np.full(len(t), self.ps.orientation.mag_delay_s)
+        q, bias, flags = self._filter(s["acc_g"], gyro, m_used, dt, delay_s, reopen)
+        if len(t):
+            self.last_t = float(t[-1])
+        self._disturbance_events(flags, dt, events)
+        host = s["host_time_s"].astype(np.float64)
+        common = self._clock(t, host) if len(t) else np.zeros(0)
+        return SensorOutput(t, host, s["mag_uT"].astype(np.float64), m_unit, q, bias, flags, common, res)
+
+    def _usable_field(self, mag, events):
+        """A field sample at full scale has no direction: NaN (not used), with one event."""
+        saturated = np.abs(mag).max(axis=1) >= _SATURATION_UT
+        if saturated.any():
+            mag = mag.copy()
+            mag[saturated] = np.nan
+            if not self.saturation_event:
+                self.saturation_event = True
+                events.append(f"sensor {self.sid}: magnetometer at its full scale ({_SATURATION_UT:.0f} uT): "
+                              "a magnet too close to the sensor; those field samples are not used")
+        return mag
+
+    def _latency(self, t, gyro, mag, events):
+        """The magnetometer lag in force at each sample (-1: not seen yet), with one event once seen."""
+        lag = self.latency.update(t, gyro, mag)
+        if self.latency.seen and not self.lag_event:
+            self.lag_event = True
+            events.append(f"sensor {self.sid}: magnetometer latency {self.latency.lag_samples:.1f} samples "
+                          f"({1e3 * self.latency.lag_samples / self.fs:.1f} ms) behind the gyro, learnt from the motion")
+        return lag
+
+    def _filter(self, acc, gyro, m_used, dt, delay_s, reopen):
+        """The orientation filter over the batch, its heading re-opened where the calibration took over."""
+        n = len(dt)
         if self.pending_reopen:
             reopen = [0] + reopen
             self.pending_reopen = False
-        delay_s = np.where(lag >= 0, lag, self.default_lag) / self.fs if self.ps.orientation.mag_delay_s == 0 \
-            else np.full(len(t), self.ps.orientation.mag_delay_s)
         parts = []
-        cuts = [0] + [r for r in reopen if 0 < r < len(t)] + [len(t)]
+        cuts = [0] + [r for r in reopen if 0 < r < n] + [n]
         for j, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
             if j > 0 or (reopen and reopen[0] == 0):
                 self.filt.reopen_heading(self.ps.heading_reopen_sigma_deg)
             if b > a:
-                parts.append(self.filt.update(s["acc_g"][a:b], gyro[a:b], m_used[a:b], dt[a:b], delay_s[a:b]))
-        if reopen and reopen[-1] == len(t):
+                parts.append(self.filt.update(acc[a:b], gyro[a:b], m_used[a:b], dt[a:b], delay_s[a:b]))
+        if reopen and reopen[-1] == n:
             self.pending_reopen = True
         if len(parts) == 1:
-            q, bias, flags = parts[0][:3]
-        else:
-            q = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 4))
-            bias = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3))
-            flags = np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.uint8)
-        if len(t):
-            self.last_t = float(t[-1])
+            return parts[0]
+        return (np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 4)),
+                np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3)),
+                np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.uint8))
+
+    def _disturbance_events(self, flags, dt, events):
+        """One event once the field has been rejected for ``disturbance_event_s`` without a break."""
         disturbed = (flags & FLAG_MAG_DISTURBED) > 0
         if not disturbed.any():  # the usual batch: no rejected field sample
             self.rej_s = 0.0
-        else:
-            for f, d in zip(disturbed.tolist(), dt.tolist()):
-                if f:
-                    before = self.rej_s
-                    self.rej_s += d
-                    if before < self.ps.disturbance_event_s <= self.rej_s:
-                        events.append(f"sensor {self.sid}: magnetic disturbance, field rejected")
-                else:
-                    self.rej_s = 0.0
-        host = s["host_time_s"].astype(np.float64)
-        common = self._clock(t, host) if len(t) else np.zeros(0)
-        return SensorOutput(t, host, s["mag_uT"].astype(np.float64), m_unit, q, bias, flags, common, res)
+            return
+        for f, d in zip(disturbed.tolist(), dt.tolist()):
+            if f:
+                before = self.rej_s
+                self.rej_s += d
+                if before < self.ps.disturbance_event_s <= self.rej_s:
+                    events.append(f"sensor {self.sid}: magnetic disturbance, field rejected")
+            else:
+                self.rej_s = 0.0
 
 
 class _PairWindow:

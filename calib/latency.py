@@ -13,7 +13,8 @@ The normal equations N_L = sum [w]x' [w]x, b_L = sum [w]x' y and sum y'y are acc
 lag with exponential forgetting (``tau_s``): O(1) memory, and any batch split gives the same
 numbers. The fractional lag is the vertex of the parabola through the residuals around the
 minimum. Once seen, the lag is kept (a device constant) and refined whenever the data show it
-again; stretches that show nothing (rest, constant-rate turns) leave it as it is.
+again; stretches that show nothing (rest, constant-rate turns) leave it as it is. The whole-sample
+lag handed out moves only when the estimate is 0.75 sample away from it (no flicker at x.5).
 
 The lag is *seen* once the minimum is distinct: the residual curve's relative second difference
 at the best lag is at least ``contrast_min``, the best lag held within half a sample for
@@ -72,6 +73,7 @@ def state_dtype(n_lags: int, n_ring: int) -> np.dtype:
         ("best_lag", np.int64),  # the lag with the smallest residual (-1 before any usable sample)
         ("candidate_lag", f8), ("candidate_s", f8),  # the distinct lag being held, and for how long
         ("seen", np.bool_), ("lag_samples", f8),  # latched once held; the fractional lag
+        ("lag_in_force", np.int64),  # the whole-sample lag handed out (-1 until seen), with hysteresis
     ])
 
 
@@ -232,7 +234,9 @@ def run(t_s, gyro_dps, mag_uT, state, max_lag, half_span, tau_s, rate_min_dps, c
             dt_used = _use_centre(st, h, max_lag, half_span, tau_s, rate_min)
             if dt_used > 0.0:
                 _decide(st, max_lag, contrast_min, rot_min, hold_s, conditioning_min, dt_used)
-        lag_out[i] = math.floor(st.lag_samples + 0.5) if st.seen else -1.0
+        if st.seen and (st.lag_in_force < 0 or abs(st.lag_samples - st.lag_in_force) > 0.75):
+            st.lag_in_force = math.floor(st.lag_samples + 0.5)  # hysteresis: no flicker at x.5
+        lag_out[i] = st.lag_in_force
 
 
 class LatencyEstimator:
@@ -245,6 +249,7 @@ class LatencyEstimator:
         self._state.best_lag = -1
         self._state.lag_samples = np.nan
         self._state.candidate_lag = np.nan
+        self._state.lag_in_force = -1
 
     @property
     def state(self) -> np.record:

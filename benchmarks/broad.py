@@ -33,14 +33,14 @@ from fusion.orientation import Settings
 from fusion.processor import ProcessorSettings
 
 DIR = os.environ.get("BROAD_DIR", os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "broad"))
-#: trial -> (category, affine limit published in the data's README, deg)
+#: trial -> (category, affine limit, online VQF total RMSE; both deg, as published in the data's README)
 TRIALS = {
-    "02_undisturbed_slow_rotation_B": ("rotation", 1.87),
-    "07_undisturbed_fast_rotation_B": ("rotation", 6.35),
-    "14_undisturbed_slow_translation_with_breaks_B": ("translation", 1.41),
-    "25_disturbed_tapping_B": ("disturbed", 1.47),
-    "30_disturbed_stationary_magnet_C": ("disturbed", 4.43),
-    "34_disturbed_attached_magnet_3cm": ("attached magnet", 6.98),
+    "02_undisturbed_slow_rotation_B": ("rotation", 1.87, 1.37),
+    "07_undisturbed_fast_rotation_B": ("rotation", 6.35, 1.77),
+    "14_undisturbed_slow_translation_with_breaks_B": ("translation", 1.41, 0.73),
+    "25_disturbed_tapping_B": ("disturbed", 1.47, 1.61),
+    "30_disturbed_stationary_magnet_C": ("disturbed", 4.43, 2.56),
+    "34_disturbed_attached_magnet_3cm": ("attached magnet", 6.98, 3.34),
 }
 LOO_GRID = {"mag_noise_sqrt_s": [0.003, 0.006, 0.01, 0.02], "mag_rate_gain_s_sqrt_s": [0.01, 0.03, 0.1, 1.0],
             "mag_bias_coupling": [False, True]}
@@ -104,7 +104,7 @@ def tables() -> None:
     print("## Orientation, `gyromag process` with the defaults (no profile)\n")
     print("| trial | category | total RMSE (deg) | heading RMSE (deg) | VQF online | VQF offline | magnetometer lag learnt (samples) |")
     print("|---|---|---|---|---|---|---|")
-    for name, (cat, aff_pub) in TRIALS.items():
+    for name, (cat, aff_pub, _vqf_pub) in TRIALS.items():
         s, tr = _load(name)
         orient, _, cals, events = process_recording(s, settings=ProcessorSettings())
         t, h = score(orient[1][1], tr["opt_quat_enu"], tr["movement"])

@@ -60,6 +60,11 @@ class LatencySettings:
     the lag counts as seen (deg); default 360."""
 
 
+#: the residual curve is read every this many used samples (the accumulators change slowly; reading
+#: it costs nine 3x3 solves)
+_DECIDE_EVERY = 8
+
+
 def state_dtype(n_lags: int, n_ring: int) -> np.dtype:
     """The estimator's state: per lag the normal equations of y = [w]x B (N' = [w]x' [w]x as its six
     distinct entries, b = [w]x' y, y'y), and the ring of the last samples."""
@@ -74,6 +79,7 @@ def state_dtype(n_lags: int, n_ring: int) -> np.dtype:
         ("candidate_lag", f8), ("candidate_s", f8),  # the distinct lag being held, and for how long
         ("seen", np.bool_), ("lag_samples", f8),  # latched once held; the fractional lag
         ("lag_in_force", np.int64),  # the whole-sample lag handed out (-1 until seen), with hysteresis
+        ("n_used", np.int64), ("used_s", f8),  # used samples, and their time since the last decision
     ])
 
 
@@ -233,7 +239,11 @@ def run(t_s, gyro_dps, mag_uT, state, max_lag, half_span, tau_s, rate_min_dps, c
         if st.filled >= st.ring_t_s.shape[0]:
             dt_used = _use_centre(st, h, max_lag, half_span, tau_s, rate_min)
             if dt_used > 0.0:
-                _decide(st, max_lag, contrast_min, rot_min, hold_s, conditioning_min, dt_used)
+                st.n_used += 1
+                st.used_s += dt_used
+                if st.n_used % _DECIDE_EVERY == 0:  # the curve moves slowly: read it every few samples
+                    _decide(st, max_lag, contrast_min, rot_min, hold_s, conditioning_min, st.used_s)
+                    st.used_s = 0.0
         if st.seen and (st.lag_in_force < 0 or abs(st.lag_samples - st.lag_in_force) > 0.75):
             st.lag_in_force = math.floor(st.lag_samples + 0.5)  # hysteresis: no flicker at x.5
         lag_out[i] = st.lag_in_force

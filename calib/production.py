@@ -163,8 +163,10 @@ class ProductionCalibrator:
             lag = np.where(lag >= 0, lag, self.default_lag)
             g = self._delayed_gyro(g, lag)
             # where the lag in force changes, what was learnt with the old pairing is re-examined
-            prev = np.r_[self._lag_in_force, lag[:-1]]
-            cuts = np.flatnonzero(lag != prev).tolist()
+            if lag[0] == self._lag_in_force and (lag == lag[0]).all():
+                cuts = []  # the usual batch: nothing changed (the general path costs ~20 us a call)
+            else:
+                cuts = np.flatnonzero(lag != np.concatenate([[self._lag_in_force], lag[:-1]])).tolist()
             self._lag_in_force = int(lag[-1])
             for a, b in zip([0] + cuts, cuts + [len(t)]):
                 if a in cuts:

@@ -11,17 +11,6 @@ import pytest
 DIR = os.environ.get("BROAD_DIR", os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "broad"))
 pytestmark = pytest.mark.skipif(not os.path.isdir(DIR), reason="BROAD dev trials not found")
 
-#: trial -> (category, VQF online total RMSE on the same samples, deg; the data's README)
-TRIALS = {
-    "02_undisturbed_slow_rotation_B": ("rotation", 1.37),
-    "07_undisturbed_fast_rotation_B": ("rotation", 1.77),
-    "14_undisturbed_slow_translation_with_breaks_B": ("translation", 0.73),
-    "25_disturbed_tapping_B": ("disturbed", 1.61),
-    "30_disturbed_stationary_magnet_C": ("disturbed", 2.56),
-    "34_disturbed_attached_magnet_3cm": ("attached magnet", 3.34),
-}
-
-
 def _bench():
     import importlib.util
 
@@ -35,7 +24,8 @@ def _bench():
 def trials():
     from acquire.importers import load
 
-    return {n: (load(os.path.join(DIR, n + ".bin")).samples, np.load(os.path.join(DIR, n + "_truth.npz"))) for n in TRIALS}
+    return {n: (load(os.path.join(DIR, n + ".bin")).samples, np.load(os.path.join(DIR, n + "_truth.npz")))
+            for n in _bench().TRIALS}
 
 
 def test_calibrate_never_harms_and_calibrates_the_attached_magnet(trials):
@@ -78,7 +68,7 @@ def test_orientation_with_defaults_beats_vqf_and_holds_every_category(trials):
     ours, vqf = {}, {}
     for name, (s, tr) in trials.items():
         orient, *_ = process_recording(s)
-        cat, v = TRIALS[name]
+        cat, _aff, v = b.TRIALS[name]
         ours.setdefault(cat, []).append(b.score(orient[1][1], tr["opt_quat_enu"], tr["movement"])[0])
         vqf.setdefault(cat, []).append(v)
     for cat in ours:

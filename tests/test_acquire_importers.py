@@ -1,6 +1,7 @@
 """Importers: session log, raw .bin (real BROAD file), vendor CSV written here in Shift-JIS."""
 import json
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +15,7 @@ from acquire.samples import CSV_COLUMNS
 from acquire.sessionlog import SessionLogWriter
 from acquire.wire import DeviceInfo, Scales, encode_info, encode_samples
 
-ROOT = Path(__file__).resolve().parents[1]
-GYROMAG = str(ROOT / ".venv" / "bin" / "gyromag")
+GYROMAG = str(Path(sys.executable).with_name("gyromag"))  # the running environment's console script
 BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad" / "02_undisturbed_slow_rotation_B.bin"  # ../shared beside the repo
 
 

@@ -3,6 +3,7 @@ import errno
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 import tty
@@ -19,8 +20,7 @@ from acquire.ring import SensorRings
 from acquire.sessionlog import SessionLogWriter, read_session_log
 from acquire.wire import DeviceInfo, encode_info, encode_samples, quantise
 
-ROOT = Path(__file__).resolve().parents[1]
-GYROMAG = str(ROOT / ".venv" / "bin" / "gyromag")
+GYROMAG = str(Path(sys.executable).with_name("gyromag"))  # the running environment's console script
 
 
 class Pty:

@@ -78,6 +78,12 @@ class ProcessorSettings:
     heading_refit_s: float = 5.0
     """re-estimate the relative heading of the two sensors (knee.heading_offsets) every this many
     seconds of knee samples, from the last this many seconds of gait (s); default 5."""
+    heading_settle_s: float = 0.3
+    """after either sensor's heading is re-opened (its calibration converged), the knee's relative
+    heading is refitted this long later and again 1 s after, from the pairs since then only, so the
+    knee does not carry the old heading until the regular refit (s); default 0.3 (the re-opened
+    heading settles within a few field samples; each 0.1 s longer adds ~0.5 deg to the knee RMSE
+    of the 15 s around the hand-over on the simulated walk)."""
     heading_reopen_sigma_deg: float = 60.0
     """heading std set when the online calibration converges, so the field re-sets it (deg); default 60."""
     calib_chunk_s: float = 1.0
@@ -109,6 +115,7 @@ class SensorOutput:
     flags: np.ndarray
     common_time_s: np.ndarray
     calib: object = None
+    heading_reopened_s: float = float("nan")  # common time at which this batch re-opened the heading (NaN: none)
 
 
 @dataclass
@@ -253,13 +260,14 @@ class _Sensor:
         dt = self._dt(t)
         delay_s = np.where(lag >= 0, lag, self.default_lag) / self.fs if self.ps.orientation.mag_delay_s == 0 \
             else np.full(len(t), self.ps.orientation.mag_delay_s)
-        q, bias, flags = self._filter(s["acc_g"], gyro, m_used, dt, delay_s, reopen)
+        q, bias, flags, reopened = self._filter(s["acc_g"], gyro, m_used, dt, delay_s, reopen)
         if len(t):
             self.last_t = float(t[-1])
         self._disturbance_events(flags, dt, events)
         host = s["host_time_s"].astype(np.float64)
         common = self._clock(t, host) if len(t) else np.zeros(0)
-        return SensorOutput(t, host, s["mag_uT"].astype(np.float64), m_unit, q, bias, flags, common, res)
+        return SensorOutput(t, host, s["mag_uT"].astype(np.float64), m_unit, q, bias, flags, common, res,
+                            float(common[reopened[-1]]) if reopened else float("nan"))
 
     def _usable_field(self, mag, events):
         """A field sample at full scale has no direction: NaN (not used), with one event."""
@@ -283,25 +291,28 @@ class _Sensor:
         return lag
 
     def _filter(self, acc, gyro, m_used, dt, delay_s, reopen):
-        """The orientation filter over the batch, its heading re-opened where the calibration took over."""
+        """The orientation filter over the batch, its heading re-opened where the calibration took over.
+        Returns (q, bias, flags, the indices where the heading was re-opened)."""
         n = len(dt)
         if self.pending_reopen:
             reopen = [0] + reopen
             self.pending_reopen = False
         parts = []
+        reopened = []
         cuts = [0] + [r for r in reopen if 0 < r < n] + [n]
         for j, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
             if j > 0 or (reopen and reopen[0] == 0):
                 self.filt.reopen_heading(self.ps.heading_reopen_sigma_deg)
+                reopened.append(a)
             if b > a:
                 parts.append(self.filt.update(acc[a:b], gyro[a:b], m_used[a:b], dt[a:b], delay_s[a:b]))
         if reopen and reopen[-1] == n:
             self.pending_reopen = True
         if len(parts) == 1:
-            return parts[0]
+            return (*parts[0], reopened)
         return (np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 4)),
                 np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3)),
-                np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.uint8))
+                np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.uint8), reopened)
 
     def _disturbance_events(self, flags, dt, events):
         """One event once the field has been rejected for ``disturbance_event_s`` without a break."""
@@ -320,32 +331,35 @@ class _Sensor:
 
 
 class _PairWindow:
-    """The last ``capacity`` kept (thigh gyro, shank gyro, q_thigh, q_shank) rows, one every
+    """The last ``capacity`` kept (thigh gyro, shank gyro, q_thigh, q_shank, common time) rows, one every
     ``stride`` knee samples (counted from the first, so batch splits do not matter). A
     preallocated ring: adding a batch copies only the batch (re-concatenating a 120 s window on
     every 30 ms live batch was ~0.4 GB/s of memory traffic at 1 kHz)."""
 
     def __init__(self, capacity: int, stride: int) -> None:
-        self.buf = np.empty((capacity, 14))
+        self.buf = np.empty((capacity, 15))
         self.stride = stride
         self.n = 0  # rows written
         self.k = 0  # knee samples offered
 
-    def add(self, g1, g2, q1, q2) -> None:
+    def add(self, g1, g2, q1, q2, t_s) -> None:
         m = len(g1)
         keep = (self.k + np.arange(m)) % self.stride == 0
         self.k += m
-        rows = np.hstack([g1, g2, q1, q2])[keep]
+        rows = np.hstack([g1, g2, q1, q2, np.asarray(t_s, dtype=np.float64).reshape(-1, 1)])[keep]
         cap = len(self.buf)
         self.n += max(0, len(rows) - cap)
         rows = rows[-cap:]
         self.buf[(self.n + np.arange(len(rows))) % cap] = rows
         self.n += len(rows)
 
-    def last(self, count: int | None = None):
-        """The newest ``count`` rows (default all) in time order, as (g1, g2, q1, q2)."""
+    def last(self, count: int | None = None, since_s: float = -np.inf):
+        """The newest ``count`` rows (default all) in time order, none from before ``since_s``
+        (common time), as (g1, g2, q1, q2)."""
         c = min(self.n, len(self.buf)) if count is None else min(count, self.n, len(self.buf))
         r = self.buf[(self.n - c + np.arange(c)) % len(self.buf)]
+        if since_s > -np.inf:
+            r = r[r[:, 14] >= since_s]
         return r[:, 0:3], r[:, 3:6], r[:, 6:10], r[:, 10:14]
 
 
@@ -366,11 +380,16 @@ class _Knee:
         self.k = 0  # knee samples emitted
         self.next_fit = None
         self.next_delta = -1
+        self.reopens: list[float] = []  # heading re-opens (common time, either sensor) not reached yet
+        self.reopen_c = -np.inf  # the latest one reached: relative-heading fits use no older pairs
         self.moving = 0
         self.stride = max(1, int(round(fs_hz / ps.axis_pairs_hz)))
         self.pairs = _PairWindow(max(1, int(round(ps.axis_window_s * fs_hz / self.stride))), self.stride)
 
     def push(self, th: SensorOutput | None, th_g, sh: SensorOutput | None, sh_g):
+        for o in (th, sh):
+            if o is not None and o.heading_reopened_s == o.heading_reopened_s:
+                self.reopens = sorted(self.reopens + [o.heading_reopened_s])
         if th is not None and len(th.device_time_s):
             self.th["t"].append(th.device_time_s); self.th["c"].append(th.common_time_s)
             self.th["q"].append(th.q_world_sensor); self.th["g"].append(th_g)
@@ -450,10 +469,12 @@ class _Knee:
                 cand.append((self.next_fit - k0, "fit"))
                 if self.j1 is not None:
                     cand.append((self.next_delta - k0, "delta"))
+                    if self.reopens:  # a heading re-opened: refit once it has settled
+                        cand.append((max(pos, int(np.searchsorted(c, self.reopens[0] + ps.heading_settle_s))), "settled"))
             cand = [c_ for c_ in cand if pos <= c_[0] < n]
             if not cand:
                 break
-            order = {"zero": 0, "first": 1, "fit": 1, "delta": 2}
+            order = {"zero": 0, "first": 1, "fit": 1, "delta": 2, "settled": 2}
             kk, kind = min(cand, key=lambda x: (x[0], order[x[1]]))
             self._fill(z1, z2, delta, delta0, axes, seg_start, kk)
             seg_start = kk
@@ -466,20 +487,23 @@ class _Knee:
                 events.append(f"knee: standing pose found at {tt[kk]:.1f} s")
                 pos = kk
                 continue
-            self._add_pairs(g1[pk:kk], g2[pk:kk], q1[pk:kk], q2[pk:kk])
+            self._add_pairs(g1[pk:kk], g2[pk:kk], q1[pk:kk], q2[pk:kk], c[pk:kk])
             pk = kk
             if kind in ("first", "fit"):
                 self._fit_axis(events)
                 self.next_fit = k0 + kk + fit_n
             else:
+                if kind == "settled":
+                    self.reopen_c = self.reopens.pop(0)
                 self._fit_delta()
-            self.next_delta = k0 + kk + dn
+            # after a re-open, refit again 1 s later, on more pairs since it
+            self.next_delta = k0 + kk + (max(1, int(round(self.fs))) if kind == "settled" else dn)
             pos = kk + 1
         self._fill(z1, z2, delta, delta0, axes, seg_start, n)
         if counting:
             self.moving = int(cm[-1])
         self.k = k0 + n
-        self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:])
+        self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:], c[pk:])
         known = np.isfinite(axes[:, 0])
         out = knee.flexion_compiled(q1, q2, z1, z2, delta, delta0, axes)  # NaN before the flexion axis is known
         res = KneeOutput(tt[:i1].copy(), out, known)
@@ -498,13 +522,16 @@ class _Knee:
         if self.j1 is not None:
             axes[a:b] = self.j1
 
-    def _add_pairs(self, *new):
-        """Keep the last axis_window_s of (thigh gyro, shank gyro, q_thigh, q_shank) pairs."""
-        self.pairs.add(*new)
+    def _add_pairs(self, g1, g2, q1, q2, c):
+        """Keep the last axis_window_s of (thigh gyro, shank gyro, q_thigh, q_shank) pairs, with their
+        common time c."""
+        self.pairs.add(g1, g2, q1, q2, c)
 
     def _fit_delta(self):
-        """Relative heading from the last heading_refit_s of gait pairs."""
-        g1, g2, q1, q2 = self.pairs.last(max(1, int(round(self.ps.heading_refit_s * self.fs / self.stride))))
+        """Relative heading from the last heading_refit_s of gait pairs, none from before the latest
+        heading re-open."""
+        g1, g2, q1, q2 = self.pairs.last(max(1, int(round(self.ps.heading_refit_s * self.fs / self.stride))),
+                                         since_s=self.reopen_c)
         mv = np.maximum(np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)) > 30.0
         if mv.sum() >= 10 and self.ps.align_relative_heading:
             self.delta, self.delta0, self.flip = knee.heading_offsets(q1[mv], q2[mv], self.j1, self.j2,

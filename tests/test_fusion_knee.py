@@ -122,6 +122,7 @@ def test_pair_window_keeps_every_stride_th_pair_whatever_the_batches():
 
     rng = np.random.default_rng(5)
     rows = rng.normal(size=(5000, 14))
+    t = np.arange(5000) * 0.01
     expect = rows[::3][-400:]
     for sizes in ([5000], [1] * 50 + [4950], list(rng.integers(1, 900, 30))):
         w = _PairWindow(400, 3)
@@ -129,12 +130,15 @@ def test_pair_window_keeps_every_stride_th_pair_whatever_the_batches():
         for n in sizes:
             n = min(n, 5000 - i)
             r = rows[i:i + n]
-            w.add(r[:, 0:3], r[:, 3:6], r[:, 6:10], r[:, 10:14])
+            w.add(r[:, 0:3], r[:, 3:6], r[:, 6:10], r[:, 10:14], t[i:i + n])
             i += n
-        w.add(*(rows[i:, a:b] for a, b in ((0, 3), (3, 6), (6, 10), (10, 14))))
+        w.add(*(rows[i:, a:b] for a, b in ((0, 3), (3, 6), (6, 10), (10, 14))), t[i:])
         got = np.hstack(w.last())
         np.testing.assert_array_equal(got, expect)
         np.testing.assert_array_equal(np.hstack(w.last(7)), expect[-7:])
+        # none from before a given time (a heading re-open): the kept rows at or after it
+        since = np.hstack(w.last(100, since_s=t[::3][-400:][-30]))
+        np.testing.assert_array_equal(since, expect[-30:])
 
 
 @pytest.mark.parametrize("seed", range(6))

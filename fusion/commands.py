@@ -39,7 +39,7 @@ def register(sub) -> None:
     p.add_argument("--thigh", type=int, default=None, help="thigh sensor id (default: lowest id)")
     p.add_argument("--shank", type=int, default=None, help="shank sensor id (default: second-lowest id)")
     p.add_argument("--sensor-profile", default="default", metavar="NAME",
-                   help="settings for a known device (fusion/profiles.py): default, myon-aktos-t (default: default)")
+                   help="settings for a known device (fusion/profiles.py): default, myon-aktos-t; the magnetometer latency is learnt from the data either way, a profile only supplies it until then (default: default)")
     p.set_defaults(func=cmd_process)
 
 

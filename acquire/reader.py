@@ -153,10 +153,6 @@ class ReaderThread(threading.Thread):
         if self.is_alive() and threading.current_thread() is not self:
             self.join(timeout_s)
 
-    @property
-    def stopping(self) -> bool:
-        return self._stop_event.is_set()
-
     def _close(self) -> None:
         s, self.serial = self.serial, None
         self.connected = False

@@ -32,6 +32,7 @@ import numpy as np
 from acquire.samples import by_sensor
 
 from . import clock, knee, segment
+from calib import apply_calibration
 from calib.latency import LatencyEstimator
 from calib.production import ProductionCalibrator
 from calib.settings import CalibratorSettings
@@ -137,12 +138,6 @@ def _make_calibrator(fs_hz: float, default_lag_samples: int = 0):
     from calib import make_calibrator
 
     return make_calibrator("ekf", fs_hz=fs_hz, prior=None, default_lag_samples=default_lag_samples)
-
-
-def apply_calibration(res, mag_uT, normalize=False):
-    from calib import apply_calibration as f
-
-    return f(res, mag_uT, normalize=normalize)
 
 
 class _Sensor:

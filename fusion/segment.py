@@ -12,18 +12,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def rest_mask(gyro_dps: np.ndarray, acc_g: np.ndarray, fs_hz: float, gyro_max_dps: float = 8.0,
-              acc_dev_max_g: float = 0.05, window_s: float = 0.5) -> np.ndarray:
-    """True where the sensor is still: |w| and | |a| - 1 | small over a trailing window."""
-    n = len(gyro_dps)
-    k = max(1, int(round(window_s * fs_hz)))
-    still = (np.linalg.norm(gyro_dps, axis=1) < gyro_max_dps) & (np.abs(np.linalg.norm(acc_g, axis=1) - 1.0) < acc_dev_max_g)
-    c = np.r_[0, np.cumsum(~still)]
-    idx = np.arange(n)
-    lo = np.maximum(0, idx - k + 1)
-    return (c[idx + 1] - c[lo] == 0) & (idx >= k - 1)
-
-
 def _unit(theta, phi):
     return np.array([np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi), np.sin(theta)])
 

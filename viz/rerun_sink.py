@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import rerun as rr
 
+from calib import apply_calibration
+
 from . import entities as E
 from . import geometry as geo
 from .columns import ARROWS3D, POINTS2D, POINTS3D, QUATERNION, SCALARS, STRIPS2D, ColumnBatch
@@ -241,7 +243,7 @@ class RerunSink:
         M = np.asarray(so.mag_raw_uT, dtype=np.float64)
         res = getattr(so, "calib", None)
         if res is not None:
-            m = (M - res.offset) @ np.asarray(res.matrix).T  # corrected with the current calibration
+            m = apply_calibration(res, M, normalize=False)  # corrected with the current calibration
         else:
             m = np.asarray(so.mag_unit, dtype=np.float64)
         unit = np.asarray(so.mag_unit, dtype=np.float64)

@@ -133,11 +133,6 @@ def to_wxyz(R: Rotation) -> np.ndarray:
     return R.as_quat(scalar_first=True)
 
 
-def from_wxyz(q: np.ndarray) -> Rotation:
-    """(n,4) or (4,) scalar-first quaternions -> scipy Rotation."""
-    return Rotation.from_quat(np.asarray(q, dtype=float), scalar_first=True)
-
-
 def smoothstep5(x: np.ndarray):
     """Quintic smoothstep S(x) (0 below 0, 1 above 1, C2): (S, dS/dx, d2S/dx2, integral of S from 0)."""
     x = np.asarray(x, dtype=float)

@@ -285,9 +285,6 @@ class WalkTrajectory:
             bob=_mul(env, _sinus(t_rel, s.pelvis_bob_m, 2 * w, 0.5 * np.pi)),
         )
 
-    def knee_rad(self, t) -> Signal:
-        return self._angles(np.asarray(t, float))["knee"]
-
     def hip_flexion_rad(self, t) -> Signal:
         return self._angles(np.asarray(t, float))["hip_flexion"]
 

@@ -3,7 +3,8 @@
 It lives in acquire/ because that is the bottom layer: calib/ and fusion/ may import it, and the
 simulator uses it too. Each function is ``register_jitable``: called from numba code it is
 compiled inline, called from Python it runs as plain numpy (the loops' reference executions).
-The vectorised numpy twins over arrays are in fusion/quat.py.
+The vectorised numpy twins over arrays are in fusion/quat.py; the Hamilton product over arrays,
+``qmul_arrays``, is here, so that the simulator (acquire/sim) and fusion share one.
 
 Conventions: quaternions scalar-first (w, x, y, z), Hamilton product; ``qmat(q)`` is R with
 v_world = R @ v_sensor for q = q_world_sensor.
@@ -142,4 +143,18 @@ def inv3(S):
     out[0, 2] = (b * f - c * e) / det
     out[1, 2] = -(a * f - c * d) / det
     out[2, 2] = (a * e - b * d) / det
+    return out
+
+
+def qmul_arrays(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b for (..., 4) wxyz arrays (broadcasting); the array twin of ``qmul``."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))  # filled in place: live batches are small
+    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
+    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
     return out

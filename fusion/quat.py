@@ -9,19 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from acquire.jitmath import qmul_arrays
 
-def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b for (..., 4) wxyz arrays (broadcasting)."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))  # filled in place: live batches are small
-    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
-    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
-    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
-    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
-    return out
+
+#: Hamilton product a * b for (..., 4) wxyz arrays (broadcasting); one definition for the
+#: simulator and fusion (acquire/jitmath.py).
+mul = qmul_arrays
 
 
 def conj(q: np.ndarray) -> np.ndarray:

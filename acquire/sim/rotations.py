@@ -17,21 +17,13 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from acquire.jitmath import qmul_arrays
+
 EX, EY, EZ = np.eye(3)
 
 
-def qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product p q (broadcasting over leading axes)."""
-    p = np.asarray(p, float)
-    q = np.asarray(q, float)
-    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
-    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
-    out[..., 0] = pw * qw - px * qx - py * qy - pz * qz
-    out[..., 1] = pw * qx + px * qw + py * qz - pz * qy
-    out[..., 2] = pw * qy - px * qz + py * qw + pz * qx
-    out[..., 3] = pw * qz + px * qy - py * qx + pz * qw
-    return out
+#: Hamilton product p q (broadcasting over leading axes): the one array definition
+qmul = qmul_arrays
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

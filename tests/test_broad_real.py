@@ -74,3 +74,21 @@ def test_orientation_with_defaults_beats_vqf_and_holds_every_category(trials):
     for cat in ours:
         assert np.mean(ours[cat]) <= np.mean(vqf[cat]) + 0.3, (cat, ours[cat], vqf[cat])  # the issue's bound
     assert np.mean(sum(ours.values(), [])) < np.mean(sum(vqf.values(), []))
+
+
+def test_strong_hard_and_soft_iron_on_real_motion_is_calibrated(trials):
+    """Trial 02's real motion with a strong magnet added (hard iron of 150-640 uT, up to 30 % soft
+    iron): the calibrator converges from arbitrary constants and the field is right again."""
+    from calib import apply_calibration
+    from calib.commands import calibrate_sensor
+
+    b = _bench()
+    s, tr = trials["02_undisturbed_slow_rotation_B"]
+    rng = np.random.default_rng(0)
+    for B, soft in (((150, -80, 200), 0.1), ((400, 300, -500), 0.15), ((60, 40, -30), 0.3)):
+        S = np.eye(3) + soft * rng.uniform(-1, 1, (3, 3)) * np.array([[1, .3, .3], [.3, 1, .3], [.3, .3, 1]])
+        M = s["mag_uT"].astype(np.float64) @ S.T + np.array(B, dtype=np.float64)
+        for model, bound in (("diag", 5.0), ("full", 2.5)):  # raw: 42-62 deg; the undistorted raw field 1.98
+            res = calibrate_sensor("ekf", s["device_time_s"], s["gyro_dps"], M, model=model)
+            assert res.converged, (B, model, res.reason)
+            assert b.field_spread_deg(apply_calibration(res, M), tr["opt_quat_enu"], tr["movement"]) < bound, (B, model)

@@ -134,8 +134,8 @@ def _decode_seq(buf, final, chunk_ends, chunk_times, table16, table8, default_k,
                 st, k, cnt, touched, out, info_at, delta):  # pragma: no cover - compiled
     """The spec's sequential scan, frame by frame: the rules of the module docstring as one compiled
     loop. Written by hand because a live chunk holds ~60 frames, where numpy's per-call costs
-    dominate: 0.45 ms per 1.9 kB chunk vectorised against 0.04 ms here, and on whole files it is
-    faster too (benchmarks/bench_decode.py). tests/decoder_reference.py is the vectorised oracle.
+    dominate (benchmarks/bench_decode.py compares the two). tests/decoder_reference.py is the
+    vectorised oracle.
 
     State carried across calls, per sensor id (rows of 256): ``st`` (seq_raw, seq, time_raw,
     time_us), ``k`` (current scales), ``cnt`` (cumulative SensorCounters). Per call: ``touched``

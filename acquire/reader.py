@@ -99,9 +99,9 @@ class ReaderThread(threading.Thread):
         wait_for_port: if the port is missing at start, keep retrying instead of raising PortError.
         max_chunk_bytes: largest single read (bytes).
         coalesce_s: after a read that returned data, wait this long so the next read gets a bigger
-            chunk (s, default 0.02). Each decoder call has a fixed cost (~1 ms), so this bounds the
-            reader to <= 50 chunks/s (benchmarks/bench_live_reader.py: 2 x 1 kHz at ~7 % of a core
-            instead of ~36 % at 0). It is also the resolution of host_time_s. The OS buffers the
+            chunk (s, default 0.02). Each decoder call has a fixed cost, so this bounds the reader to
+            <= 50 chunks/s (benchmarks/bench_live_reader.py measures it). It is also the resolution
+            of host_time_s. The OS buffers the
             waiting bytes (20 ms at 921600 baud = 1.8 kB, well under a tty buffer).
         """
         super().__init__(name=f"gyromag-reader[{url}]", daemon=True)

@@ -141,7 +141,7 @@ class LivePipeline:
         self.ports = list(ports)
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         # a reader puts a token after it pushed samples; a SimpleQueue's timed get costs about half
-        # an Event's wait (measured on this 2-core VM: 55 against 100 us of CPU per wake-up)
+        # an Event's wait in CPU per wake-up (docs/viewer.md has the figures)
         self._wake: queue.SimpleQueue = queue.SimpleQueue()
         self.decoders = [FrameDecoder() for _ in self.ports]
         self.rings = [SensorRings(self.settings.ring_capacity) for _ in self.ports]

@@ -97,3 +97,38 @@ def fit_clock(device_time_s: np.ndarray, host_time_s: np.ndarray, window_s: floa
 def map_times(t_from_device_s: np.ndarray, fit_from: ClockFit, fit_to: ClockFit) -> np.ndarray:
     """Device times of sensor A -> the device times of sensor B at the same common instant."""
     return fit_to.to_device(fit_from.to_common(t_from_device_s))
+
+
+class ClockTracker:
+    """One sensor's clock fit, online: every sample gets its common time from the fit in force at
+    that sample, and the fit is refreshed every ``refit_n`` of this sensor's own samples from the
+    window minima before that point (so batch splits do not matter)."""
+
+    def __init__(self, refit_n: int, window_s: float):
+        self.refit_n = max(1, int(refit_n))
+        self.window_s = window_s
+        self.n = 0  # samples seen
+        self.minima: dict[int, tuple[float, float]] = {}  # window -> (device time, host - device)
+        self.fit: ClockFit | None = None  # None until the first sample
+
+    def common_time(self, dev: np.ndarray, host: np.ndarray) -> np.ndarray:
+        """Called with each batch of this sensor (device and host times, s): the common times."""
+        out = np.empty(len(dev))
+        i = 0
+        while i < len(dev):
+            if self.fit is None:
+                self.fit = ClockFit(float(host[0] - dev[0]), 0.0, 0.0, 1) if np.isfinite(host[0]) else IDENTITY
+            nxt = (self.n // self.refit_n + 1) * self.refit_n
+            k = min(len(dev), i + (nxt - self.n))
+            out[i:k] = self.fit.to_common(dev[i:k])
+            w, d, lag = window_minima(dev[i:k], host[i:k], self.window_s)
+            for wi, di, li in zip(w.tolist(), d.tolist(), lag.tolist()):
+                old = self.minima.get(wi)
+                if old is None or li < old[1]:
+                    self.minima[wi] = (di, li)
+            self.n += k - i
+            i = k
+            if self.n % self.refit_n == 0 and self.minima:
+                v = np.array([self.minima[w] for w in sorted(self.minima)])
+                self.fit = fit_minima(v[:, 0], v[:, 1])
+        return out

@@ -30,13 +30,13 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from acquire.samples import by_sensor
-
-from . import clock, knee, segment
 from calib import apply_calibration
 from calib.latency import LatencyEstimator
 from calib.production import ProductionCalibrator
 from calib.settings import CalibratorSettings
 
+from . import clock
+from .knee_schedule import KneeOutput, KneeSchedule
 from .orientation import FLAG_MAG_DISTURBED, OrientationFilter, Settings
 
 
@@ -117,13 +117,7 @@ class SensorOutput:
     common_time_s: np.ndarray
     calib: object = None
     heading_reopened_s: float = float("nan")  # common time at which this batch re-opened the heading (NaN: none)
-
-
-@dataclass
-class KneeOutput:
-    time_s: np.ndarray
-    knee_deg: np.ndarray
-    axis_known: np.ndarray
+    gyro_dps: np.ndarray | None = None  # the batch's gyro (the knee's hinge fit uses it)
 
 
 @dataclass
@@ -161,10 +155,7 @@ class _Sensor:
         self.pending_reopen = False
         self.filt = OrientationFilter(ps.orientation)
         self.last_t = None
-        self.n = 0
-        self.refit_n = max(1, int(round(ps.clock_refit_s * fs_hz)))
-        self.minima: dict[int, tuple[float, float]] = {}
-        self.fit = None  # None until the first sample
+        self.clock = clock.ClockTracker(int(round(ps.clock_refit_s * fs_hz)), ps.clock_window_s)
         self.rej_s = 0.0
         self.lag_event = False
         self.saturation_event = False
@@ -179,28 +170,6 @@ class _Sensor:
         bad = ~((dt > 0) & (dt <= self.ps.max_dt_s))
         dt[bad] = 1.0 / self.fs
         return dt
-
-    def _clock(self, dev, host):
-        """Common time per sample with the fit in force at that sample (schedule: own sample count)."""
-        out = np.empty(len(dev))
-        i = 0
-        while i < len(dev):
-            if self.fit is None:
-                self.fit = clock.ClockFit(float(host[0] - dev[0]), 0.0, 0.0, 1) if np.isfinite(host[0]) else clock.IDENTITY
-            nxt = (self.n // self.refit_n + 1) * self.refit_n
-            k = min(len(dev), i + (nxt - self.n))
-            out[i:k] = self.fit.to_common(dev[i:k])
-            w, d, lag = clock.window_minima(dev[i:k], host[i:k], self.ps.clock_window_s)
-            for wi, di, li in zip(w.tolist(), d.tolist(), lag.tolist()):
-                old = self.minima.get(wi)
-                if old is None or li < old[1]:
-                    self.minima[wi] = (di, li)
-            self.n += k - i
-            i = k
-            if self.n % self.refit_n == 0 and self.minima:
-                v = np.array([self.minima[w] for w in sorted(self.minima)])
-                self.fit = clock.fit_minima(v[:, 0], v[:, 1])
-        return out
 
     def _online_field(self, t, gyro, mag, lag, events):
         """Run the calibrator in fixed chunks of ``calib_chunk_s`` (counted in this sensor's samples,
@@ -260,9 +229,9 @@ class _Sensor:
             self.last_t = float(t[-1])
         self._disturbance_events(flags, dt, events)
         host = s["host_time_s"].astype(np.float64)
-        common = self._clock(t, host) if len(t) else np.zeros(0)
+        common = self.clock.common_time(t, host) if len(t) else np.zeros(0)
         return SensorOutput(t, host, s["mag_uT"].astype(np.float64), m_unit, q, bias, flags, common, res,
-                            float(common[reopened[-1]]) if reopened else float("nan"))
+                            float(common[reopened[-1]]) if reopened else float("nan"), gyro)
 
     def _usable_field(self, mag, events):
         """A field sample at full scale has no direction: NaN (not used), with one event."""
@@ -325,234 +294,6 @@ class _Sensor:
                 self.rej_s = 0.0
 
 
-class _PairWindow:
-    """The last ``capacity`` kept (thigh gyro, shank gyro, q_thigh, q_shank, common time) rows, one every
-    ``stride`` knee samples (counted from the first, so batch splits do not matter). A
-    preallocated ring: adding a batch copies only the batch (re-concatenating a 120 s window on
-    every 30 ms live batch was ~0.4 GB/s of memory traffic at 1 kHz)."""
-
-    def __init__(self, capacity: int, stride: int) -> None:
-        self.buf = np.empty((capacity, 15))
-        self.stride = stride
-        self.n = 0  # rows written
-        self.k = 0  # knee samples offered
-
-    def add(self, g1, g2, q1, q2, t_s) -> None:
-        m = len(g1)
-        keep = (self.k + np.arange(m)) % self.stride == 0
-        self.k += m
-        rows = np.hstack([g1, g2, q1, q2, np.asarray(t_s, dtype=np.float64).reshape(-1, 1)])[keep]
-        cap = len(self.buf)
-        self.n += max(0, len(rows) - cap)
-        rows = rows[-cap:]
-        self.buf[(self.n + np.arange(len(rows))) % cap] = rows
-        self.n += len(rows)
-
-    def last(self, count: int | None = None, since_s: float = -np.inf):
-        """The newest ``count`` rows (default all) in time order, none from before ``since_s``
-        (common time), as (g1, g2, q1, q2)."""
-        c = min(self.n, len(self.buf)) if count is None else min(count, self.n, len(self.buf))
-        r = self.buf[(self.n - c + np.arange(c)) % len(self.buf)]
-        if since_s > -np.inf:
-            r = r[r[:, 14] >= since_s]
-        return r[:, 0:3], r[:, 3:6], r[:, 6:10], r[:, 10:14]
-
-
-class _Knee:
-    """Thigh/shank pairing, standing zero, axis and relative-heading schedule (see knee.py)."""
-
-    def __init__(self, fs_hz: float, ps: ProcessorSettings):
-        self.ps = ps
-        self.fs = fs_hz
-        self.th = {k: [] for k in ("t", "c", "q", "g")}
-        self.sh = {k: [] for k in ("c", "q", "g")}
-        self.zero = None  # (q_thigh, q_shank) at the standing pose
-        self.zero_final = False
-        self.still_q1 = self.still_q2 = np.zeros((0, 4))  # still samples carried over batches
-        self.j1 = self.j2 = None
-        self.delta = self.delta0 = 0.0  # relative heading of the world frames (rad), knee.heading_offsets
-        self.flip = None  # its 180-deg branch for the current axes (None: not chosen yet)
-        self.k = 0  # knee samples emitted
-        self.next_fit = None
-        self.next_delta = -1
-        self.reopens: list[float] = []  # heading re-opens (common time, either sensor) not reached yet
-        self.reopen_c = -np.inf  # the latest one reached: relative-heading fits use no older pairs
-        self.moving = 0
-        self.stride = max(1, int(round(fs_hz / ps.axis_pairs_hz)))
-        self.pairs = _PairWindow(max(1, int(round(ps.axis_window_s * fs_hz / self.stride))), self.stride)
-
-    def push(self, th: SensorOutput | None, th_g, sh: SensorOutput | None, sh_g):
-        for o in (th, sh):
-            if o is not None and o.heading_reopened_s == o.heading_reopened_s:
-                self.reopens = sorted(self.reopens + [o.heading_reopened_s])
-        if th is not None and len(th.device_time_s):
-            self.th["t"].append(th.device_time_s); self.th["c"].append(th.common_time_s)
-            self.th["q"].append(th.q_world_sensor); self.th["g"].append(th_g)
-        if sh is not None and len(sh.device_time_s):
-            self.sh["c"].append(sh.common_time_s); self.sh["q"].append(sh.q_world_sensor); self.sh["g"].append(sh_g)
-
-    @staticmethod
-    def _cat(lst, shape):
-        if len(lst) > 1:
-            lst[:] = [np.concatenate(lst)]
-        return lst[0] if lst else np.zeros((0,) + shape)
-
-    def run(self, final: bool, events: list) -> KneeOutput:
-        tt, tc, tq, tg = (self._cat(self.th[k], s) for k, s in (("t", ()), ("c", ()), ("q", (4,)), ("g", (3,))))
-        sc, sq, sg = (self._cat(self.sh[k], s) for k, s in (("c", ()), ("q", (4,)), ("g", (3,))))
-        empty = KneeOutput(np.zeros(0), np.zeros(0), np.zeros(0, bool))
-        if len(sc) == 0 or len(tt) == 0:
-            return empty
-        i1 = len(tt) if final else int(np.searchsorted(tc, sc[-1], side="right"))
-        if i1 == 0:
-            return empty
-        c = tc[:i1]
-        q1 = tq[:i1]
-        q2 = knee.interp_compiled(sc, sq, c)  # quat.interp
-        j = np.minimum(np.searchsorted(sc, c), len(sc) - 1)  # searchsorted is >= 0 (np.clip's Python layer costs more)
-        g2 = sg[j]
-        g1 = tg[:i1]
-        ps = self.ps
-        pk = 0
-        nz = max(1, int(round(ps.zero_rest_s * self.fs)))
-        fit_n = max(1, int(round(ps.axis_refit_s * self.fs)))
-        min_moving = int(round(ps.axis_min_motion_s * self.fs))
-        dn = max(1, int(round(ps.heading_refit_s * self.fs)))
-        counting = self.next_fit is None  # gait is counted only until the first axis fit
-        if counting or not self.zero_final:
-            w1, w2 = np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)
-            still = (w1 < ps.zero_gyro_dps) & (w2 < ps.zero_gyro_dps)
-            moving = np.maximum(w1, w2) > 30.0
-        n = i1
-        z1, z2 = np.empty((n, 4)), np.empty((n, 4))
-        axes = np.full((n, 3), np.nan)
-        delta = np.empty(n)
-        delta0 = np.empty(n)
-        # the per-sample state changes only at a few events; find them vectorised, then fill segments
-        if self.zero is None:
-            self.zero = (q1[0], q2[0])  # provisional zero until the standing pose is seen
-        marks = []
-        if not self.zero_final:
-            idx = np.arange(n)
-            last_break = np.maximum.accumulate(np.where(~still, idx, -1))
-            carried = len(self.still_q1)
-            run = np.where(still, idx - last_break + np.where(last_break < 0, carried, 0), 0)
-            hit = np.nonzero(run >= nz)[0]
-            if len(hit):
-                kk = int(hit[0])
-                lo = max(0, kk - nz + 1)
-                zq1 = np.concatenate([self.still_q1, q1[lo:kk + 1]])[-nz:]
-                zq2 = np.concatenate([self.still_q2, q2[lo:kk + 1]])[-nz:]
-                marks.append((kk, "zero", zq1, zq2))
-            elif last_break[-1] < 0:
-                self.still_q1 = np.concatenate([self.still_q1, q1])[-nz:]
-                self.still_q2 = np.concatenate([self.still_q2, q2])[-nz:]
-            else:
-                self.still_q1 = q1[last_break[-1] + 1:][-nz:]
-                self.still_q2 = q2[last_break[-1] + 1:][-nz:]
-        cm = self.moving + np.cumsum(moving) if counting else None
-        k0 = self.k
-        seg_start = 0
-        pos = 0
-        while True:
-            cand = [m[:2] for m in marks if m[0] >= pos]
-            if self.next_fit is None:
-                hit = np.nonzero(cm[pos:] >= min_moving)[0]
-                if len(hit):
-                    cand.append((pos + int(hit[0]), "first"))
-            else:
-                cand.append((self.next_fit - k0, "fit"))
-                if self.j1 is not None:
-                    cand.append((self.next_delta - k0, "delta"))
-                    if self.reopens:  # a heading re-opened: refit once it has settled
-                        cand.append((max(pos, int(np.searchsorted(c, self.reopens[0] + ps.heading_settle_s))), "settled"))
-            cand = [c_ for c_ in cand if pos <= c_[0] < n]
-            if not cand:
-                break
-            order = {"zero": 0, "first": 1, "fit": 1, "delta": 2, "settled": 2}
-            kk, kind = min(cand, key=lambda x: (x[0], order[x[1]]))
-            self._fill(z1, z2, delta, delta0, axes, seg_start, kk)
-            seg_start = kk
-            if kind == "zero":
-                m = [m for m in marks if m[1] == "zero"][0]
-                self.zero = (knee.mean_quat(m[2]), knee.mean_quat(m[3]))
-                self.zero_final = True
-                self.still_q1 = self.still_q2 = np.zeros((0, 4))
-                marks = []
-                events.append(f"knee: standing pose found at {tt[kk]:.1f} s")
-                pos = kk
-                continue
-            self._add_pairs(g1[pk:kk], g2[pk:kk], q1[pk:kk], q2[pk:kk], c[pk:kk])
-            pk = kk
-            if kind in ("first", "fit"):
-                self._fit_axis(events)
-                self.next_fit = k0 + kk + fit_n
-            else:
-                if kind == "settled":
-                    self.reopen_c = self.reopens.pop(0)
-                self._fit_delta()
-            # after a re-open, refit again 1 s later, on more pairs since it
-            self.next_delta = k0 + kk + (max(1, int(round(self.fs))) if kind == "settled" else dn)
-            pos = kk + 1
-        self._fill(z1, z2, delta, delta0, axes, seg_start, n)
-        if counting:
-            self.moving = int(cm[-1])
-        self.k = k0 + n
-        self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:], c[pk:])
-        known = np.isfinite(axes[:, 0])
-        out = knee.flexion_compiled(q1, q2, z1, z2, delta, delta0, axes)  # NaN before the flexion axis is known
-        res = KneeOutput(tt[:i1].copy(), out, known)
-        # drop what no later knee sample needs: done thigh samples, shank samples before them
-        keep_s = max(0, int(np.searchsorted(sc, tc[i1 - 1], side="right")) - 2)
-        for key, v in zip(("t", "c", "q", "g"), (tt, tc, tq, tg)):
-            self.th[key] = [v[i1:]]
-        for key, v in zip(("c", "q", "g"), (sc, sq, sg)):
-            self.sh[key] = [v[keep_s:]]
-        return res
-
-    def _fill(self, z1, z2, delta, delta0, axes, a, b):
-        """Samples a..b-1 use the state in force now."""
-        z1[a:b], z2[a:b] = self.zero
-        delta[a:b], delta0[a:b] = self.delta, self.delta0
-        if self.j1 is not None:
-            axes[a:b] = self.j1
-
-    def _add_pairs(self, g1, g2, q1, q2, c):
-        """Keep the last axis_window_s of (thigh gyro, shank gyro, q_thigh, q_shank) pairs, with their
-        common time c."""
-        self.pairs.add(g1, g2, q1, q2, c)
-
-    def _fit_delta(self):
-        """Relative heading from the last heading_refit_s of gait pairs, none from before the latest
-        heading re-open."""
-        g1, g2, q1, q2 = self.pairs.last(max(1, int(round(self.ps.heading_refit_s * self.fs / self.stride))),
-                                         since_s=self.reopen_c)
-        mv = np.maximum(np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)) > 30.0
-        if mv.sum() >= 10 and self.ps.align_relative_heading:
-            self.delta, self.delta0, self.flip = knee.heading_offsets(q1[mv], q2[mv], self.j1, self.j2,
-                                                                      self.zero, self.flip)
-
-    def _fit_axis(self, events):
-        g1, g2, q1, q2 = self.pairs.last()
-        r = segment.fit_hinge_axes(g1, g2, self.j1, self.j2)
-        if r is None:
-            return
-        j1, j2, resid = r
-        first = self.j1 is None
-        self.j1, self.j2 = j1, j2
-        self.flip = None  # new axes: choose the relative-heading branch afresh
-        self._fit_delta()
-        recent = max(1, int(round(2 * self.ps.heading_refit_s * self.fs / self.stride)))  # pairs in today's frames
-        q_rel, q_rel0 = knee.relative_pair(q1[-recent:], q2[-recent:], self.zero[0], self.zero[1], self.delta,
-                                           self.delta0)
-        self.j1 = knee.orient_axis(q_rel, q_rel0, j1)
-        if float(np.dot(self.j1, j1)) < 0:
-            self.flip = None  # j1 flipped: so does the branch
-        if first:
-            events.append(f"knee: flexion axis estimated (hinge residual {resid:.1f} deg/s, "
-                          f"relative heading {np.degrees(self.delta):.1f} deg)")
-
-
 class Processor:
     """The online pipeline. ``update`` with every batch of decoded samples (any sensors, arrival
     order); ``finish`` once at the end of the stream."""
@@ -572,8 +313,8 @@ class Processor:
         self.thigh_id, self.shank_id = thigh_id, shank_id
         self.fs_hz = fs_hz
         self.sensors: dict[int, _Sensor] = {}
-        self._knee: _Knee | None = None
-        self._pending = {}  # sid -> (SensorOutput, gyro) not yet given to the knee
+        self._knee: KneeSchedule | None = None
+        self._pending = {}  # sid -> [SensorOutput] not yet given to the knee
         self._finished = False
         self._threads = max(1, int(threads))
         self._pool = None
@@ -637,7 +378,7 @@ class Processor:
             for (sid, _, s), o, ev in zip(groups, outs, events):
                 out.events += ev
                 out.sensors[sid] = o
-                self._pending.setdefault(sid, []).append((o, s["gyro_dps"].astype(np.float64)))
+                self._pending.setdefault(sid, []).append(o)
         if not knee_done:
             out.knee = self._run_knee(False, knee_events)
         out.events += knee_events
@@ -654,13 +395,13 @@ class Processor:
         if th is None or sh is None or th not in self.sensors or sh not in self.sensors:
             return None
         if self._knee is None:
-            self._knee = _Knee(self.sensors[th].fs, self.settings)
+            self._knee = KneeSchedule(self.sensors[th].fs, self.settings)
         for sid, lst in list(self._pending.items()):
-            for o, g in lst:
+            for o in lst:
                 if sid == th:
-                    self._knee.push(o, g, None, None)
+                    self._knee.push(o, None)
                 elif sid == sh:
-                    self._knee.push(None, None, o, g)
+                    self._knee.push(None, o)
         self._pending = {}
         return self._knee.run(final, events)
 

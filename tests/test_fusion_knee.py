@@ -118,7 +118,7 @@ def test_magnetometer_latency_profile_is_batch_independent_and_delays_the_calibr
 
 
 def test_pair_window_keeps_every_stride_th_pair_whatever_the_batches():
-    from fusion.processor import _PairWindow
+    from fusion.knee_schedule import _PairWindow
 
     rng = np.random.default_rng(5)
     rows = rng.normal(size=(5000, 14))

@@ -283,23 +283,10 @@ def parse_session_log(data: bytes, name: str = "<bytes>") -> Session:
             if rtype != HEADER:
                 notes.append("header record missing")
             else:
-                sess.header = _json(payload, notes, "header")
-                if sess.header.get("format_version", FORMAT_VERSION) > FORMAT_VERSION:
-                    raise UserError(
-                        f"{name}: session log format version {sess.header.get('format_version')} is newer than "
-                        f"this gyromag reads ({FORMAT_VERSION}); upgrade gyromag"
-                    )
+                sess.header = _header(payload, notes, name)
                 continue
-        if rtype == DATA:
-            sess.chunks.append((port, t, payload))
-        elif rtype == EVENT:
-            ev = _json(payload, notes, "event")
-            ev.setdefault("port_index", port)
-            ev["host_time_s"] = t
-            sess.events.append(ev)
-        elif rtype == END:
-            sess.end = _json(payload, notes, "end")
-            sess.complete = True
+        _take_record(sess, rtype, port, t, payload, notes)
+        if sess.complete:
             if pos < L:
                 notes.append(f"{L - pos} bytes after the end record ignored")
             break
@@ -307,6 +294,29 @@ def parse_session_log(data: bytes, name: str = "<bytes>") -> Session:
         notes.append(f"no end record: recording was not closed cleanly (file ends at byte {L} on a record boundary)")
     sess.note = "; ".join(notes) if notes else None
     return sess
+
+
+def _header(payload: bytes, notes: list[str], name: str) -> dict:
+    """The header record's JSON; a newer format version is a one-line error."""
+    header = _json(payload, notes, "header")
+    if header.get("format_version", FORMAT_VERSION) > FORMAT_VERSION:
+        raise UserError(f"{name}: session log format version {header.get('format_version')} is newer than "
+                        f"this gyromag reads ({FORMAT_VERSION}); upgrade gyromag")
+    return header
+
+
+def _take_record(sess: Session, rtype: int, port: int, t: float, payload: bytes, notes: list[str]) -> None:
+    """A data, event or end record into the session (other types are skipped)."""
+    if rtype == DATA:
+        sess.chunks.append((port, t, payload))
+    elif rtype == EVENT:
+        ev = _json(payload, notes, "event")
+        ev.setdefault("port_index", port)
+        ev["host_time_s"] = t
+        sess.events.append(ev)
+    elif rtype == END:
+        sess.end = _json(payload, notes, "end")
+        sess.complete = True
 
 
 def _json(payload: bytes, notes: list[str], what: str) -> dict:

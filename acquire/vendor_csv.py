@@ -97,6 +97,32 @@ def read_vendor_csv(path: str | os.PathLike, column_map: dict | str | None = Non
     """Parse a vendor CSV into (samples: SAMPLE_DTYPE, counters: dict, meta: dict)."""
     cm = load_column_map(column_map)
     path = os.fspath(path)
+    rows = _rows(path, cm)
+    meta: dict = {"file": path, "metadata": {}}
+    hdr_i = _header_line(rows, cm, meta, path)
+    index = _column_index([c.strip() for c in rows[hdr_i]], cm, path)
+    fs_hz = _sample_rate(cm, meta, path)
+    body = [r for r in rows[hdr_i + 1:] if any(c.strip() for c in r)]
+    n = len(body)
+    cols, bad_rows = _columns(body, index)
+    keep = ~np.isnan(cols["seq"])
+    skipped = int(n - keep.sum())
+    vals, filled = _values(cols, index, keep, cm)
+    out = _samples(cols["seq"][keep].astype(np.int64), vals, cm, fs_hz)
+    counters = {"rows": n, "rows_skipped": skipped, "rows_unparsable": bad_rows, "cells_forward_filled": filled,
+                "samples": int(out.shape[0])}
+    notes = []
+    if skipped:
+        notes.append(f"{skipped} row(s) without a sequence number skipped")
+    if bad_rows:
+        notes.append(f"{bad_rows} row(s) with a non-numeric cell skipped")
+    meta["notes"] = notes
+    meta["column_map"] = cm
+    return out, counters, meta
+
+
+def _rows(path: str, cm: dict) -> list[list[str]]:
+    """The file's CSV rows, decoded with the column map's encoding."""
     try:
         raw = open(path, "rb").read()
     except OSError as e:
@@ -107,18 +133,21 @@ def read_vendor_csv(path: str | os.PathLike, column_map: dict | str | None = Non
         raise UserError(f"{path}: not {cm['encoding']} text at byte {e.start} (set \"encoding\" in the column map)") from None
     except LookupError:
         raise UserError(f"unknown encoding {cm['encoding']!r} in the column map") from None
-    rows = list(csv.reader(io.StringIO(text.lstrip("\ufeff"))))
-    meta: dict = {"file": path, "metadata": {}}
-    hdr_i = None
+    return list(csv.reader(io.StringIO(text.lstrip("\ufeff"))))
+
+
+def _header_line(rows, cm, meta, path) -> int:
+    """Index of the header line; the metadata lines before it go into meta["metadata"]."""
     for i, row in enumerate(rows):
         if row and row[0].strip() == cm["seq"]:
-            hdr_i = i
-            break
+            return i
         if row and row[0].strip():
             meta["metadata"][row[0].strip()] = [c.strip() for c in row[1:]]
-    if hdr_i is None:
-        raise UserError(f"{path}: no header line starting with {cm['seq']!r} found (is this a vendor CSV export?)")
-    header = [c.strip() for c in rows[hdr_i]]
+    raise UserError(f"{path}: no header line starting with {cm['seq']!r} found (is this a vendor CSV export?)")
+
+
+def _column_index(header, cm, path) -> dict:
+    """Column number of each mapped quantity (the magnetometer may be absent)."""
     index = {}
     for key in ["seq", *_VALUE_KEYS]:
         name = cm[key]
@@ -128,7 +157,11 @@ def read_vendor_csv(path: str | os.PathLike, column_map: dict | str | None = Non
             found = ", ".join(h for h in header if h)
             raise UserError(f"{path}: expected column {name!r} ({key}) not found; columns found: {found}")
         index[key] = header.index(name)
+    return index
 
+
+def _sample_rate(cm, meta, path) -> float:
+    """fs from the column map, else the metadata line; also records the start time in meta."""
     fs_hz = cm["fs_hz"]
     if fs_hz is None:
         v = meta["metadata"].get(FS_KEY)
@@ -142,8 +175,11 @@ def read_vendor_csv(path: str | os.PathLike, column_map: dict | str | None = Non
     start = meta["metadata"].get(START_KEY)
     meta["start_time_local"] = " ".join(start) if start else None
     meta["fs_hz"] = fs_hz
+    return fs_hz
 
-    body = [r for r in rows[hdr_i + 1:] if any(c.strip() for c in r)]
+
+def _columns(body, index):
+    """Numeric columns (NaN where a cell is missing; a row with a non-numeric cell is all NaN)."""
     n = len(body)
     cols = {k: np.full(n, np.nan) for k in index}
     bad_rows = 0
@@ -155,8 +191,11 @@ def read_vendor_csv(path: str | os.PathLike, column_map: dict | str | None = Non
             bad_rows += 1
             for k in index:
                 cols[k][j] = np.nan
-    keep = ~np.isnan(cols["seq"])
-    skipped = int(n - keep.sum())
+    return cols, bad_rows
+
+
+def _values(cols, index, keep, cm):
+    """The kept rows' sensor values, missing cells forward-filled; returns (values, cells filled)."""
     filled = 0
     vals = {}
     for k in _VALUE_KEYS:
@@ -172,7 +211,11 @@ def read_vendor_csv(path: str | os.PathLike, column_map: dict | str | None = Non
         idx = np.where(~missing, np.arange(a.shape[0]), -1)
         np.maximum.accumulate(idx, out=idx)
         vals[k] = np.where(idx >= 0, a[np.maximum(idx, 0)], np.nan)
-    seq = cols["seq"][keep].astype(np.int64)
+    return vals, filled
+
+
+def _samples(seq, vals, cm, fs_hz):
+    """The sample table: times from seq and fs, axes signed as the column map says."""
     out = np.zeros(seq.shape[0], SAMPLE_DTYPE)
     out["sensor_id"] = int(cm["sensor_id"])
     out["seq"] = seq
@@ -182,13 +225,4 @@ def read_vendor_csv(path: str | os.PathLike, column_map: dict | str | None = Non
     for name, sign_key in (("acc", "acc_sign"), ("gyro", "gyro_sign"), ("mag", "mag_sign")):
         field = {"acc": "acc_g", "gyro": "gyro_dps", "mag": "mag_uT"}[name]
         out[field] = np.stack([vals[f"{name}_{a}"] for a in "xyz"], axis=1) * float(cm[sign_key])
-    counters = {"rows": n, "rows_skipped": skipped, "rows_unparsable": bad_rows, "cells_forward_filled": filled,
-                "samples": int(out.shape[0])}
-    notes = []
-    if skipped:
-        notes.append(f"{skipped} row(s) without a sequence number skipped")
-    if bad_rows:
-        notes.append(f"{bad_rows} row(s) with a non-numeric cell skipped")
-    meta["notes"] = notes
-    meta["column_map"] = cm
-    return out, counters, meta
+    return out

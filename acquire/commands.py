@@ -45,23 +45,9 @@ def cmd_record(args: argparse.Namespace) -> int:
     """gyromag record: readers -> session log, with a status line on a TTY and a summary at the end."""
     from .decoder import FrameDecoder
     from .reader import DecodingProtocol, ReaderThread
-    from .sessionlog import SessionLogWriter
     from .status import StatusLine
 
-    if len(args.port) > 2:
-        raise UserError("at most two --port options (one per sensor receiver)")
-    if len(set(args.port)) != len(args.port):
-        raise UserError("the same --port was given twice")
-    if args.duration is not None and not args.duration > 0:
-        raise UserError("--duration must be > 0 seconds")
-    if args.baud <= 0:
-        raise UserError("--baud must be > 0")
-    if os.path.exists(args.out) and not args.overwrite:
-        raise UserError(f"{args.out} already exists: choose another --out (or pass --overwrite)")
-    out_dir = os.path.dirname(os.path.abspath(args.out))
-    if not os.path.isdir(out_dir):
-        raise UserError(f"directory {out_dir} does not exist (create it first)")
-
+    _check_record_args(args)
     t0 = time.monotonic()
     decoders = [FrameDecoder() for _ in args.port]
     protocols = [DecodingProtocol(d, None, None, port_index=i) for i, d in enumerate(decoders)]
@@ -69,43 +55,15 @@ def cmd_record(args: argparse.Namespace) -> int:
         ReaderThread(url, proto, baudrate=args.baud, t0_monotonic_s=t0, wait_for_port=args.wait)
         for url, proto in zip(args.port, protocols)
     ]
-    opened = []
-    try:
-        for r in readers:  # fail before creating the file: a missing port leaves nothing behind
-            try:
-                r.open()
-                opened.append(r)
-            except UserError as e:
-                if not args.wait:
-                    raise
-                sys.stderr.write(f"gyromag: {e}; waiting for it (Ctrl-C to stop)\n")
-        writer = SessionLogWriter(args.out, list(args.port), t0_monotonic_s=t0, overwrite=args.overwrite,
-                                  extra_header={"baudrate": args.baud})
-    except BaseException:
-        for r in opened:
-            r._close()
-        raise
+    writer = _open_ports_then_log(args, readers, t0)
     for proto in protocols:
         proto.log_writer = writer
-
     status = StatusLine(decoders, readers, stream=sys.stderr, t0_monotonic_s=t0)
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     interrupted = False
     fatal = None
     try:
-        for r in readers:
-            r.start()
-        while True:
-            elapsed = time.monotonic() - t0
-            if args.duration is not None and elapsed >= args.duration:
-                break
-            dead = [r for r in readers if r.fatal_error is not None]
-            if dead:
-                fatal = f"recording stopped: port {dead[0].url}: {dead[0].fatal_error}"
-                break
-            status.update()
-            wait = 0.5 if args.duration is None else min(0.5, max(0.0, args.duration - elapsed))
-            time.sleep(wait)
+        fatal = _record_until_done(args, readers, status, t0)
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -126,6 +84,60 @@ def cmd_record(args: argparse.Namespace) -> int:
     if fatal:
         raise UserError(fatal)
     return 0
+
+
+def _check_record_args(args: argparse.Namespace) -> None:
+    """One-line errors for record's arguments, before anything is opened."""
+    if len(args.port) > 2:
+        raise UserError("at most two --port options (one per sensor receiver)")
+    if len(set(args.port)) != len(args.port):
+        raise UserError("the same --port was given twice")
+    if args.duration is not None and not args.duration > 0:
+        raise UserError("--duration must be > 0 seconds")
+    if args.baud <= 0:
+        raise UserError("--baud must be > 0")
+    if os.path.exists(args.out) and not args.overwrite:
+        raise UserError(f"{args.out} already exists: choose another --out (or pass --overwrite)")
+    out_dir = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(out_dir):
+        raise UserError(f"directory {out_dir} does not exist (create it first)")
+
+
+def _open_ports_then_log(args: argparse.Namespace, readers, t0: float):
+    """Open the ports first (a missing port leaves no file behind), then create the session log."""
+    from .sessionlog import SessionLogWriter
+
+    opened = []
+    try:
+        for r in readers:
+            try:
+                r.open()
+                opened.append(r)
+            except UserError as e:
+                if not args.wait:
+                    raise
+                sys.stderr.write(f"gyromag: {e}; waiting for it (Ctrl-C to stop)\n")
+        return SessionLogWriter(args.out, list(args.port), t0_monotonic_s=t0, overwrite=args.overwrite,
+                                extra_header={"baudrate": args.baud})
+    except BaseException:
+        for r in opened:
+            r._close()
+        raise
+
+
+def _record_until_done(args: argparse.Namespace, readers, status, t0: float) -> str | None:
+    """Run the readers until --duration or a reader's fatal error (returned as the message)."""
+    for r in readers:
+        r.start()
+    while True:
+        elapsed = time.monotonic() - t0
+        if args.duration is not None and elapsed >= args.duration:
+            return None
+        dead = [r for r in readers if r.fatal_error is not None]
+        if dead:
+            return f"recording stopped: port {dead[0].url}: {dead[0].fatal_error}"
+        status.update()
+        time.sleep(0.5 if args.duration is None else min(0.5, max(0.0, args.duration - elapsed)))
 
 
 def _raise_interrupt(signum, frame):  # SIGTERM ends a recording like Ctrl-C

@@ -98,117 +98,137 @@ class KneeSchedule:
         return lst[0] if lst else np.zeros((0,) + shape)
 
     def run(self, final: bool, events: list) -> KneeOutput:
-        tt, tc, tq, tg = (self._cat(self.th[k], s) for k, s in (("t", ()), ("c", ()), ("q", (4,)), ("g", (3,))))
-        sc, sq, sg = (self._cat(self.sh[k], s) for k, s in (("c", ()), ("q", (4,)), ("g", (3,))))
-        empty = KneeOutput(np.zeros(0), np.zeros(0), np.zeros(0, bool))
-        if len(sc) == 0 or len(tt) == 0:
-            return empty
-        i1 = len(tt) if final else int(np.searchsorted(tc, sc[-1], side="right"))
-        if i1 == 0:
-            return empty
-        c = tc[:i1]
-        q1 = tq[:i1]
-        q2 = knee.interp_compiled(sc, sq, c)  # quat.interp
-        j = np.minimum(np.searchsorted(sc, c), len(sc) - 1)  # searchsorted is >= 0 (np.clip's Python layer costs more)
-        g2 = sg[j]
-        g1 = tg[:i1]
-        ps = self.ps
-        pk = 0
-        nz = max(1, int(round(ps.zero_rest_s * self.fs)))
-        fit_n = max(1, int(round(ps.axis_refit_s * self.fs)))
-        min_moving = int(round(ps.axis_min_motion_s * self.fs))
-        dn = max(1, int(round(ps.heading_refit_s * self.fs)))
+        """The knee for every thigh sample the shank has reached (all of them when ``final``): the
+        state (zero, axes, relative heading) changes only at a few events, which are found in
+        order and applied between segments."""
+        p = self._paired(final)
+        if p is None:
+            return KneeOutput(np.zeros(0), np.zeros(0), np.zeros(0, bool))
+        tt, c, q1, q2, g1, g2 = p
+        n = len(c)
         counting = self.next_fit is None  # gait is counted only until the first axis fit
         if counting or not self.zero_final:
             w1, w2 = np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)
-            still = (w1 < ps.zero_gyro_dps) & (w2 < ps.zero_gyro_dps)
+            still = (w1 < self.ps.zero_gyro_dps) & (w2 < self.ps.zero_gyro_dps)
             moving = np.maximum(w1, w2) > 30.0
-        n = i1
-        z1, z2 = np.empty((n, 4)), np.empty((n, 4))
-        axes = np.full((n, 3), np.nan)
-        delta = np.empty(n)
-        delta0 = np.empty(n)
-        # the per-sample state changes only at a few events; find them vectorised, then fill segments
         if self.zero is None:
             self.zero = (q1[0], q2[0])  # provisional zero until the standing pose is seen
-        marks = []
-        if not self.zero_final:
-            idx = np.arange(n)
-            last_break = np.maximum.accumulate(np.where(~still, idx, -1))
-            carried = len(self.still_q1)
-            run = np.where(still, idx - last_break + np.where(last_break < 0, carried, 0), 0)
-            hit = np.nonzero(run >= nz)[0]
-            if len(hit):
-                kk = int(hit[0])
-                lo = max(0, kk - nz + 1)
-                zq1 = np.concatenate([self.still_q1, q1[lo:kk + 1]])[-nz:]
-                zq2 = np.concatenate([self.still_q2, q2[lo:kk + 1]])[-nz:]
-                marks.append((kk, "zero", zq1, zq2))
-            elif last_break[-1] < 0:
-                self.still_q1 = np.concatenate([self.still_q1, q1])[-nz:]
-                self.still_q2 = np.concatenate([self.still_q2, q2])[-nz:]
-            else:
-                self.still_q1 = q1[last_break[-1] + 1:][-nz:]
-                self.still_q2 = q2[last_break[-1] + 1:][-nz:]
+        marks = [] if self.zero_final else self._zero_mark(q1, q2, still)
         cm = self.moving + np.cumsum(moving) if counting else None
+        z1, z2 = np.empty((n, 4)), np.empty((n, 4))
+        axes = np.full((n, 3), np.nan)
+        delta, delta0 = np.empty(n), np.empty(n)
         k0 = self.k
-        seg_start = 0
-        pos = 0
-        while True:
-            cand = [m[:2] for m in marks if m[0] >= pos]
-            if self.next_fit is None:
-                hit = np.nonzero(cm[pos:] >= min_moving)[0]
-                if len(hit):
-                    cand.append((pos + int(hit[0]), "first"))
-            else:
-                cand.append((self.next_fit - k0, "fit"))
-                if self.j1 is not None:
-                    cand.append((self.next_delta - k0, "delta"))
-                    if self.reopens:  # a heading re-opened: refit once it has settled
-                        cand.append((max(pos, int(np.searchsorted(c, self.reopens[0] + ps.heading_settle_s))), "settled"))
-            cand = [c_ for c_ in cand if pos <= c_[0] < n]
-            if not cand:
-                break
-            order = {"zero": 0, "first": 1, "fit": 1, "delta": 2, "settled": 2}
-            kk, kind = min(cand, key=lambda x: (x[0], order[x[1]]))
+        seg_start = pk = pos = 0
+        while (ev := self._next_event(pos, marks, cm, c, k0, n)) is not None:
+            kk, kind = ev
             self._fill(z1, z2, delta, delta0, axes, seg_start, kk)
             seg_start = kk
             if kind == "zero":
-                m = [m for m in marks if m[1] == "zero"][0]
-                self.zero = (knee.mean_quat(m[2]), knee.mean_quat(m[3]))
-                self.zero_final = True
-                self.still_q1 = self.still_q2 = np.zeros((0, 4))
+                self._set_zero(marks[0], tt[kk], events)
                 marks = []
-                events.append(f"knee: standing pose found at {tt[kk]:.1f} s")
                 pos = kk
                 continue
             self._add_pairs(g1[pk:kk], g2[pk:kk], q1[pk:kk], q2[pk:kk], c[pk:kk])
             pk = kk
-            if kind in ("first", "fit"):
-                self._fit_axis(events)
-                self.next_fit = k0 + kk + fit_n
-            else:
-                if kind == "settled":
-                    self.reopen_c = self.reopens.pop(0)
-                self._fit_delta()
-            # after a re-open, refit again 1 s later, on more pairs since it
-            self.next_delta = k0 + kk + (max(1, int(round(self.fs))) if kind == "settled" else dn)
+            self._refit(kind, k0 + kk, events)
             pos = kk + 1
         self._fill(z1, z2, delta, delta0, axes, seg_start, n)
         if counting:
             self.moving = int(cm[-1])
         self.k = k0 + n
         self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:], c[pk:])
-        known = np.isfinite(axes[:, 0])
         out = knee.flexion_compiled(q1, q2, z1, z2, delta, delta0, axes)  # NaN before the flexion axis is known
-        res = KneeOutput(tt[:i1].copy(), out, known)
+        return KneeOutput(tt.copy(), out, np.isfinite(axes[:, 0]))
+
+    def _paired(self, final: bool):
+        """The thigh samples the shank has reached, with the shank's orientation at their times:
+        (thigh time, common time, q_thigh, q_shank, thigh gyro, shank gyro), or None. What no later
+        knee sample needs is dropped from the buffers."""
+        tt, tc, tq, tg = (self._cat(self.th[k], s) for k, s in (("t", ()), ("c", ()), ("q", (4,)), ("g", (3,))))
+        sc, sq, sg = (self._cat(self.sh[k], s) for k, s in (("c", ()), ("q", (4,)), ("g", (3,))))
+        if len(sc) == 0 or len(tt) == 0:
+            return None
+        i1 = len(tt) if final else int(np.searchsorted(tc, sc[-1], side="right"))
+        if i1 == 0:
+            return None
+        c = tc[:i1]
+        q2 = knee.interp_compiled(sc, sq, c)  # quat.interp
+        j = np.minimum(np.searchsorted(sc, c), len(sc) - 1)  # searchsorted is >= 0 (np.clip's Python layer costs more)
+        out = (tt[:i1], c, tq[:i1], q2, tg[:i1], sg[j])
         # drop what no later knee sample needs: done thigh samples, shank samples before them
         keep_s = max(0, int(np.searchsorted(sc, tc[i1 - 1], side="right")) - 2)
         for key, v in zip(("t", "c", "q", "g"), (tt, tc, tq, tg)):
             self.th[key] = [v[i1:]]
         for key, v in zip(("c", "q", "g"), (sc, sq, sg)):
             self.sh[key] = [v[keep_s:]]
-        return res
+        return out
+
+    def _zero_mark(self, q1, q2, still) -> list:
+        """The standing pose: both sensors still for zero_rest_s (the still run may have begun in an
+        earlier batch). Returns [(index, "zero", q_thigh run, q_shank run)] or []."""
+        nz = max(1, int(round(self.ps.zero_rest_s * self.fs)))
+        n = len(q1)
+        idx = np.arange(n)
+        last_break = np.maximum.accumulate(np.where(~still, idx, -1))
+        carried = len(self.still_q1)
+        run = np.where(still, idx - last_break + np.where(last_break < 0, carried, 0), 0)
+        hit = np.nonzero(run >= nz)[0]
+        if len(hit):
+            kk = int(hit[0])
+            lo = max(0, kk - nz + 1)
+            zq1 = np.concatenate([self.still_q1, q1[lo:kk + 1]])[-nz:]
+            zq2 = np.concatenate([self.still_q2, q2[lo:kk + 1]])[-nz:]
+            return [(kk, "zero", zq1, zq2)]
+        if last_break[-1] < 0:
+            self.still_q1 = np.concatenate([self.still_q1, q1])[-nz:]
+            self.still_q2 = np.concatenate([self.still_q2, q2])[-nz:]
+        else:
+            self.still_q1 = q1[last_break[-1] + 1:][-nz:]
+            self.still_q2 = q2[last_break[-1] + 1:][-nz:]
+        return []
+
+    def _next_event(self, pos, marks, cm, c, k0, n):
+        """The first event at or after local index ``pos``: (index, kind) or None. Kinds: zero (the
+        standing pose), first / fit (axis fits), delta (relative-heading refit), settled (the
+        refit after a heading re-open)."""
+        ps = self.ps
+        cand = [m[:2] for m in marks if m[0] >= pos]
+        if self.next_fit is None:
+            hit = np.nonzero(cm[pos:] >= int(round(ps.axis_min_motion_s * self.fs)))[0]
+            if len(hit):
+                cand.append((pos + int(hit[0]), "first"))
+        else:
+            cand.append((self.next_fit - k0, "fit"))
+            if self.j1 is not None:
+                cand.append((self.next_delta - k0, "delta"))
+                if self.reopens:  # a heading re-opened: refit once it has settled
+                    cand.append((max(pos, int(np.searchsorted(c, self.reopens[0] + ps.heading_settle_s))), "settled"))
+        cand = [c_ for c_ in cand if pos <= c_[0] < n]
+        if not cand:
+            return None
+        order = {"zero": 0, "first": 1, "fit": 1, "delta": 2, "settled": 2}
+        return min(cand, key=lambda x: (x[0], order[x[1]]))
+
+    def _set_zero(self, mark, t_s, events):
+        """The standing pose found: the zero is the mean orientation of its still run."""
+        self.zero = (knee.mean_quat(mark[2]), knee.mean_quat(mark[3]))
+        self.zero_final = True
+        self.still_q1 = self.still_q2 = np.zeros((0, 4))
+        events.append(f"knee: standing pose found at {t_s:.1f} s")
+
+    def _refit(self, kind, k, events):
+        """At knee sample k: an axis fit (first / fit) or a relative-heading refit (delta, settled)."""
+        if kind in ("first", "fit"):
+            self._fit_axis(events)
+            self.next_fit = k + max(1, int(round(self.ps.axis_refit_s * self.fs)))
+        else:
+            if kind == "settled":
+                self.reopen_c = self.reopens.pop(0)
+            self._fit_delta()
+        # after a re-open, refit again 1 s later, on more pairs since it
+        dn = max(1, int(round(self.ps.heading_refit_s * self.fs)))
+        self.next_delta = k + (max(1, int(round(self.fs))) if kind == "settled" else dn)
 
     def _fill(self, z1, z2, delta, delta0, axes, a, b):
         """Samples a..b-1 use the state in force now."""

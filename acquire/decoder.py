@@ -129,6 +129,73 @@ _D_CRC_FAIL, _D_SKIPPED = 0, 1  # the port-level counters the kernel adds to (th
 _DEFAULT_K = np.array([DEFAULT_SCALES.acc_lsb_per_g, DEFAULT_SCALES.gyro_lsb_per_dps_x10, DEFAULT_SCALES.mag_nT_per_lsb], float)
 
 
+#: what the scan finds at a sync candidate (``_candidate``)
+_NOT_A_FRAME, _WAIT, _FRAME, _CRC_FAIL = 0, 1, 2, 3
+
+
+@numba.njit(cache=True, nogil=True, inline="always")  # one loop after compilation
+def _candidate(buf, p, final, table16, table8):  # pragma: no cover - compiled
+    """What starts at byte ``p`` (buf[p] == 0xAA): (kind, end). _WAIT: a frame may start here that
+    the next chunk completes (never at the end of the stream); _NOT_A_FRAME and _CRC_FAIL: move on
+    by one byte; _FRAME: a CRC-valid frame up to ``end``."""
+    L = buf.shape[0]
+    if p + 1 >= L:  # a lone AA at the end may start a frame the next chunk completes
+        return (_NOT_A_FRAME if final else _WAIT), p
+    if buf[p + 1] != 0x55:
+        return _NOT_A_FRAME, p
+    if p + 2 >= L:  # sync without N yet
+        return (_NOT_A_FRAME if final else _WAIT), p
+    n = np.int64(buf[p + 2])
+    if n < N_MIN or n > N_MAX:
+        return _NOT_A_FRAME, p
+    end = p + n + 5
+    if end > L:  # incomplete candidate: judged when the rest arrives (or skipped at the end)
+        return (_NOT_A_FRAME if final else _WAIT), p
+    stored = np.int64(buf[p + n + 3]) | (np.int64(buf[p + n + 4]) << 8)
+    if crc16_one(buf, p + 2, n + 1, table16, table8) != stored:
+        return _CRC_FAIL, p
+    return _FRAME, end
+
+
+@numba.njit(cache=True, nogil=True, inline="always")  # one loop after compilation
+def _take_info(buf, p, sid, default_k, k, cnt):  # pragma: no cover - compiled
+    """An info frame: the sensor's scales from now on (0 keeps the default)."""
+    cnt[sid, _C_INFO] += 1
+    for j in range(3):  # acc LSB per g, gyro LSB per dps x 10, mag nT per LSB
+        v = np.int64(buf[p + 13 + 2 * j]) | (np.int64(buf[p + 14 + 2 * j]) << 8)
+        k[sid, j] = v if v != 0 else default_k[j]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")  # one loop after compilation
+def _unwrap(buf, p, sid, st, cnt):  # pragma: no cover - compiled
+    """A sample frame's seq and device time, unwrapped against the sensor's previous sample, with the
+    gap, out-of-order and duplicate counts. Returns whether the sample is new (not a duplicate)."""
+    seq_raw = np.int64(buf[p + 5]) | (np.int64(buf[p + 6]) << 8)
+    t_raw = np.int64(0)
+    for j in range(4):
+        t_raw |= np.int64(buf[p + 7 + j]) << (8 * j)
+    first = st[sid, _ST_SEQ_RAW] < 0
+    if first:
+        st[sid, _ST_SEQ] = seq_raw
+        st[sid, _ST_TIME_US] = t_raw
+        dseq = np.int64(0)
+    else:
+        dseq = (seq_raw - st[sid, _ST_SEQ_RAW] + 32768) % 65536 - 32768
+        st[sid, _ST_SEQ] += dseq
+        st[sid, _ST_TIME_US] += (t_raw - st[sid, _ST_TIME_RAW] + 2147483648) % 4294967296 - 2147483648
+    st[sid, _ST_SEQ_RAW] = seq_raw
+    st[sid, _ST_TIME_RAW] = t_raw
+    if dseq > 1:
+        cnt[sid, _C_GAPS] += dseq - 1
+    elif dseq < 0:
+        cnt[sid, _C_OOO] += 1
+    if dseq == 0 and not first:
+        cnt[sid, _C_DUP] += 1
+        return False
+    cnt[sid, _C_SAMPLES] += 1
+    return True
+
+
 @numba.njit(cache=True, nogil=True)
 def _decode_seq(buf, final, chunk_ends, chunk_times, table16, table8, default_k,
                 st, k, cnt, touched, out, info_at, delta):  # pragma: no cover - compiled
@@ -143,43 +210,19 @@ def _decode_seq(buf, final, chunk_ends, chunk_times, table16, table8, default_k,
     ``delta`` the increments of crc_fail and bytes_skipped. Returns (n_samples, n_info, consumed).
     """
     L = buf.shape[0]
-    p = 0
-    n_out = 0
-    n_info = 0
-    ci = 0
-    framed = 0
+    p = n_out = n_info = ci = framed = 0
     consumed = L
     while p < L:
         if buf[p] != 0xAA:
             p += 1
             continue
-        if p + 1 >= L:  # a lone AA at the end may start a frame the next chunk completes
-            if not final:
-                consumed = p
+        kind, end = _candidate(buf, p, final, table16, table8)
+        if kind == _WAIT:
+            consumed = p
             break
-        if buf[p + 1] != 0x55:
-            p += 1
-            continue
-        if p + 2 >= L:  # sync without N yet
-            if not final:
-                consumed = p
-                break
-            p += 1
-            continue
-        n = np.int64(buf[p + 2])
-        if n < N_MIN or n > N_MAX:
-            p += 1
-            continue
-        end = p + n + 5
-        if end > L:  # incomplete candidate: judged when the rest arrives (or skipped at the end)
-            if not final:
-                consumed = p
-                break
-            p += 1
-            continue
-        stored = np.int64(buf[p + n + 3]) | (np.int64(buf[p + n + 4]) << 8)
-        if crc16_one(buf, p + 2, n + 1, table16, table8) != stored:
-            delta[_D_CRC_FAIL] += 1
+        if kind != _FRAME:
+            if kind == _CRC_FAIL:
+                delta[_D_CRC_FAIL] += 1
             p += 1
             continue
         framed += end - p
@@ -188,46 +231,17 @@ def _decode_seq(buf, final, chunk_ends, chunk_times, table16, table8, default_k,
         touched[sid] = True
         is_sample = ftype == TYPE_SAMPLE and end - p == SAMPLE_FRAME_BYTES
         is_info = ftype == TYPE_INFO and end - p == INFO_FRAME_BYTES
-        if not (is_sample or is_info):
-            cnt[sid, _C_UNKNOWN] += 1
-        else:
-            cnt[sid, _C_OK] += 1
+        cnt[sid, _C_OK if (is_sample or is_info) else _C_UNKNOWN] += 1
         if is_info:
-            cnt[sid, _C_INFO] += 1
-            for j in range(3):  # acc LSB per g, gyro LSB per dps x 10, mag nT per LSB; 0 keeps the default
-                v = np.int64(buf[p + 13 + 2 * j]) | (np.int64(buf[p + 14 + 2 * j]) << 8)
-                k[sid, j] = v if v != 0 else default_k[j]
+            _take_info(buf, p, sid, default_k, k, cnt)
             info_at[n_info] = p
             n_info += 1
-        elif is_sample:
-            seq_raw = np.int64(buf[p + 5]) | (np.int64(buf[p + 6]) << 8)
-            t_raw = np.int64(0)
-            for j in range(4):
-                t_raw |= np.int64(buf[p + 7 + j]) << (8 * j)
-            first = st[sid, _ST_SEQ_RAW] < 0
-            if first:
-                st[sid, _ST_SEQ] = seq_raw
-                st[sid, _ST_TIME_US] = t_raw
-                dseq = np.int64(0)
-            else:
-                dseq = (seq_raw - st[sid, _ST_SEQ_RAW] + 32768) % 65536 - 32768
-                st[sid, _ST_SEQ] += dseq
-                st[sid, _ST_TIME_US] += (t_raw - st[sid, _ST_TIME_RAW] + 2147483648) % 4294967296 - 2147483648
-            st[sid, _ST_SEQ_RAW] = seq_raw
-            st[sid, _ST_TIME_RAW] = t_raw
-            if dseq > 1:
-                cnt[sid, _C_GAPS] += dseq - 1
-            elif dseq < 0:
-                cnt[sid, _C_OOO] += 1
-            if dseq == 0 and not first:
-                cnt[sid, _C_DUP] += 1
-            else:
-                cnt[sid, _C_SAMPLES] += 1
-                while chunk_ends[ci] <= end - 1:  # the chunk that completed this frame
-                    ci += 1
-                _fill_row(buf, p, k[sid, 0], k[sid, 1], k[sid, 2], st[sid, _ST_SEQ], st[sid, _ST_TIME_US],
-                          chunk_times[ci], out[n_out])
-                n_out += 1
+        elif is_sample and _unwrap(buf, p, sid, st, cnt):
+            while chunk_ends[ci] <= end - 1:  # the chunk that completed this frame
+                ci += 1
+            _fill_row(buf, p, k[sid, 0], k[sid, 1], k[sid, 2], st[sid, _ST_SEQ], st[sid, _ST_TIME_US],
+                      chunk_times[ci], out[n_out])
+            n_out += 1
         p = end
     delta[_D_SKIPPED] += consumed - framed
     return n_out, n_info, consumed

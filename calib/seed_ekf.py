@@ -49,6 +49,14 @@ class SeedSettings:
     prior_p0_m: float = 0.05
     prior_p0_g_uT: float = 1.0
     prior_p0_b_uT: float = 1.0
+    #: converged means what it means for the production calibrator (calib.settings): every gain
+    #: 1-sigma/gain below conv_gain_frac, every offset 1-sigma below conv_offset_uT, and the recent
+    #: |m| residual RMS (time constant residual_tau_s) below conv_residual. Defaults 0.02, 1.0 uT,
+    #: 0.03, 2 s.
+    conv_gain_frac: float = 0.02
+    conv_offset_uT: float = 1.0
+    conv_residual: float = 0.03
+    residual_tau_s: float = 2.0
 
 
 def skew(w: np.ndarray) -> np.ndarray:
@@ -117,6 +125,8 @@ class SeedCalibrator:
         self._w_prev = np.zeros(3)
         self._n = 0
         self._r2_sum = 0.0
+        self._ema_r2 = 0.0  # recent |m| residual (residual_tau_s)
+        self.converged_at_s: float | None = None  # the first sample at which the convergence tests passed
         if prior is None:
             x0 = np.concatenate([np.asarray(s.m0, float), np.full(3, s.g0_uT), np.full(3, s.b0_uT)])
             P0 = np.diag([s.p0_m**2] * 3 + [s.p0_g_uT**2] * 3 + [s.p0_b_uT**2] * 3)
@@ -138,6 +148,7 @@ class SeedCalibrator:
         g = np.deg2rad(np.asarray(gyro_dps, dtype=np.float64).reshape(-1, 3))
         M = np.asarray(mag_uT, dtype=np.float64).reshape(-1, 3)
         out = np.empty((len(t_s), 3))
+        s_ = self.settings
         for i in range(len(t_s)):
             if self.ekf is None:
                 self._init_from_prior(M[i])
@@ -149,12 +160,27 @@ class SeedCalibrator:
             self.ekf.update(M[i])
             x = self.ekf.x
             mc = (M[i] - x[6:9]) / x[3:6]
-            self._r2_sum += (np.linalg.norm(mc) - 1.0) ** 2
+            r2 = (np.linalg.norm(mc) - 1.0) ** 2
+            self._r2_sum += r2
+            dt = t_s[i] - self._t_prev if self._t_prev is not None else 0.0
+            alpha = dt / (s_.residual_tau_s + dt) if self._n and dt > 0 else 1.0
+            self._ema_r2 += alpha * (r2 - self._ema_r2)
             self._n += 1
+            if self.converged_at_s is None and self._tests_pass():
+                self.converged_at_s = float(t_s[i])
             self._t_prev = t_s[i]
             self._w_prev = g[i]
             out[i] = x[:3] / max(np.linalg.norm(x[:3]), 1e-12)
         return out
+
+    def _tests_pass(self) -> bool:
+        """The production calibrator's convergence tests on this filter's state."""
+        s, x, P = self.settings, self.ekf.x, self.ekf.P
+        if not np.all(np.isfinite(x)) or np.any(np.abs(x[3:6]) < 1e-9):
+            return False
+        sg = np.sqrt(np.clip(np.diag(P)[3:9], 0.0, None))
+        return bool(np.all(sg[:3] <= s.conv_gain_frac * np.abs(x[3:6])) and np.all(sg[3:] <= s.conv_offset_uT)
+                    and np.sqrt(self._ema_r2) <= s.conv_residual)
 
     def result(self) -> CalibrationResult:
         """The calibration now (G, B of the state; cov = P's [G, B] block)."""
@@ -168,6 +194,8 @@ class SeedCalibrator:
         res.t_s = float(self._t_prev) if self._t_prev is not None else float("nan")
         res.n_samples = self._n
         res.residual_norm_rms = float(np.sqrt(self._r2_sum / max(self._n, 1)))
-        res.converged = not bad
-        res.reason = "filter state not finite" if bad else None
+        res.converged = not bad and self.converged_at_s is not None
+        res.converged_at_s = self.converged_at_s if res.converged else None
+        res.reason = ("filter state not finite" if bad else None if res.converged else
+                      "parameter uncertainty or |m| residual still above the convergence limits")
         return res

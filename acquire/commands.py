@@ -44,7 +44,7 @@ def _register_record(sub) -> None:
 def cmd_record(args: argparse.Namespace) -> int:
     """gyromag record: readers -> session log, with a status line on a TTY and a summary at the end."""
     from .decoder import FrameDecoder
-    from .reader import DecodingProtocol, ReaderThread
+    from .reader import DecodingProtocol, ReaderSettings, ReaderThread
     from .status import StatusLine
 
     _check_record_args(args)
@@ -52,7 +52,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     decoders = [FrameDecoder() for _ in args.port]
     protocols = [DecodingProtocol(d, None, None, port_index=i) for i, d in enumerate(decoders)]
     readers = [
-        ReaderThread(url, proto, baudrate=args.baud, t0_monotonic_s=t0, wait_for_port=args.wait)
+        ReaderThread(url, proto, ReaderSettings(baudrate=args.baud, wait_for_port=args.wait), t0_monotonic_s=t0)
         for url, proto in zip(args.port, protocols)
     ]
     writer = _open_ports_then_log(args, readers, t0)

@@ -14,6 +14,7 @@ import errno
 import math
 import threading
 import time
+from dataclasses import dataclass
 from typing import Callable
 
 import serial
@@ -68,54 +69,57 @@ class Protocol:
         """Called when the connection ends: ``exc`` is the error, or None on ``stop()``."""
 
 
+@dataclass
+class ReaderSettings:
+    """How a ReaderThread reads its port (unit, default)."""
+
+    baudrate: int = 921600
+    """serial speed (baud); default 921600."""
+    read_timeout_s: float = 0.05
+    """longest a read waits for the first byte (s): bounds stop() latency and the tick rate; default 0.05."""
+    reconnect: bool = True
+    """reopen after a disconnect (True) or end the thread (False); default True."""
+    backoff_initial_s: float = 0.1
+    """first delay between reopen attempts, doubling up to ``backoff_max_s`` (s); default 0.1."""
+    backoff_max_s: float = 2.0
+    """longest delay between reopen attempts (s); default 2."""
+    wait_for_port: bool = False
+    """if the port is missing at start, keep retrying instead of raising PortError; default False."""
+    max_chunk_bytes: int = 1 << 16
+    """largest single read (bytes); default 65536."""
+    coalesce_s: float = 0.02
+    """after a read that returned data, wait this long so the next read gets a bigger chunk (s).
+    Each decoder call has a fixed cost, so this bounds the reader to <= 50 chunks/s
+    (benchmarks/bench_live_reader.py measures it). It is also the resolution of host_time_s. The
+    OS buffers the waiting bytes (20 ms at 921600 baud = 1.8 kB, well under a tty buffer); default 0.02."""
+
+
 class ReaderThread(threading.Thread):
     """One port, one thread. ``start()`` opens the port in the caller's thread (PortError if it cannot)
-    unless ``wait_for_port``; then the thread reads until ``stop()``.
+    unless ``settings.wait_for_port``; then the thread reads until ``stop()``. As a context manager
+    (as pyserial's ReaderThread), ``with ReaderThread(...) as r:`` starts it and stops it on exit.
 
     Counters (read from any thread): ``reconnects``, ``open_failures``, ``bytes_read``, ``chunks``,
     ``connected`` (bool).
     """
 
-    def __init__(
-        self,
-        url: str,
-        protocol: Protocol,
-        baudrate: int = 921600,
-        read_timeout_s: float = 0.05,
-        reconnect: bool = True,
-        backoff_initial_s: float = 0.1,
-        backoff_max_s: float = 2.0,
-        t0_monotonic_s: float | None = None,
-        wait_for_port: bool = False,
-        max_chunk_bytes: int = 1 << 16,
-        coalesce_s: float = 0.02,
-    ) -> None:
-        """
-        url: anything ``serial.serial_for_url`` accepts.
-        read_timeout_s: longest a read waits for the first byte (s); bounds stop() latency and tick rate.
-        reconnect: reopen after a disconnect (True) or end the thread (False).
-        backoff_initial_s, backoff_max_s: delay between reopen attempts, doubling (s).
-        t0_monotonic_s: session start on the time.monotonic() clock; chunk times are relative to it.
-        wait_for_port: if the port is missing at start, keep retrying instead of raising PortError.
-        max_chunk_bytes: largest single read (bytes).
-        coalesce_s: after a read that returned data, wait this long so the next read gets a bigger
-            chunk (s, default 0.02). Each decoder call has a fixed cost, so this bounds the reader to
-            <= 50 chunks/s (benchmarks/bench_live_reader.py measures it). It is also the resolution
-            of host_time_s. The OS buffers the
-            waiting bytes (20 ms at 921600 baud = 1.8 kB, well under a tty buffer).
-        """
+    def __init__(self, url: str, protocol: Protocol, settings: ReaderSettings | None = None,
+                 t0_monotonic_s: float | None = None) -> None:
+        """url: anything ``serial.serial_for_url`` accepts. t0_monotonic_s: session start on the
+        time.monotonic() clock; chunk times are relative to it."""
         super().__init__(name=f"gyromag-reader[{url}]", daemon=True)
         self.url = url
         self.protocol = protocol
-        self.baudrate = int(baudrate)
-        self.read_timeout_s = float(read_timeout_s)
-        self.reconnect = reconnect
-        self.backoff_initial_s = float(backoff_initial_s)
-        self.backoff_max_s = float(backoff_max_s)
+        self.settings = st = settings or ReaderSettings()
+        self.baudrate = int(st.baudrate)
+        self.read_timeout_s = float(st.read_timeout_s)
+        self.reconnect = st.reconnect
+        self.backoff_initial_s = float(st.backoff_initial_s)
+        self.backoff_max_s = float(st.backoff_max_s)
         self.t0_monotonic_s = time.monotonic() if t0_monotonic_s is None else float(t0_monotonic_s)
-        self.wait_for_port = wait_for_port
-        self.max_chunk_bytes = int(max_chunk_bytes)
-        self.coalesce_s = float(coalesce_s)
+        self.wait_for_port = st.wait_for_port
+        self.max_chunk_bytes = int(st.max_chunk_bytes)
+        self.coalesce_s = float(st.coalesce_s)
         self.serial: serial.SerialBase | None = None
         self._stop_event = threading.Event()
         self.reconnects = 0
@@ -152,6 +156,13 @@ class ReaderThread(threading.Thread):
                 pass
         if self.is_alive() and threading.current_thread() is not self:
             self.join(timeout_s)
+
+    def __enter__(self) -> "ReaderThread":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
 
     def _close(self) -> None:
         s, self.serial = self.serial, None

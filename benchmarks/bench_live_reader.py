@@ -22,7 +22,7 @@ import tty
 import numpy as np
 
 from acquire.decoder import FrameDecoder, decode_bytes
-from acquire.reader import DecodingProtocol, ReaderThread
+from acquire.reader import DecodingProtocol, ReaderSettings, ReaderThread
 from acquire.ring import SensorRings
 from acquire.sessionlog import SessionLogWriter, read_session_log
 from acquire.wire import DeviceInfo, encode_info, encode_samples
@@ -79,7 +79,7 @@ def main() -> None:
     rings = SensorRings(capacity_per_sensor=1 << 14)
     dec = FrameDecoder()
     kw = {} if args.coalesce_ms is None else {"coalesce_s": args.coalesce_ms / 1000}
-    reader = ReaderThread(path, DecodingProtocol(dec, rings, log), t0_monotonic_s=log.t0_monotonic_s, **kw)
+    reader = ReaderThread(path, DecodingProtocol(dec, rings, log), ReaderSettings(**kw), t0_monotonic_s=log.t0_monotonic_s)
     reader.start()
     while not reader.connected:
         time.sleep(0.01)

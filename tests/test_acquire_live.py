@@ -15,7 +15,7 @@ import serial
 
 from acquire.commands import read_samples_csv
 from acquire.decoder import FrameDecoder
-from acquire.reader import DecodingProtocol, PortError, ReaderThread, describe_open_error, open_port
+from acquire.reader import DecodingProtocol, PortError, ReaderSettings, ReaderThread, describe_open_error, open_port
 from acquire.ring import SensorRings
 from acquire.sessionlog import SessionLogWriter, read_session_log
 from acquire.wire import DeviceInfo, encode_info, encode_samples, quantise
@@ -156,7 +156,7 @@ def test_unplug_is_reported_and_reopened_with_backoff(tmp_path):
     events = []
     dec = FrameDecoder()
     r = ReaderThread(str(link), DecodingProtocol(dec, None, on_event=events.append),
-                     backoff_initial_s=0.05, backoff_max_s=0.2)
+                     ReaderSettings(backoff_initial_s=0.05, backoff_max_s=0.2))
     r.start()
     _wait(lambda: r.connected, what="connect")
     f1, _ = _frames(1, 0, 500, 0)
@@ -182,8 +182,8 @@ def test_unplug_is_reported_and_reopened_with_backoff(tmp_path):
 def test_missing_port_is_a_clear_error_unless_waiting(tmp_path):
     with pytest.raises(PortError, match="not found"):
         ReaderThread(str(tmp_path / "nope"), DecodingProtocol(FrameDecoder())).start()
-    r = ReaderThread(str(tmp_path / "nope"), DecodingProtocol(FrameDecoder()), wait_for_port=True,
-                     backoff_initial_s=0.02, backoff_max_s=0.05)
+    r = ReaderThread(str(tmp_path / "nope"), DecodingProtocol(FrameDecoder()),
+                     ReaderSettings(wait_for_port=True, backoff_initial_s=0.02, backoff_max_s=0.05))
     r.start()
     _wait(lambda: r.open_failures >= 3, what="retries")
     r.stop()
@@ -503,3 +503,14 @@ def test_simulate_record_export_against_the_truth(tmp_path):
         true_t = sim.truth[sid].t_s[idx]
         host = g["host_time_s"]
         assert abs((host[-1] - host[0]) - (true_t[-1] - true_t[0]) / 4.0) < 0.15
+
+
+def test_reader_thread_as_a_context_manager_starts_and_stops(tmp_path):
+    """As pyserial's ReaderThread: `with` starts the reader and stops it (port closed) on exit."""
+    rings = SensorRings()
+    with ReaderThread("loop://", DecodingProtocol(FrameDecoder(), rings)) as r:
+        assert r.is_alive()
+        r.serial.write(encode_samples(3, np.arange(5), np.arange(5) * 10_000, np.zeros((5, 3)), np.zeros((5, 3)),
+                                      np.zeros((5, 3))).tobytes())
+        _wait(lambda: r.bytes_read >= 5 * 31, what="frames read")
+    assert not r.is_alive() and r.serial is None

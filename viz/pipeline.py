@@ -130,7 +130,7 @@ class LivePipeline:
     def __init__(self, ports: list[str], step: Step, log_writer=None, settings: PipelineSettings | None = None,
                  t0_monotonic_s: float | None = None, on_batch=None) -> None:
         from acquire.decoder import FrameDecoder
-        from acquire.reader import DecodingProtocol, ReaderThread
+        from acquire.reader import DecodingProtocol, ReaderSettings, ReaderThread
         from acquire.ring import SensorRings
 
         self.settings = settings or PipelineSettings()
@@ -150,8 +150,8 @@ class LivePipeline:
             for i, (d, r) in enumerate(zip(self.decoders, self.rings))
         ]
         self.readers = [
-            ReaderThread(url, proto, baudrate=self.settings.baudrate, t0_monotonic_s=self.t0,
-                         coalesce_s=self.settings.reader_coalesce_s)
+            ReaderThread(url, proto, ReaderSettings(baudrate=self.settings.baudrate,
+                                                    coalesce_s=self.settings.reader_coalesce_s), t0_monotonic_s=self.t0)
             for url, proto in zip(self.ports, self.protocols)
         ]
         self.health = LiveHealth(self.decoders, self.readers, self.rings)

@@ -21,25 +21,48 @@ KINDS = ("session-log", "bin", "vendor-csv")
 
 
 @dataclass
+class RecordingMeta:
+    """What an import knows besides the samples; a field a kind of input has not stays at its default."""
+
+    file: str = ""
+    ports: list = field(default_factory=list)  # the port names (session log) or the file
+    device_info: dict = field(default_factory=dict)  # sensor id (int) -> wire.DeviceInfo.to_json()
+    sensor_counters: dict = field(default_factory=dict)  # sensor id (int) -> decoder counters
+    notes: list = field(default_factory=list)  # what the import recovered from, one str each
+    # session logs
+    port_counters: list = field(default_factory=list)  # per port: decoder counters
+    events: list = field(default_factory=list)  # the reader's events, each a dict with host_time_s
+    start_time_utc: str | None = None
+    header: dict = field(default_factory=dict)
+    complete: bool = False  # the log ends with its end record (closed cleanly)
+    end: dict | None = None
+    # vendor CSVs
+    metadata: dict = field(default_factory=dict)  # the metadata lines before the header
+    start_time_local: str | None = None
+    fs_hz: float | None = None
+    column_map: dict | None = None
+
+
+@dataclass
 class Recording:
     """An imported input.
 
     samples: SAMPLE_DTYPE table in arrival order (ports merged by host receive time).
     kind: "session-log", "bin" or "vendor-csv".
     counters: decoder counters summed over ports (dict), or CSV row counts.
-    meta: ports, start time, device info, per-port/per-sensor counters, events, notes (list of str).
+    meta: RecordingMeta.
     chunks: session logs only: the (port, host_time_s, bytes) chunks as received, for replay.
     """
 
     samples: np.ndarray
     kind: str
     counters: dict
-    meta: dict = field(default_factory=dict)
+    meta: RecordingMeta = field(default_factory=RecordingMeta)
     chunks: list[tuple[int, float, bytes]] | None = None
 
     @property
     def notes(self) -> list[str]:
-        return list(self.meta.get("notes", []))
+        return list(self.meta.notes)
 
     def print_notes(self, path: str) -> None:
         """What the import recovered from (a cut-off tail, CRC failures), as one line on stderr;
@@ -117,19 +140,11 @@ def load_session_log(path: str) -> Recording:
         # host times are non-decreasing within a port, so a stable sort keeps each port's order
         samples = samples[np.argsort(samples["host_time_s"], kind="stable")]
     notes = [sess.note] if sess.note else []
-    meta = {
-        "file": path,
-        "ports": ports,
-        "start_time_utc": sess.header.get("start_time_utc"),
-        "header": sess.header,
-        "device_info": info,
-        "port_counters": port_counters,
-        "sensor_counters": {sid: _sum_counters(v) for sid, v in sensor_counters.items()},
-        "events": sess.events,
-        "complete": sess.complete,
-        "end": sess.end,
-        "notes": notes,
-    }
+    meta = RecordingMeta(
+        file=path, ports=ports, start_time_utc=sess.header.get("start_time_utc"), header=sess.header,
+        device_info={int(k): v for k, v in info.items()}, port_counters=port_counters,
+        sensor_counters={int(sid): _sum_counters(v) for sid, v in sensor_counters.items()},
+        events=sess.events, complete=sess.complete, end=sess.end, notes=notes)
     return Recording(samples, "session-log", _sum_counters(port_counters), meta, sess.chunks)
 
 
@@ -143,13 +158,10 @@ def load_bin(path: str) -> Recording:
     notes = []
     if counters["crc_fail"] or counters["bytes_skipped"]:
         notes.append(f"{counters['crc_fail']} CRC failure(s), {counters['bytes_skipped']} byte(s) skipped")
-    meta = {
-        "file": path,
-        "ports": [path],
-        "device_info": {sid: inf.to_json() for sid, inf in dec.info.items()},
-        "sensor_counters": {sid: sc.as_dict() for sid, sc in dec.sensor_counters.items()},
-        "notes": notes,
-    }
+    meta = RecordingMeta(file=path, ports=[path],
+                         device_info={int(sid): inf.to_json() for sid, inf in dec.info.items()},
+                         sensor_counters={int(sid): sc.as_dict() for sid, sc in dec.sensor_counters.items()},
+                         notes=notes)
     return Recording(samples, "bin", counters, meta, None)
 
 
@@ -164,4 +176,4 @@ def load(path: str | os.PathLike, column_map: dict | str | None = None) -> Recor
     samples, counters, meta = read_vendor_csv(path, column_map)
     if samples.shape[0] == 0:
         raise UserError(f"{path}: the vendor CSV has a header but no data rows")
-    return Recording(samples, "vendor-csv", counters, meta, None)
+    return Recording(samples, "vendor-csv", counters, RecordingMeta(**meta), None)

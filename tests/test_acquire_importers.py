@@ -55,9 +55,9 @@ def test_session_log_import_equals_live_decode_and_keeps_chunks(tmp_path):
 
     rec = load(p)
     assert rec.kind == "session-log"
-    assert rec.meta["complete"] and rec.notes == []
-    assert rec.meta["ports"] == ["A", "B"]
-    assert rec.meta["device_info"][1]["sample_rate_hz"] == 1000
+    assert rec.meta.complete and rec.notes == []
+    assert rec.meta.ports == ["A", "B"]
+    assert rec.meta.device_info[1]["sample_rate_hz"] == 1000
     assert b"".join(c[2] for c in rec.chunks if c[0] == 0) == streams[0]
     for port, sid in ((0, 1), (1, 2)):
         want = np.concatenate(live[port])
@@ -132,7 +132,7 @@ def test_vendor_csv_shift_jis_sign_forward_fill_and_time(tmp_path):
     assert s["acc_g"][2].tolist() == [-0.02, -0.03, 0.99]
     assert s["gyro_dps"][1].tolist() == [1.6, -2.5, 0.1]
     assert s["mag_uT"][1].tolist() == [30.1, -4.2, 35.7]
-    assert rec.meta["start_time_local"] == "2023/05/17 14:05" and rec.meta["fs_hz"] == 100.0
+    assert rec.meta.start_time_local == "2023/05/17 14:05" and rec.meta.fs_hz == 100.0
     assert rec.counters["cells_forward_filled"] == 6
 
 

@@ -123,7 +123,7 @@ def test_session_log_holds_every_processed_sample_and_threads_end(live):
     from acquire.importers import load
 
     rec = load(live["log"])
-    assert rec.meta["complete"]  # END record: the log was closed cleanly
+    assert rec.meta.complete  # END record: the log was closed cleanly
     assert rec.samples.shape[0] >= live["summary"].samples > 4000
     alive = [t.name for t in threading.enumerate() if t.name.startswith("gyromag-")]
     assert alive == []

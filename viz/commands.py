@@ -100,7 +100,7 @@ def sample_rates_hz(samples, device_info: dict | None = None) -> dict:
     out = {}
     info = device_info or {}
     for sid in np.unique(samples["sensor_id"]).tolist():
-        inf = info.get(sid) or info.get(str(sid))
+        inf = info.get(sid)
         if inf and inf.get("sample_rate_hz"):
             out[int(sid)] = float(inf["sample_rate_hz"])
             continue
@@ -303,7 +303,7 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
     ids = sorted(int(s) for s in np.unique(loaded.samples["sensor_id"])) if loaded.samples.shape[0] else [1]
     t = data_time_s(loaded.samples)
     total = float(t.max() - t.min()) if t.shape[0] else 0.0
-    processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.get("device_info")))
+    processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.device_info))
     rec = open_recording(choice, build_blueprint(ids, knee=thigh is not None), recording_id=recording_id)
     flush = 10.0 if speed is None else (1.0 if choice.kind == "save" else 0.0)
     sink = RerunSink(rec, SinkSettings(flush_period_s=flush), thigh_id=thigh)

@@ -401,13 +401,13 @@ def replay(source, step: Step, speed: float | None = None, settings: PipelineSet
 
     settings = settings or PipelineSettings()
     rec = load(source) if isinstance(source, (str, bytes, os.PathLike)) else source
-    path = rec.meta.get("file", str(source)) if isinstance(rec.meta, dict) else str(source)
+    path = rec.meta.file or str(source)
     samples = rec.samples
     t = data_time_s(samples)
     batch_s = settings.replay_batch_max_s if speed is None else settings.replay_batch_s
     _, batches = batch_slices(t, batch_s)
-    events = sorted(rec.meta.get("events", []) or [], key=lambda e: e.get("host_time_s", 0.0) or 0.0)
-    ports = list(rec.meta.get("ports", []) or [])
+    events = sorted(rec.meta.events, key=lambda e: e.get("host_time_s", 0.0) or 0.0)
+    ports = list(rec.meta.ports)
     health = SampleHealth()
     sink = step.sink
     summary = ReplaySummary(input_path=path, kind=rec.kind, samples=int(samples.shape[0]))

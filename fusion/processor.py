@@ -25,7 +25,7 @@ seen, the first knee sample is the provisional zero.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 

@@ -171,16 +171,12 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         if device is not None:
             device.start()
             ports = [device.port_path]
-        pipe = LivePipeline(ports, step, None, settings, t0_monotonic_s=t0, on_batch=on_batch)
         if record:
             try:
                 writer = SessionLogWriter(record, ports, t0_monotonic_s=t0, extra_header={"source": source})
             except OSError as e:
                 raise UserError(f"cannot create {record}: {e.strerror or e}") from None
-            pipe.log_writer = writer
-            for proto in pipe.protocols:
-                proto.log_writer = writer
-            pipe.summary.record_path = record
+        pipe = LivePipeline(ports, step, writer, settings, t0_monotonic_s=t0, on_batch=on_batch)
         print(f"live: {source}", file=out)
         if record:
             print(f"live: recording raw bytes to {record}", file=out)

@@ -29,7 +29,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from acquire.jitmath import inv3
+from acquire.jitmath import inv3, qexp, qmul
 
 from .coverage import cell_index
 
@@ -444,18 +444,8 @@ def planarity(sx, sxx, npts):
 def _integrate_rotation(q, w0, w1, w2, dt):
     """q <- q * exp(w dt / 2): the sensor's rotation since the first sample, from the gyro alone,
     so excitation is measured from what the sensor did, never from the estimate."""
-    a0, a1, a2, a3 = q[0], q[1], q[2], q[3]
-    h0, h1, h2 = 0.5 * w0 * dt, 0.5 * w1 * dt, 0.5 * w2 * dt
-    hn = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
-    c = math.cos(hn)
-    sc = math.sin(hn) / hn if hn > 1e-12 else 1.0
-    b0, b1, b2, b3 = c, sc * h0, sc * h1, sc * h2
-    q0 = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3
-    q1 = a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2
-    q2 = a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1
-    q3 = a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0
-    qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-    q[0], q[1], q[2], q[3] = q0 / qn, q1 / qn, q2 / qn, q3 / qn
+    qn = qmul(q, qexp(np.array([w0 * dt, w1 * dt, w2 * dt])))
+    q[:] = qn / math.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
 
 
 @njit(cache=True)

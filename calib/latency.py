@@ -289,11 +289,6 @@ class LatencyEstimator:
         """Fractional lag (samples) last seen; NaN until the data have shown it."""
         return float(self.state.lag_samples) if self.seen else math.nan
 
-    @property
-    def best_lag_samples(self) -> int:
-        """The lag with the smallest residual so far, seen or not (-1 before any usable sample)."""
-        return int(self.state.best_lag)
-
     def residuals(self) -> np.ndarray:
         """Residual per candidate lag (uT^2/s^2, forgetting-weighted): the curve the lag is read from."""
         st = self.state

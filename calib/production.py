@@ -33,6 +33,12 @@ _DIAG_IDX = (np.array([0, 1, 2]), np.array([0, 1, 2]))
 _FULL_IDX = (np.repeat(np.arange(3), 3), np.tile(np.arange(3), 3))
 
 
+def saturated(mag_uT: np.ndarray, limit_uT: float) -> np.ndarray:
+    """(n,) True where a field sample has an axis at or beyond the sensor's full scale: a clipped
+    sample has no direction (CalibratorSettings.mag_saturation_uT)."""
+    return np.abs(mag_uT).max(axis=1) >= limit_uT
+
+
 def coefficients(s: CalibratorSettings, fs_hz: float, matrix_form: bool = False) -> core.Coefficients:
     """Derive the covariances (documented in CalibratorSettings) and the loop's units, once."""
     d2r = math.pi / 180.0
@@ -154,11 +160,11 @@ class ProductionCalibrator:
             raise ValueError("t_s, gyro_dps and mag_uT must have the same length")
         out = np.empty((len(t), 3))
         if len(t):
-            saturated = np.abs(M).max(axis=1) >= self.settings.mag_saturation_uT
-            if saturated.any():  # a clipped sample has no direction: skipped like a missing one
-                self.n_saturated += int(saturated.sum())
+            clipped = saturated(M, self.settings.mag_saturation_uT)
+            if clipped.any():  # skipped like a missing sample
+                self.n_saturated += int(clipped.sum())
                 M = M.copy()
-                M[saturated] = np.nan
+                M[clipped] = np.nan
             lag = self.latency.update(t, g, M) if lag_samples is None else np.asarray(lag_samples, dtype=np.int64)
             lag = np.where(lag >= 0, lag, self.default_lag)
             g = self._delayed_gyro(g, lag)
@@ -184,11 +190,6 @@ class ProductionCalibrator:
         gg = np.concatenate([self._gyro_hist, g])
         self._gyro_hist = gg[len(gg) - h:]
         return np.ascontiguousarray(gg[h + np.arange(len(g)) - lag])
-
-    @property
-    def lag_samples(self) -> int:
-        """The magnetometer lag in use now (samples): learnt once seen, else the default."""
-        return int(round(self.latency.lag_samples)) if self.latency.seen else self.default_lag
 
     # ---- quality figures ---------------------------------------------------------------------
     @property

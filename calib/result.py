@@ -76,13 +76,15 @@ def apply_calibration(res: CalibrationResult, mag_uT: np.ndarray, normalize: boo
     return m
 
 
-def no_correction(mag_uT: np.ndarray, **kw) -> CalibrationResult:
-    """The calibration that changes nothing: every gain the raw field's mean norm and a zero offset,
-    so ``matrix @ (M - offset)`` is the raw direction at its usual scale (|m| about 1)."""
-    M = np.asarray(mag_uT, dtype=np.float64).reshape(-1, 3)
-    n = np.linalg.norm(M, axis=1)
-    n = n[np.isfinite(n) & (n > 0)]
-    g = float(np.mean(n)) if len(n) else 1.0
+def no_correction(mag_uT: np.ndarray | None = None, **kw) -> CalibrationResult:
+    """The calibration that changes nothing: every gain the raw field's mean norm (1 uT without
+    samples) and a zero offset, so ``matrix @ (M - offset)`` is the raw direction (at |m| about 1
+    when the samples are given)."""
+    g = 1.0
+    if mag_uT is not None:
+        n = np.linalg.norm(np.asarray(mag_uT, dtype=np.float64).reshape(-1, 3), axis=1)
+        n = n[np.isfinite(n) & (n > 0)]
+        g = float(np.mean(n)) if len(n) else 1.0
     return from_diag(np.full(3, g), np.zeros(3), **kw)
 
 

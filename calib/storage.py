@@ -104,14 +104,14 @@ def save_calibration(path, results: dict[int, CalibrationResult]) -> None:
 def load_for_use(path, warn) -> dict[int, CalibrationResult]:
     """A calibration file to apply (``process``/``live``/``replay --calibration``): an entry that did
     not converge is replaced by no correction (the raw field), and ``warn`` gets one line for it."""
-    from .result import from_diag
+    from .result import no_correction
 
     cals = load_calibration(path)
     for sid, r in sorted(cals.items()):
         if not r.converged:
             why = f" ({r.reason})" if r.reason else ""
             warn(f"{path}: the calibration of sensor {sid} did not converge{why}; using the raw field")
-            cals[sid] = from_diag(np.ones(3), np.zeros(3), method="none", reason="calibration file entry not converged")
+            cals[sid] = no_correction(method="none", reason="calibration file entry not converged")
     return cals
 
 

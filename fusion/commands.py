@@ -167,7 +167,6 @@ def cmd_process(args: argparse.Namespace) -> int:
     """gyromag process INPUT --out DIR."""
     from acquire.importers import load
 
-    from acquire.samples import by_sensor
     from calib import save_calibration
     from calib.result import safe_to_apply
     from calib.storage import load_for_use
@@ -201,9 +200,9 @@ def cmd_process(args: argparse.Namespace) -> int:
     bar.close()
     try:
         csv_job.result()
-        per = by_sensor(s)
-        save_calibration(os.path.join(args.out, "calibration.json"),
-                         {sid: safe_to_apply(r, per[sid]["mag_uT"]) for sid, r in cals.items()})
+        save_calibration(os.path.join(args.out, "calibration.json"),  # the raw field's norm only where needed
+                         {sid: r if r.converged else safe_to_apply(r, s["mag_uT"][s["sensor_id"] == sid])
+                          for sid, r in cals.items()})
         for sid, (t, q) in orient.items():
             qr = np.round(q, QUAT_DECIMALS)
             _write_rows(os.path.join(args.out, f"orientation_{sid}.csv"), "device_time_s,qw,qx,qy,qz",

@@ -32,7 +32,7 @@ import numpy as np
 from acquire.samples import by_sensor
 from calib import apply_calibration
 from calib.latency import LatencyEstimator
-from calib.production import ProductionCalibrator
+from calib.production import ProductionCalibrator, saturated
 from calib.settings import CalibratorSettings
 
 from . import clock
@@ -208,7 +208,8 @@ class _Sensor:
         filter, the disturbance events and the common time."""
         t = s["device_time_s"].astype(np.float64)
         gyro = s["gyro_dps"].astype(np.float64)
-        mag = self._usable_field(s["mag_uT"].astype(np.float64), events)
+        mag_raw = s["mag_uT"].astype(np.float64)
+        mag = self._usable_field(mag_raw, events)
         lag = self._latency(t, gyro, mag, events)
         if self.cal is not None:
             m_used, reopen = self._online_field(t, gyro, mag, lag, events)
@@ -230,15 +231,15 @@ class _Sensor:
         self._disturbance_events(flags, dt, events)
         host = s["host_time_s"].astype(np.float64)
         common = self.clock.common_time(t, host) if len(t) else np.zeros(0)
-        return SensorOutput(t, host, s["mag_uT"].astype(np.float64), m_unit, q, bias, flags, common, res,
+        return SensorOutput(t, host, mag_raw, m_unit, q, bias, flags, common, res,
                             float(common[reopened[-1]]) if reopened else float("nan"), gyro)
 
     def _usable_field(self, mag, events):
         """A field sample at full scale has no direction: NaN (not used), with one event."""
-        saturated = np.abs(mag).max(axis=1) >= _SATURATION_UT
-        if saturated.any():
+        clipped = saturated(mag, _SATURATION_UT)
+        if clipped.any():
             mag = mag.copy()
-            mag[saturated] = np.nan
+            mag[clipped] = np.nan
             if not self.saturation_event:
                 self.saturation_event = True
                 events.append(f"sensor {self.sid}: magnetometer at its full scale ({_SATURATION_UT:.0f} uT): "

@@ -31,7 +31,7 @@ import numpy as np
 
 from acquire.samples import by_sensor
 from calib import apply_calibration
-from calib.latency import LatencyEstimator
+from calib.latency import LatencyEstimator, LatencySettings
 from calib.production import ProductionCalibrator, saturated
 from calib.settings import CalibratorSettings
 
@@ -144,10 +144,13 @@ class _Sensor:
         # the magnetometer's lag behind the gyro: learnt online (calib.latency), one estimate for
         # the calibrator's gyro pairing and the filter's field carry-forward; until it is seen,
         # the device profile's value (ProcessorSettings.mag_latency_s, default 0)
-        self.latency = LatencyEstimator()
-        self.default_lag = min(self.latency.settings.max_lag, int(round(ps.mag_latency_s * fs_hz)))
+        # the default lag, in whole samples, within the estimator's range of lags
+        self.default_lag = min(LatencySettings().max_lag, int(round(ps.mag_latency_s * fs_hz)))
         if calibration is None:
             self.cal = factory(sid, fs_hz) if factory else _make_calibrator(fs_hz, self.default_lag)
+        # the production calibrator's own estimator is the one (its results report the lag); this
+        # Processor feeds it and hands the calibrator the lags (update(..., lag_samples=...))
+        self.latency = self.cal.latency if isinstance(self.cal, ProductionCalibrator) else LatencyEstimator()
         self.chunk = max(1, int(round(ps.calib_chunk_s * fs_hz)))
         self.n_cal = 0
         self.cal_params = None  # converged calibration in force for the current chunk

@@ -23,7 +23,6 @@ class KneeOutput:
     axis_known: np.ndarray
 
 
-
 class _PairWindow:
     """The last ``capacity`` kept (thigh gyro, shank gyro, q_thigh, q_shank, common time) rows, one every
     ``stride`` knee samples (counted from the first, so batch splits do not matter). A

@@ -31,7 +31,7 @@ class RecordingMeta:
     notes: list = field(default_factory=list)  # what the import recovered from, one str each
     # session logs
     port_counters: list = field(default_factory=list)  # per port: decoder counters
-    events: list = field(default_factory=list)  # the reader's events, each a dict with host_time_s
+    events: list = field(default_factory=list)  # the reader's events (acquire.events.Event, at host times)
     start_time_utc: str | None = None
     header: dict = field(default_factory=dict)
     complete: bool = False  # the log ends with its end record (closed cleanly)

@@ -20,6 +20,7 @@ from typing import Callable
 import serial
 
 from .errors import UserError
+from .events import Event, port_event
 
 
 class PortError(UserError):
@@ -247,11 +248,12 @@ class DecodingProtocol(Protocol):
 
     Writing the raw chunk before decoding means neither a slow consumer (the rings overwrite, they
     never block) nor a decoder problem can make the log miss data. Status events (connected,
-    disconnected, reconnected, device-info) go to the log and to ``on_event(dict)``.
+    disconnected, reconnected, device-info) go to the log and to ``on_event(Event)``
+    (acquire.events).
     """
 
     def __init__(self, decoder, rings=None, log_writer=None, port_index: int = 0,
-                 on_event: Callable[[dict], None] | None = None,
+                 on_event: Callable[[Event], None] | None = None,
                  on_samples: Callable[[], None] | None = None) -> None:
         self.decoder = decoder
         self.rings = rings
@@ -262,13 +264,13 @@ class DecodingProtocol(Protocol):
         self.transport: ReaderThread | None = None
         self._t = math.nan
         self._lost_at: float | None = None
-        self.events: list[dict] = []
+        self.events: list[Event] = []
         self._last_info: dict = {}
         self.decode_errors = 0  #: chunks the decoder raised on (logged anyway; first one reported)
         decoder.on_info = self._info
 
     def _event(self, name: str, host_time_s: float, **fields) -> None:
-        ev = {"event": name, "port_index": self.port_index, "host_time_s": host_time_s, **fields}
+        ev = port_event(name, self.port_index, host_time_s, **fields)
         self.events.append(ev)
         if self.log_writer is not None:
             self.log_writer.write_event(self.port_index, host_time_s, name, **fields)

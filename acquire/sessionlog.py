@@ -22,6 +22,7 @@ import zlib
 from dataclasses import dataclass, field
 
 from .errors import UserError
+from .events import Event, from_log
 
 MAGIC = b"\x89GYROMAG-LOG\r\n\x1a\n"  # PNG-style: catches text-mode mangling and non-log files
 FORMAT_VERSION = 1
@@ -179,7 +180,7 @@ class Session:
 
     header: dict
     chunks: list[tuple[int, float, bytes]] = field(default_factory=list)
-    events: list[dict] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)  # acquire.events.Event, kind = the record's "event"
     complete: bool = False  #: True if the END record was found (clean close)
     note: str | None = None  #: what was cut or skipped, if anything
     end: dict | None = None  #: payload of the END record
@@ -313,7 +314,7 @@ def _take_record(sess: Session, rtype: int, port: int, t: float, payload: bytes,
         ev = _json(payload, notes, "event")
         ev.setdefault("port_index", port)
         ev["host_time_s"] = t
-        sess.events.append(ev)
+        sess.events.append(from_log(ev))
     elif rtype == END:
         sess.end = _json(payload, notes, "end")
         sess.complete = True

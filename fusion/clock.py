@@ -6,6 +6,11 @@ the fit takes the minimum of (host - device) in windows of ``window_s`` and fits
 through those minima (robust to windows whose every sample was delayed). The common time axis
 is the host clock: t_common = offset_s + (1 + drift) * device_time_s. Without host times (.bin,
 vendor CSV) the device clocks are taken as they are (offset 0, drift 0).
+
+The host-time timeline (the viewer's ``host_time``, the replay clock, event times) is each
+sample's host receive time, or for a sample without one its stand-in: that sensor's device time
+since its first sample (``host_timeline_s``). It is one function, used by the Processor and by
+replay, so the viewer's rows, the knee's and the events' sit on the same timeline.
 """
 from __future__ import annotations
 
@@ -35,6 +40,32 @@ class ClockFit:
 
 
 IDENTITY = ClockFit()
+
+
+def host_timeline_s(device_time_s: np.ndarray, host_time_s: np.ndarray, t0_device_s: float) -> np.ndarray:
+    """Host receive times, each missing (NaN) one replaced by its stand-in ``device_time_s -
+    t0_device_s`` (``t0_device_s``: the sensor's first device time) (s)."""
+    host = np.asarray(host_time_s, dtype=np.float64)
+    bad = ~np.isfinite(host)
+    if not bad.any():
+        return host
+    host = host.copy()
+    host[bad] = np.asarray(device_time_s, dtype=np.float64)[bad] - t0_device_s
+    return host
+
+
+def recording_timeline_s(samples: np.ndarray) -> np.ndarray:
+    """``host_timeline_s`` for a whole sample table (acquire.samples.SAMPLE_DTYPE, any sensors),
+    each sensor's stand-in counted from its first sample in the table."""
+    t = samples["host_time_s"].astype(np.float64, copy=True)
+    bad = ~np.isfinite(t)
+    if bad.any():
+        sid = samples["sensor_id"]
+        for s in np.unique(sid[bad]).tolist():
+            m = sid == s
+            t0 = float(samples["device_time_s"][m][0])
+            t[m] = host_timeline_s(samples["device_time_s"][m], t[m], t0)
+    return t
 
 
 def window_minima(device_time_s: np.ndarray, host_time_s: np.ndarray, window_s: float = 1.0):

@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from acquire.errors import UserError
+from acquire.events import INFO
 
 QUAT_DECIMALS = 9  # orientation_<id>.csv: quaternion components rounded to 1e-9 (exact text, short lines)
 KNEE_DECIMALS = 6  # knee.csv: knee_deg rounded to 1e-6 deg, far below the estimate's accuracy
@@ -213,7 +214,7 @@ def cmd_process(args: argparse.Namespace) -> int:
         raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
     rec.print_notes(args.input)
     for e in events[:20]:
-        sys.stderr.write(f"gyromag: {e}\n")
+        sys.stderr.write(f"gyromag: {'warning: ' if e.level != INFO else ''}{e.text}\n")
     if len(events) > 20:
         sys.stderr.write(f"gyromag: ... and {len(events) - 20} more event(s)\n")
     files = ["samples.csv", "calibration.json"] + [f"orientation_{sid}.csv" for sid in orient]

@@ -10,6 +10,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from acquire.events import Event
+
 from . import knee, segment
 
 if TYPE_CHECKING:
@@ -19,8 +21,11 @@ if TYPE_CHECKING:
 @dataclass
 class KneeOutput:
     time_s: np.ndarray
+    """the thigh sample's device time (s)."""
     knee_deg: np.ndarray
     axis_known: np.ndarray
+    timeline_s: np.ndarray
+    """the thigh sample's host-time timeline (SensorOutput.timeline_s) (s)."""
 
 
 class _PairWindow:
@@ -60,10 +65,11 @@ class KneeSchedule:
     """Thigh/shank pairing, standing zero, axis and relative-heading schedule (see knee.py); fed
     by the Processor with each sensor's SensorOutput (``push``), run once per batch (``run``)."""
 
-    def __init__(self, fs_hz: float, ps: ProcessorSettings):
+    def __init__(self, fs_hz: float, ps: ProcessorSettings, thigh_id: int | None = None):
         self.ps = ps
+        self.thigh_id = thigh_id  # the knee's events are timed on the thigh's clock
         self.fs = fs_hz
-        self.th = {k: [] for k in ("t", "c", "q", "g")}
+        self.th = {k: [] for k in ("t", "h", "c", "q", "g")}
         self.sh = {k: [] for k in ("c", "q", "g")}
         self.zero = None  # (q_thigh, q_shank) at the standing pose
         self.zero_final = False
@@ -85,7 +91,8 @@ class KneeSchedule:
             if o is not None and o.heading_reopened_s == o.heading_reopened_s:
                 self.reopens = sorted(self.reopens + [o.heading_reopened_s])
         if th is not None and len(th.device_time_s):
-            self.th["t"].append(th.device_time_s); self.th["c"].append(th.common_time_s)
+            self.th["t"].append(th.device_time_s); self.th["h"].append(th.timeline_s)
+            self.th["c"].append(th.common_time_s)
             self.th["q"].append(th.q_world_sensor); self.th["g"].append(th.gyro_dps)
         if sh is not None and len(sh.device_time_s):
             self.sh["c"].append(sh.common_time_s); self.sh["q"].append(sh.q_world_sensor); self.sh["g"].append(sh.gyro_dps)
@@ -102,8 +109,8 @@ class KneeSchedule:
         order and applied between segments."""
         p = self._paired(final)
         if p is None:
-            return KneeOutput(np.zeros(0), np.zeros(0), np.zeros(0, bool))
-        tt, c, q1, q2, g1, g2 = p
+            return KneeOutput(np.zeros(0), np.zeros(0), np.zeros(0, bool), np.zeros(0))
+        tt, th, c, q1, q2, g1, g2 = p
         n = len(c)
         counting = self.next_fit is None  # gait is counted only until the first axis fit
         if counting or not self.zero_final:
@@ -124,13 +131,13 @@ class KneeSchedule:
             self._fill(z1, z2, delta, delta0, axes, seg_start, kk)
             seg_start = kk
             if kind == "zero":
-                self._set_zero(marks[0], tt[kk], events)
+                self._set_zero(marks[0], (th[kk], tt[kk]), events)
                 marks = []
                 pos = kk
                 continue
             self._add_pairs(g1[pk:kk], g2[pk:kk], q1[pk:kk], q2[pk:kk], c[pk:kk])
             pk = kk
-            self._refit(kind, k0 + kk, events)
+            self._refit(kind, k0 + kk, (th[kk], tt[kk]), events)
             pos = kk + 1
         self._fill(z1, z2, delta, delta0, axes, seg_start, n)
         if counting:
@@ -138,13 +145,14 @@ class KneeSchedule:
         self.k = k0 + n
         self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:], c[pk:])
         out = knee.flexion_compiled(q1, q2, z1, z2, delta, delta0, axes)  # NaN before the flexion axis is known
-        return KneeOutput(tt.copy(), out, np.isfinite(axes[:, 0]))
+        return KneeOutput(tt.copy(), out, np.isfinite(axes[:, 0]), th.copy())
 
     def _paired(self, final: bool):
         """The thigh samples the shank has reached, with the shank's orientation at their times:
-        (thigh time, common time, q_thigh, q_shank, thigh gyro, shank gyro), or None. What no later
-        knee sample needs is dropped from the buffers."""
-        tt, tc, tq, tg = (self._cat(self.th[k], s) for k, s in (("t", ()), ("c", ()), ("q", (4,)), ("g", (3,))))
+        (thigh time, thigh timeline, common time, q_thigh, q_shank, thigh gyro, shank gyro), or None.
+        What no later knee sample needs is dropped from the buffers."""
+        tt, th, tc, tq, tg = (self._cat(self.th[k], s) for k, s in
+                              (("t", ()), ("h", ()), ("c", ()), ("q", (4,)), ("g", (3,))))
         sc, sq, sg = (self._cat(self.sh[k], s) for k, s in (("c", ()), ("q", (4,)), ("g", (3,))))
         if len(sc) == 0 or len(tt) == 0:
             return None
@@ -154,10 +162,10 @@ class KneeSchedule:
         c = tc[:i1]
         q2 = knee.interp_compiled(sc, sq, c)  # quat.interp
         j = np.minimum(np.searchsorted(sc, c), len(sc) - 1)  # searchsorted is >= 0 (np.clip's Python layer costs more)
-        out = (tt[:i1], c, tq[:i1], q2, tg[:i1], sg[j])
+        out = (tt[:i1], th[:i1], c, tq[:i1], q2, tg[:i1], sg[j])
         # drop what no later knee sample needs: done thigh samples, shank samples before them
         keep_s = max(0, int(np.searchsorted(sc, tc[i1 - 1], side="right")) - 2)
-        for key, v in zip(("t", "c", "q", "g"), (tt, tc, tq, tg)):
+        for key, v in zip(("t", "h", "c", "q", "g"), (tt, th, tc, tq, tg)):
             self.th[key] = [v[i1:]]
         for key, v in zip(("c", "q", "g"), (sc, sq, sg)):
             self.sh[key] = [v[keep_s:]]
@@ -209,17 +217,19 @@ class KneeSchedule:
         order = {"zero": 0, "first": 1, "fit": 1, "delta": 2, "settled": 2}
         return min(cand, key=lambda x: (x[0], order[x[1]]))
 
-    def _set_zero(self, mark, t_s, events):
-        """The standing pose found: the zero is the mean orientation of its still run."""
+    def _set_zero(self, mark, at, events):
+        """The standing pose found: the zero is the mean orientation of its still run.
+        ``at``: (host timeline, thigh device time) of the knee sample (s)."""
         self.zero = (knee.mean_quat(mark[2]), knee.mean_quat(mark[3]))
         self.zero_final = True
         self.still_q1 = self.still_q2 = np.zeros((0, 4))
-        events.append(f"knee: standing pose found at {t_s:.1f} s")
+        events.append(Event("knee-standing-pose", f"knee: standing pose found at {at[1]:.1f} s (thigh clock)",
+                            time_s=float(at[0]), device_time_s=float(at[1]), sensor_id=self.thigh_id))
 
-    def _refit(self, kind, k, events):
+    def _refit(self, kind, k, at, events):
         """At knee sample k: an axis fit (first / fit) or a relative-heading refit (delta, settled)."""
         if kind in ("first", "fit"):
-            self._fit_axis(events)
+            self._fit_axis(at, events)
             self.next_fit = k + max(1, int(round(self.ps.axis_refit_s * self.fs)))
         else:
             if kind == "settled":
@@ -251,7 +261,7 @@ class KneeSchedule:
             self.delta, self.delta0, self.flip = knee.heading_offsets(q1[mv], q2[mv], self.j1, self.j2,
                                                                       self.zero, self.flip)
 
-    def _fit_axis(self, events):
+    def _fit_axis(self, at, events):
         g1, g2, q1, q2 = self.pairs.last()
         r = segment.fit_hinge_axes(g1, g2, self.j1, self.j2)
         if r is None:
@@ -268,5 +278,6 @@ class KneeSchedule:
         if float(np.dot(self.j1, j1)) < 0:
             self.flip = None  # j1 flipped: so does the branch
         if first:
-            events.append(f"knee: flexion axis estimated (hinge residual {resid:.1f} deg/s, "
-                          f"relative heading {np.degrees(self.delta):.1f} deg)")
+            events.append(Event("knee-axis", f"knee: flexion axis estimated (hinge residual {resid:.1f} deg/s, "
+                                f"relative heading {np.degrees(self.delta):.1f} deg)",
+                                time_s=float(at[0]), device_time_s=float(at[1]), sensor_id=self.thigh_id))

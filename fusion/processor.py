@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from acquire.events import INFO, WARN, Event
 from acquire.samples import by_sensor
 from calib import apply_calibration
 from calib.latency import LatencyEstimator, LatencySettings
@@ -115,6 +116,9 @@ class SensorOutput:
     gyro_bias_dps: np.ndarray
     flags: np.ndarray
     common_time_s: np.ndarray
+    timeline_s: np.ndarray
+    """host receive time, or without host times its stand-in (fusion.clock.host_timeline_s):
+    the viewer's host_time timeline (s)."""
     calib: object = None
     heading_reopened_s: float = float("nan")  # common time at which this batch re-opened the heading (NaN: none)
     gyro_dps: np.ndarray | None = None  # the batch's gyro (the knee's hinge fit uses it)
@@ -158,6 +162,7 @@ class _Sensor:
         self.pending_reopen = False
         self.filt = OrientationFilter(ps.orientation)
         self.last_t = None
+        self.t0_device_s = None  # first device time (the host-time stand-in counts from it)
         self.clock = clock.ClockTracker(int(round(ps.clock_refit_s * fs_hz)), ps.clock_window_s)
         self.rej_s = 0.0
         self.lag_event = False
@@ -174,7 +179,13 @@ class _Sensor:
         dt[bad] = 1.0 / self.fs
         return dt
 
-    def _online_field(self, t, gyro, mag, lag, events):
+    def _event(self, kind, text, level, timeline, t, i) -> Event:
+        """An Event of this sensor at batch index ``i`` (its host timeline and device times)."""
+        if not len(t):
+            return Event(kind, text, level, self.sid)
+        return Event(kind, text, level, self.sid, float(timeline[i]), float(t[i]))
+
+    def _online_field(self, t, timeline, gyro, mag, lag, events):
         """Run the calibrator in fixed chunks of ``calib_chunk_s`` (counted in this sensor's samples,
         so the boundaries do not depend on the batches). Each chunk's field is corrected with the
         parameters at the end of the previous chunk once they have converged (the raw field
@@ -201,7 +212,8 @@ class _Sensor:
                     if self.cal_params is None:
                         reopen.append(k)
                         at = res.converged_at_s if res.converged_at_s is not None else float(t[k - 1])
-                        events.append(f"sensor {self.sid}: calibration converged at {at:.1f} s")
+                        events.append(self._event("calibration-converged", f"sensor {self.sid}: calibration "
+                                                  f"converged at {at:.1f} s (sensor clock)", INFO, timeline, t, k - 1))
                     self.cal_params = res
             i = k
         return out, reopen
@@ -212,10 +224,14 @@ class _Sensor:
         t = s["device_time_s"].astype(np.float64)
         gyro = s["gyro_dps"].astype(np.float64)
         mag_raw = s["mag_uT"].astype(np.float64)
-        mag = self._usable_field(mag_raw, events)
-        lag = self._latency(t, gyro, mag, events)
+        host = s["host_time_s"].astype(np.float64)
+        if self.t0_device_s is None and len(t):
+            self.t0_device_s = float(t[0])
+        timeline = clock.host_timeline_s(t, host, self.t0_device_s)
+        mag = self._usable_field(mag_raw, timeline, t, events)
+        lag = self._latency(t, timeline, gyro, mag, events)
         if self.cal is not None:
-            m_used, reopen = self._online_field(t, gyro, mag, lag, events)
+            m_used, reopen = self._online_field(t, timeline, gyro, mag, lag, events)
             # the snapshot taken at the last chunk boundary (a fresh result() every live batch
             # cost ~1.5 % CPU at 2 x 1 kHz); a fresh one before the first boundary
             res = self.last_res if self.last_res is not None else self.cal.result()
@@ -231,13 +247,12 @@ class _Sensor:
         q, bias, flags, reopened = self._filter(s["acc_g"], gyro, m_used, dt, delay_s, reopen)
         if len(t):
             self.last_t = float(t[-1])
-        self._disturbance_events(flags, dt, events)
-        host = s["host_time_s"].astype(np.float64)
+        self._disturbance_events(flags, dt, timeline, t, events)
         common = self.clock.common_time(t, host) if len(t) else np.zeros(0)
-        return SensorOutput(t, host, mag_raw, m_unit, q, bias, flags, common, res,
+        return SensorOutput(t, host, mag_raw, m_unit, q, bias, flags, common, timeline, res,
                             float(common[reopened[-1]]) if reopened else float("nan"), gyro)
 
-    def _usable_field(self, mag, events):
+    def _usable_field(self, mag, timeline, t, events):
         """A field sample at full scale has no direction: NaN (not used), with one event."""
         clipped = saturated(mag, _SATURATION_UT)
         if clipped.any():
@@ -245,17 +260,21 @@ class _Sensor:
             mag[clipped] = np.nan
             if not self.saturation_event:
                 self.saturation_event = True
-                events.append(f"sensor {self.sid}: magnetometer at its full scale ({_SATURATION_UT:.0f} uT): "
-                              "a magnet too close to the sensor; those field samples are not used")
+                events.append(self._event(
+                    "magnetometer-saturated", f"sensor {self.sid}: magnetometer at its full scale ({_SATURATION_UT:.0f} "
+                    "uT): a magnet too close to the sensor; those field samples are not used", WARN,
+                    timeline, t, int(np.argmax(clipped))))
         return mag
 
-    def _latency(self, t, gyro, mag, events):
+    def _latency(self, t, timeline, gyro, mag, events):
         """The magnetometer lag in force at each sample (-1: not seen yet), with one event once seen."""
         lag = self.latency.update(t, gyro, mag)
         if self.latency.seen and not self.lag_event:
             self.lag_event = True
-            events.append(f"sensor {self.sid}: magnetometer latency {self.latency.lag_samples:.1f} samples "
-                          f"({1e3 * self.latency.lag_samples / self.fs:.1f} ms) behind the gyro, learnt from the motion")
+            events.append(self._event(
+                "magnetometer-latency", f"sensor {self.sid}: magnetometer latency {self.latency.lag_samples:.1f} "
+                f"samples ({1e3 * self.latency.lag_samples / self.fs:.1f} ms) behind the gyro, learnt from the motion",
+                INFO, timeline, t, len(t) - 1))
         return lag
 
     def _filter(self, acc, gyro, m_used, dt, delay_s, reopen):
@@ -282,20 +301,30 @@ class _Sensor:
                 np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3)),
                 np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.uint8), reopened)
 
-    def _disturbance_events(self, flags, dt, events):
-        """One event once the field has been rejected for ``disturbance_event_s`` without a break."""
+    def _disturbance_events(self, flags, dt, timeline, t, events):
+        """One event once the field has been rejected for ``disturbance_event_s`` without a break:
+        a magnetic disturbance once the field is calibrated; before that, a rejection says only
+        that the raw field disagrees with the heading (after a turn, say), so it is named so."""
         disturbed = (flags & FLAG_MAG_DISTURBED) > 0
         if not disturbed.any():  # the usual batch: no rejected field sample
             self.rej_s = 0.0
             return
-        for f, d in zip(disturbed.tolist(), dt.tolist()):
+        for i, (f, d) in enumerate(zip(disturbed.tolist(), dt.tolist())):
             if f:
                 before = self.rej_s
                 self.rej_s += d
                 if before < self.ps.disturbance_event_s <= self.rej_s:
-                    events.append(f"sensor {self.sid}: magnetic disturbance, field rejected")
+                    events.append(self._rejection_event(timeline, t, i))
             else:
                 self.rej_s = 0.0
+
+    def _rejection_event(self, timeline, t, i) -> Event:
+        if self.cal is None or self.cal_params is not None:
+            return self._event("magnetic-disturbance", f"sensor {self.sid}: magnetic disturbance, field rejected",
+                               WARN, timeline, t, i)
+        return self._event("field-rejected-uncalibrated", f"sensor {self.sid}: raw field rejected for "
+                           f"{self.ps.disturbance_event_s:g} s before the calibration converged (it disagrees "
+                           "with the heading; not necessarily a disturbance)", INFO, timeline, t, i)
 
 
 class Processor:
@@ -399,7 +428,7 @@ class Processor:
         if th is None or sh is None or th not in self.sensors or sh not in self.sensors:
             return None
         if self._knee is None:
-            self._knee = KneeSchedule(self.sensors[th].fs, self.settings)
+            self._knee = KneeSchedule(self.sensors[th].fs, self.settings, th)
         for sid, lst in list(self._pending.items()):
             for o in lst:
                 if sid == th:

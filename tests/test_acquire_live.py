@@ -100,7 +100,7 @@ def test_reader_two_sensors_on_one_port_into_rings_and_log(tmp_path):
         got[sid].append(a)
     log.close()
     assert not r.is_alive()
-    assert [e["event"] for e in events] == ["connected", "device-info", "closed"]
+    assert [e.kind for e in events] == ["connected", "device-info", "closed"]
     for sid in (1, 2):
         a = np.concatenate(got[sid])
         assert a["seq"].tolist() == list(range(2000))
@@ -172,7 +172,7 @@ def test_unplug_is_reported_and_reopened_with_backoff(tmp_path):
     pty2.write(f2.tobytes())
     _wait(lambda: r.bytes_read == f1.size + f2.size, what="second bytes")
     r.stop()
-    names = [e["event"] for e in events]
+    names = [e.kind for e in events]
     assert names[:3] == ["connected", "disconnected", "reconnected"] and names[-1] == "closed"
     assert r.reconnects == 1 and r.open_failures >= 2
     assert dec.counters.samples == 1000 and dec.counters.gaps == 0
@@ -207,7 +207,7 @@ def _start_record(tmp_path, port, *extra):
 
 def _log_events(out):
     try:
-        return [e["event"] for e in read_session_log(out).events]
+        return [e.kind for e in read_session_log(out).events]
     except Exception:  # file not created yet
         return []
 
@@ -264,7 +264,7 @@ def test_record_then_export_matches_what_was_sent(tmp_path):
     assert "port 0 sensor 1: 3000 samples" in so and "port 0 sensor 2: 3000 samples" in so
     s = read_session_log(out)
     assert s.complete and s.note is None and s.end["sensors"]["0/1"]["gaps"] == 0
-    assert [e["event"] for e in s.events] == ["connected", "device-info", "closed"]
+    assert [e.kind for e in s.events] == ["connected", "device-info", "closed"]
     _check_export(tmp_path, out, {1: t1, 2: t2}, 6000)
 
 
@@ -296,7 +296,7 @@ def test_record_survives_a_disconnect_and_keeps_every_frame(tmp_path):
     assert "reconnects 1" in so
     s = read_session_log(out)
     assert s.complete
-    ev = [e["event"] for e in s.events]
+    ev = [e.kind for e in s.events]
     assert ev[:3] == ["connected", "disconnected", "reconnected"] and ev[-1] == "closed"
     assert s.end["ports"][0]["reconnects"] == 1 and s.end["ports"][0]["gaps"] == 0
     truth = {k: np.concatenate([ta[k], tb[k]]) for k in ta}
@@ -481,8 +481,8 @@ def test_simulate_record_export_against_the_truth(tmp_path):
         dev.stop()
     assert proc.returncode == 0, se
     s = read_session_log(out)
-    info = [e for e in s.events if e["event"] == "device-info"]
-    assert info and info[0]["sample_rate_hz"] == 100 and info[0]["firmware"] == "1.4.2"
+    info = [e for e in s.events if e.kind == "device-info"]
+    assert info and info[0].fields["sample_rate_hz"] == 100 and info[0].fields["firmware"] == "1.4.2"
     csv = tmp_path / "walk.csv"
     assert _export(out, csv) == 0
     got = read_samples_csv(str(csv))

@@ -27,8 +27,8 @@ def test_round_trip(tmp_path):
     assert s.chunks == chunks
     assert s.header["ports"] == ["/dev/ttyA", "/dev/ttyB"] and s.header["format_version"] == 1
     assert s.header["baudrate"] == 921600 and s.header["start_time_utc"].endswith("+00:00")
-    assert [e["event"] for e in s.events] == ["connected", "device-info"]
-    assert s.events[1]["port_index"] == 1 and s.events[1]["host_time_s"] == 0.6
+    assert [e.kind for e in s.events] == ["connected", "device-info"]
+    assert s.events[1].port_index == 1 and s.events[1].time_s == 0.6
     assert s.end == {"duration_s": 1.0}
 
 

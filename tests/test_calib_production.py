@@ -190,5 +190,5 @@ def test_saturating_magnet_is_detected_reported_and_not_used(jig):
     s["acc_g"] = (0.0, 0.0, 1.0)
     s["host_time_s"] = np.nan
     out = Processor(fs_hz=jig.fs_hz).update(s)
-    assert sum("full scale" in e for e in out.events) == 1
+    assert sum(e.kind == "magnetometer-saturated" and "full scale" in e.text for e in out.events) == 1
     assert np.isfinite(out.sensors[4].q_world_sensor).all()

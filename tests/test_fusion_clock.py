@@ -51,3 +51,18 @@ def test_window_minima_one_window_shortcut_matches_the_sort(seed):
         want = (w[order][first], dd[order][first], lag[order][first])
         for g, x in zip(got, want):
             assert np.array_equal(g, x)
+
+
+def test_host_timeline_fills_only_missing_host_times():
+    from fusion.clock import host_timeline_s, recording_timeline_s
+    from acquire.samples import SAMPLE_DTYPE
+
+    dev = np.array([10.0, 10.01, 10.02, 10.03])
+    host = np.array([np.nan, 5.2, np.nan, 5.4])
+    assert np.array_equal(host_timeline_s(dev, host, 10.0), [0.0, 5.2, dev[2] - 10.0, 5.4])
+    s = np.zeros(6, SAMPLE_DTYPE)
+    s["sensor_id"] = [1, 2, 1, 2, 1, 2]
+    s["device_time_s"] = [3.0, 7.0, 3.5, 7.5, 4.0, 8.0]
+    s["host_time_s"] = np.nan
+    s["host_time_s"][5] = 100.0
+    assert np.array_equal(recording_timeline_s(s), [0.0, 0.0, 0.5, 0.5, 1.0, 100.0])

@@ -84,6 +84,32 @@ def test_replay_of_a_bin_dump_uses_device_time(tmp_path):
     assert np.allclose(host - host[0], dev - dev[0], atol=1e-6)
 
 
+@pytest.mark.parametrize("kind", ["log", "bin"])
+def test_knee_and_events_sit_on_the_thigh_samples_timeline(session_log, tmp_path, kind):
+    """One time model: each knee row is stamped with its thigh sample's own host-timeline time
+    (host receive time, or the stand-in without host times), and the Processor's events carry
+    both the host timeline and the sensor's device time."""
+    path = session_log
+    if kind == "bin":
+        path = str(tmp_path / "walk.bin")
+        with open(path, "wb") as f:
+            f.write(_sim_stream(20.0).data)
+    _replay(path, tmp_path / "k.rrd")
+    d = read_rrd(str(tmp_path / "k.rrd"))
+    thigh = d[E.norm(1)]["Scalars:scalars"]
+    knee = d[E.KNEE]["Scalars:scalars"]
+    assert knee.rows() > 0
+    th_host, th_dev = thigh.time(E.HOST_TIME), thigh.time(E.device_time(1))
+    k_host, k_dev = knee.time(E.HOST_TIME), knee.time(E.device_time(1))
+    j = np.searchsorted(th_dev, k_dev)
+    assert np.array_equal(th_dev[j], k_dev) and np.array_equal(th_host[j], k_host)
+    ev = d[E.EVENTS]["TextLog:text"]
+    texts = list(ev.flat())
+    assert any(x.startswith("knee: standing pose found") and "(thigh clock)" in x for x in texts)
+    dev_t = ev.time(E.device_time(1))
+    assert np.isfinite(dev_t).sum() >= 2  # the Processor's events (the reader's have host times only)
+
+
 def test_cli_errors_are_one_line(tmp_path):
     exe = [sys.executable, "-m", "viz.cli"]
     r = subprocess.run(exe + ["replay", str(tmp_path / "missing.log"), "--save", str(tmp_path / "x.rrd")],

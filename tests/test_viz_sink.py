@@ -97,9 +97,3 @@ def test_default_sink_follows_the_display(monkeypatch):
     assert choose_sink("y.rrd", False, None, "x.rrd").target == "y.rrd"
 
 
-@settings(max_examples=200, deadline=None)
-@given(x=st.lists(st.floats(-1e9, 1e9, allow_nan=False), min_size=1, max_size=80))
-def test_sink_median_is_numpys(x):
-    from viz.rerun_sink import _median
-
-    assert _median(np.array(x)) == float(np.median(np.array(x)))

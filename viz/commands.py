@@ -285,7 +285,9 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
     from acquire.importers import detect_kind
 
     from .blueprint import build_blueprint
-    from .pipeline import PipelineSettings, Step, data_time_s, replay
+    from fusion.clock import recording_timeline_s
+
+    from .pipeline import PipelineSettings, Step, replay
     from .progress import Progress
     from .recording import close_recording, open_recording
     from .rerun_sink import RerunSink, SinkSettings
@@ -297,7 +299,7 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
     loaded = load(path)
     loaded.print_notes(path)
     ids = sorted(int(s) for s in np.unique(loaded.samples["sensor_id"])) if loaded.samples.shape[0] else [1]
-    t = data_time_s(loaded.samples)
+    t = recording_timeline_s(loaded.samples)
     total = float(t.max() - t.min()) if t.shape[0] else 0.0
     processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.device_info))
     rec = open_recording(choice, build_blueprint(ids, knee=thigh is not None), recording_id=recording_id)

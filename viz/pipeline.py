@@ -25,6 +25,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from acquire.events import WARN, Event
+from fusion.clock import recording_timeline_s
+
 from .health import LatencyStats, LiveHealth, SampleHealth
 
 
@@ -210,7 +213,7 @@ class LivePipeline:
                 ev = self._events.get_nowait()
             except queue.Empty:
                 return
-            self.sink.log_event(_event_text(ev, self.ports), host_time_s=ev.get("host_time_s"))
+            self.sink.log_event(ev)
 
     def _rates_from_device_info(self) -> None:
         # A Processor created without rates learns each sensor's from its device-info frame,
@@ -333,18 +336,6 @@ class _shutdown_signals_ignored:
         return False
 
 
-def _event_text(ev: dict, ports: list[str]) -> str:
-    name = ev.get("event", "event")
-    p = ev.get("port") or (ports[ev["port_index"]] if ev.get("port_index") is not None and ev["port_index"] < len(ports) else "?")
-    if name == "device-info":
-        return f"sensor {ev.get('sensor_id')}: device info {ev.get('sample_rate_hz')} Hz, firmware {ev.get('firmware')}"
-    if name == "disconnected":
-        return f"port {p}: disconnected ({ev.get('error')})"
-    if name == "reconnected":
-        return f"port {p}: reconnected (down {ev.get('down_s')} s)"
-    return f"port {p}: {name}"
-
-
 # --- replay ----------------------------------------------------------------------------------
 @dataclass
 class ReplaySummary:
@@ -361,20 +352,6 @@ class ReplaySummary:
     @property
     def speed_factor(self) -> float:
         return self.data_duration_s / self.wall_s if self.wall_s > 0 else math.inf
-
-
-def data_time_s(samples: np.ndarray) -> np.ndarray:
-    """The replay clock of each sample: host_time_s, or (without host times) each sensor's device
-    time minus its first device time. The sink uses the same stand-in for the host_time timeline."""
-    t = samples["host_time_s"].astype(np.float64, copy=True)
-    bad = ~np.isfinite(t)
-    if bad.any():
-        sid = samples["sensor_id"]
-        for s in np.unique(sid[bad]).tolist():
-            m = bad & (sid == s)
-            dev = samples["device_time_s"][sid == s]
-            t[m] = samples["device_time_s"][m] - dev[0]
-    return t
 
 
 def batch_slices(t_s: np.ndarray, batch_s: float) -> tuple[np.ndarray, list[tuple[float, np.ndarray]]]:
@@ -403,11 +380,10 @@ def replay(source, step: Step, speed: float | None = None, settings: PipelineSet
     rec = load(source) if isinstance(source, (str, bytes, os.PathLike)) else source
     path = rec.meta.file or str(source)
     samples = rec.samples
-    t = data_time_s(samples)
+    t = recording_timeline_s(samples)
     batch_s = settings.replay_batch_max_s if speed is None else settings.replay_batch_s
     _, batches = batch_slices(t, batch_s)
-    events = sorted(rec.meta.events, key=lambda e: e.get("host_time_s", 0.0) or 0.0)
-    ports = list(rec.meta.ports)
+    events = sorted(rec.meta.events, key=lambda e: 0.0 if math.isnan(e.time_s) else e.time_s)
     health = SampleHealth()
     sink = step.sink
     summary = ReplaySummary(input_path=path, kind=rec.kind, samples=int(samples.shape[0]))
@@ -421,8 +397,8 @@ def replay(source, step: Step, speed: float | None = None, settings: PipelineSet
             delay = (end_s - t_first) / speed - (time.monotonic() - wall0)
             if delay > 0:
                 time.sleep(delay)
-        while ev_i < len(events) and (events[ev_i].get("host_time_s") or 0.0) < end_s:
-            sink.log_event(_event_text(events[ev_i], ports), host_time_s=events[ev_i].get("host_time_s"))
+        while ev_i < len(events) and not events[ev_i].time_s >= end_s:
+            sink.log_event(events[ev_i])
             ev_i += 1
         batch = samples[idx]
         step.run(batch)
@@ -432,12 +408,12 @@ def replay(source, step: Step, speed: float | None = None, settings: PipelineSet
         if progress is not None:
             progress.update(end_s - t_first)
     for ev in events[ev_i:]:
-        sink.log_event(_event_text(ev, ports), host_time_s=ev.get("host_time_s"))
+        sink.log_event(ev)
     step.finish()
     c = rec.counters or {}
     if c.get("crc_fail") or c.get("gaps") or c.get("bytes_skipped"):
-        sink.log_event(f"input: {c.get('crc_fail', 0)} CRC failure(s), {c.get('gaps', 0)} frame(s) lost, "
-                       f"{c.get('bytes_skipped', 0)} byte(s) skipped", level="WARN")
+        sink.log_event(Event("input-integrity", f"input: {c.get('crc_fail', 0)} CRC failure(s), "
+                             f"{c.get('gaps', 0)} frame(s) lost, {c.get('bytes_skipped', 0)} byte(s) skipped", WARN))
     sink.close()
     summary.batches = step.batches
     summary.converged = dict(step.converged)

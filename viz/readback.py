@@ -34,7 +34,7 @@ class Column:
         return np.concatenate(self.values) if self.values else np.zeros(0)
 
     def time(self, timeline: str) -> np.ndarray:
-        """Time of each row (s)."""
+        """Time of each row (s; NaN for a row not on that timeline)."""
         return np.concatenate(self.times[timeline]) if self.times.get(timeline) else np.zeros(0)
 
     def instance_time(self, timeline: str) -> np.ndarray:
@@ -73,11 +73,16 @@ def read_rrd(path: str) -> dict[str, dict[str, Column]]:
             arch = md.get(b"rerun:archetype", b"").decode()
             col = out.setdefault(ent, {}).setdefault(comp, Column(arch, comp, static=chunk.is_static))
             counts, vals = _flatten(rb.column(f.name))
+            before = int(sum(len(x) for x in col.lengths))  # rows of earlier chunks
             col.lengths.append(counts)
             col.values.append(vals)
             for t in timelines:
                 ns = rb.column(t).cast(pa.int64()).to_numpy(zero_copy_only=False)
-                col.times.setdefault(t, []).append(ns.astype(np.float64) * 1e-9)
+                # a timeline first seen in this chunk: NaN for the earlier chunks' rows
+                col.times.setdefault(t, [np.full(before, np.nan)] if before else []).append(ns.astype(np.float64) * 1e-9)
+            for t, parts in col.times.items():  # a timeline this chunk's rows are not on: NaN
+                if t not in timelines:
+                    parts.append(np.full(len(counts), np.nan))
     return out
 
 

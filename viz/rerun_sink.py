@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import rerun as rr
 
+from acquire.events import Event
 from calib import apply_calibration
 
 from . import entities as E
@@ -92,17 +93,6 @@ class _Decimator:
         return keep
 
 
-def _median(x: np.ndarray) -> float:
-    """np.median of a 1-D array, in one partition call (np.median's generic path costs ~100 us per
-    live batch)."""
-    n = x.shape[0]
-    h = n // 2
-    if n % 2:
-        return float(np.partition(x, h)[h])
-    p = np.partition(x, (h - 1, h))
-    return float((p[h - 1] + p[h]) / 2)
-
-
 class _SensorState:
     def __init__(self, settings: SinkSettings) -> None:
         self.points = _Decimator(settings.max_points_hz)
@@ -110,8 +100,6 @@ class _SensorState:
         # the flush (one pass over a second of samples instead of ~35 numpy calls per batch)
         self.pending: list[tuple[np.ndarray, ...]] = []
         self.outlines: tuple | None = None  # (calibration result, its plane outlines)
-        self.t0_device_s = math.nan  # first device time (host-time stand-in for inputs without host times)
-        self.host_minus_device_s = math.nan  # latest median host - device time (s)
         self.last_device_s = math.nan
         self.next_slow_s = -math.inf
 
@@ -208,21 +196,10 @@ class RerunSink:
             self._log_sensor(int(sid), out.sensors[sid])
         knee = getattr(out, "knee", None)
         if knee is not None and len(knee.time_s):
-            self._log_knee(np.asarray(knee.time_s, dtype=np.float64), np.asarray(knee.knee_deg, dtype=np.float64))
-        for text in getattr(out, "events", None) or []:
-            self.log_event(str(text))
+            self._log_knee(knee)
+        for ev in getattr(out, "events", None) or []:
+            self.log_event(ev)
         self.flush()
-
-    def _host_times(self, st: _SensorState, device_s: np.ndarray, host_s: np.ndarray) -> np.ndarray:
-        if math.isnan(st.t0_device_s):
-            st.t0_device_s = float(device_s[0])
-        host = np.asarray(host_s, dtype=np.float64)
-        bad = ~np.isfinite(host)
-        if bad.any():
-            host = host.copy()
-            host[bad] = device_s[bad] - st.t0_device_s
-        st.host_minus_device_s = _median(host - device_s)
-        return host
 
     def _stamp(self, t_host: float, sid: int | None = None, t_dev: float | None = None) -> None:
         """Set the stream's time for the rr.log rows that follow (only the processing thread logs)."""
@@ -237,7 +214,7 @@ class RerunSink:
         st = self._sensor(sid)
         if n == 0:
             return
-        t_host = self._host_times(st, t_dev, so.host_time_s)
+        t_host = np.asarray(so.timeline_s, dtype=np.float64)
         self.host_time_s = float(t_host[-1]) if math.isnan(self.host_time_s) else max(self.host_time_s, float(t_host[-1]))
         st.last_device_s = float(t_dev[-1])
         M = np.asarray(so.mag_raw_uT, dtype=np.float64)
@@ -340,30 +317,28 @@ class RerunSink:
             else:
                 self.rec.log(ent, rr.Scalars(v[0]))
 
-    def _log_knee(self, t_s: np.ndarray, knee_deg: np.ndarray) -> None:
+    def _log_knee(self, knee) -> None:
+        """The knee at its thigh samples: on the host timeline and the thigh's device clock."""
+        t_s = np.asarray(knee.time_s, dtype=np.float64)
         keep = self._knee.mask(t_s)
         if not keep.any():
             return
-        times = {}
-        st = self._sensors.get(self.thigh_id) if self.thigh_id is not None else None
-        if st is not None and not math.isnan(st.host_minus_device_s):
-            times[E.HOST_TIME] = t_s[keep] + st.host_minus_device_s
+        times = {E.HOST_TIME: np.asarray(knee.timeline_s, dtype=np.float64)[keep]}
+        if self.thigh_id is not None:
             times[E.device_time(self.thigh_id)] = t_s[keep]
-        else:
-            times[E.HOST_TIME] = t_s[keep]
-        self._add(("knee", tuple(times)), times, [(E.KNEE, SCALARS, knee_deg[keep])])
+        deg = np.asarray(knee.knee_deg, dtype=np.float64)[keep]
+        self._add(("knee", tuple(times)), times, [(E.KNEE, SCALARS, deg)])
 
     # -- events and health ------------------------------------------------------------------
-    def log_event(self, text: str, level: str = "INFO", host_time_s: float | None = None) -> None:
-        """One line in /events at ``host_time_s`` (default: the latest host time seen)."""
-        t = self.host_time_s if host_time_s is None else host_time_s
-        t = 0.0 if t is None or math.isnan(t) else float(t)
-        lvl = level
-        low = text.lower()
-        if level == "INFO" and ("disconnect" in low or "rejected" in low or "lost" in low or "overrun" in low):
-            lvl = "WARN"
-        self.rec.send_columns(E.EVENTS, indexes=[rr.TimeColumn(E.HOST_TIME, duration=[t])],
-                              columns=rr.TextLog.columns(text=[text], level=[lvl]))
+    def log_event(self, ev: Event) -> None:
+        """One line in /events at the event's host-timeline time (unknown: the latest host time
+        seen), and on its sensor's device timeline where it has a device time."""
+        t = self.host_time_s if math.isnan(ev.time_s) else ev.time_s
+        t = 0.0 if math.isnan(t) else float(t)
+        indexes = [rr.TimeColumn(E.HOST_TIME, duration=[t])]
+        if ev.sensor_id is not None and not math.isnan(ev.device_time_s):
+            indexes.append(rr.TimeColumn(E.device_time(ev.sensor_id), duration=[ev.device_time_s]))
+        self.rec.send_columns(E.EVENTS, indexes=indexes, columns=rr.TextLog.columns(text=[ev.text], level=[ev.level]))
 
     def health_due(self, host_time_s: float) -> bool:
         """True when a health row should be logged at ``host_time_s`` (every slow_period_s)."""

@@ -49,15 +49,12 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     _check_record_args(args)
     t0 = time.monotonic()
-    decoders = [FrameDecoder() for _ in args.port]
-    protocols = [DecodingProtocol(d, None, None, port_index=i) for i, d in enumerate(decoders)]
-    readers = [
-        ReaderThread(url, proto, ReaderSettings(baudrate=args.baud, wait_for_port=args.wait), t0_monotonic_s=t0)
-        for url, proto in zip(args.port, protocols)
-    ]
-    writer = _open_ports_then_log(args, readers, t0)
-    for proto in protocols:
-        proto.log_writer = writer
+    settings = ReaderSettings(baudrate=args.baud, wait_for_port=args.wait)
+    decoders = [FrameDecoder() for _ in args.port]  # before the log exists: loading the decoder takes ~0.3 s
+    ports, writer = _open_ports_then_log(args, settings, t0)
+    readers = [ReaderThread(url, DecodingProtocol(d, None, writer, port_index=i), settings, t0_monotonic_s=t0,
+                            port=port)
+               for i, (url, d, port) in enumerate(zip(args.port, decoders, ports))]
     status = StatusLine(decoders, readers, stream=sys.stderr, t0_monotonic_s=t0)
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     interrupted = False
@@ -103,25 +100,28 @@ def _check_record_args(args: argparse.Namespace) -> None:
         raise UserError(f"directory {out_dir} does not exist (create it first)")
 
 
-def _open_ports_then_log(args: argparse.Namespace, readers, t0: float):
-    """Open the ports first (a missing port leaves no file behind), then create the session log."""
+def _open_ports_then_log(args: argparse.Namespace, settings, t0: float):
+    """Open the ports first (a missing port leaves no file behind), then create the session log.
+    Returns (the open ports, None for one still missing under --wait; the log writer)."""
+    from .reader import open_port
     from .sessionlog import SessionLogWriter
 
-    opened = []
+    ports = []
     try:
-        for r in readers:
+        for url in args.port:
             try:
-                r.open()
-                opened.append(r)
+                ports.append(open_port(url, settings.baudrate, settings.read_timeout_s))
             except UserError as e:
                 if not args.wait:
                     raise
+                ports.append(None)
                 sys.stderr.write(f"gyromag: {e}; waiting for it (Ctrl-C to stop)\n")
-        return SessionLogWriter(args.out, list(args.port), t0_monotonic_s=t0, overwrite=args.overwrite,
-                                extra_header={"baudrate": args.baud})
+        return ports, SessionLogWriter(args.out, list(args.port), t0_monotonic_s=t0, overwrite=args.overwrite,
+                                       extra_header={"baudrate": args.baud})
     except BaseException:
-        for r in opened:
-            r._close()
+        for p in ports:
+            if p is not None:
+                p.close()
         raise
 
 

@@ -105,9 +105,11 @@ class ReaderThread(threading.Thread):
     """
 
     def __init__(self, url: str, protocol: Protocol, settings: ReaderSettings | None = None,
-                 t0_monotonic_s: float | None = None) -> None:
+                 t0_monotonic_s: float | None = None, port: serial.SerialBase | None = None) -> None:
         """url: anything ``serial.serial_for_url`` accepts. t0_monotonic_s: session start on the
-        time.monotonic() clock; chunk times are relative to it."""
+        time.monotonic() clock; chunk times are relative to it. port: ``url`` already opened
+        (``open_port``), as pyserial's ReaderThread takes an open serial instance; None: opened
+        by ``open()`` / ``start()``."""
         super().__init__(name=f"gyromag-reader[{url}]", daemon=True)
         self.url = url
         self.protocol = protocol
@@ -121,7 +123,7 @@ class ReaderThread(threading.Thread):
         self.wait_for_port = st.wait_for_port
         self.max_chunk_bytes = int(st.max_chunk_bytes)
         self.coalesce_s = float(st.coalesce_s)
-        self.serial: serial.SerialBase | None = None
+        self.serial: serial.SerialBase | None = port
         self._stop_event = threading.Event()
         self.reconnects = 0
         self.open_failures = 0

@@ -102,12 +102,9 @@ def mean_quat(q: np.ndarray) -> np.ndarray:
     return m / np.linalg.norm(m)
 
 
-def flexion_deg(q_rel: np.ndarray, q_rel0: np.ndarray, j1: np.ndarray | None) -> np.ndarray:
-    """Knee flexion (deg) about j1 (thigh frame), or the provisional total angle when j1 is None.
-    q_rel0 (4,) or (n,4); j1 (3,) or (n,3)."""
+def flexion_deg(q_rel: np.ndarray, q_rel0: np.ndarray, j1: np.ndarray) -> np.ndarray:
+    """Knee flexion (deg) about j1 (thigh frame). q_rel0 (4,) or (n,4); j1 (3,) or (n,3)."""
     d = quat.mul(q_rel, quat.conj(q_rel0))
-    if j1 is None:
-        return np.degrees(quat.angle_rad(d))
     j1 = np.broadcast_to(np.asarray(j1, dtype=np.float64), d[:, 1:].shape)
     a = 2.0 * np.arctan2(np.sum(d[:, 1:] * j1, 1), d[:, 0])
     a = (a + np.pi) % (2 * np.pi) - np.pi

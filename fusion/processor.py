@@ -18,8 +18,7 @@ they were split into batches. What makes that so:
 
 Knee before the axis is known: NaN (no estimate) until ``axis_min_motion_s`` of gait has
 accumulated and the first axis fit succeeded; from then on the signed flexion about the estimated
-axis. (A provisional total angle was tried: a heading re-opened by the calibration between the
-standing pose and the first fit makes it meaningless, so none is given.) The zero (standing pose) is the mean
+axis. The zero (standing pose) is the mean
 relative orientation over the first ``zero_rest_s`` in which both sensors are still; until that is
 seen, the first knee sample is the provisional zero.
 """

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .decoder import decode_bytes
-from .errors import UserError
+from .errors import UserError, read_input
 from .samples import SAMPLE_DTYPE
 from .sessionlog import MAGIC, is_session_log, read_session_log
 from .vendor_csv import looks_like_vendor_csv, read_vendor_csv
@@ -73,15 +73,7 @@ class Recording:
 
 def detect_kind(path: str) -> str:
     """"session-log", "bin" or "vendor-csv" from the content, then the extension; UserError if neither."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(1 << 16)
-    except FileNotFoundError:
-        raise UserError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise UserError(f"{path} is a directory; give a session log, .bin or vendor CSV file") from None
-    except OSError as e:
-        raise UserError(f"cannot read {path}: {e.strerror}") from None
+    head = read_input(path, 1 << 16)
     if not head:
         raise UserError(f"{path} is empty: nothing to import")
     if is_session_log(head[: len(MAGIC)]):

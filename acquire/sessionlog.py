@@ -21,7 +21,7 @@ import time
 import zlib
 from dataclasses import dataclass, field
 
-from .errors import UserError
+from .errors import UserError, read_input
 from .events import Event, from_log
 
 MAGIC = b"\x89GYROMAG-LOG\r\n\x1a\n"  # PNG-style: catches text-mode mangling and non-log files
@@ -233,16 +233,7 @@ def read_session_log(path: str | os.PathLike) -> Session:
     Raises UserError (one line) if the file is missing, empty or not a session log.
     """
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except FileNotFoundError:
-        raise UserError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise UserError(f"{path} is a directory, not a session log") from None
-    except OSError as e:
-        raise UserError(f"cannot read {path}: {e.strerror}") from None
-    return parse_session_log(data, name=path)
+    return parse_session_log(read_input(path, what="a session log"), name=path)
 
 
 def parse_session_log(data: bytes, name: str = "<bytes>") -> Session:

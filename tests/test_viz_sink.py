@@ -4,8 +4,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import rerun as rr
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from acquire.errors import UserError
 from viz import geometry as geo

@@ -129,6 +129,9 @@ def state_dtype(n: int, n_normal: int, n_cells: int) -> np.dtype:
         # excitation awareness and coverage
         ("t_param_s", f8), ("cell_s", f8, n_cells), ("seen", f8, n_cells),
         # gating, residuals and counters
+        # the last field update's innovation y = M - h [uT] and its covariance S = H P H' + R [uT^2],
+        # and y' S^-1 y (unitless; gated at gate_chi2), kept for diagnostics as filterpy keeps y and S
+        ("last_innovation_uT", f8, 3), ("last_innovation_cov_uT2", f8, (3, 3)),
         ("last_nis", f8), ("was_rejected", np.bool_), ("rejected_run_s", f8),
         ("r2_sum", f8), ("r2_n", i8), ("ema_r2", f8),
         ("n_samples", i8), ("n_rejected", i8), ("n_episodes", i8), ("n_recoveries", i8),
@@ -713,6 +716,8 @@ def _gate(st, c, H, y, R_mag, dt):
     for r in range(3):
         for c2 in range(3):
             nis += y[r] * Si[r, c2] * y[c2]
+    st.last_innovation_uT[:] = y
+    st.last_innovation_cov_uT2[:, :] = S
     st.last_nis = nis
     if nis > c.gate_chi2:
         st.n_rejected += 1

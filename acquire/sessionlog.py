@@ -15,6 +15,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+import re
 import struct
 import threading
 import time
@@ -182,6 +183,7 @@ class Session:
     events: list[dict] = field(default_factory=list)
     complete: bool = False  #: True if the END record was found (clean close)
     note: str | None = None  #: what was cut or skipped, if anything
+    bytes_skipped: int = 0  #: bytes of corrupt stretches skipped to reach the next valid record
     end: dict | None = None  #: payload of the END record
     size_bytes: int = 0
 
@@ -214,16 +216,36 @@ def _parse_at(buf: memoryview, pos: int) -> tuple[int, int, float, bytes] | str 
     return rtype, port, t, bytes(buf[pos + _REC.size:pos + _REC.size + length])
 
 
+# Where a record can start: a known type, any port, then a length of at most MAX_PAYLOAD (u32 LE:
+# top byte 0, next at most 0x10). A C-speed prefilter; _parse_at checks each candidate's CRC.
+_CANDIDATE = re.compile(rb"[\x00-\x03].{3}[\x00-\x10]\x00", re.DOTALL)
+
+
+_NONZERO = re.compile(rb"[^\x00]")
+
+
 def _resync(buf: memoryview, pos: int) -> int | None:
     """Next position after pos holding a CRC-valid record (None if none): skips a corrupt stretch."""
     L = len(buf)
     p = pos + 1
     while p + REC_OVERHEAD <= L:
-        r = _parse_at(buf, p)
-        if isinstance(r, tuple):
+        m = _CANDIDATE.search(buf, p)
+        if m is None:
+            return None
+        p = m.start()
+        if isinstance(_parse_at(buf, p), tuple):
             return p
-        p += 1
+        p = _after_zeros(buf, p + 1)
     return None
+
+
+def _after_zeros(buf: memoryview, p: int) -> int:
+    """The first position at or after p where a record can start, past a run of zero bytes
+    (zero-filled blocks after a crash): an all-zero record is never valid (its CRC is not 0)."""
+    if buf[p:p + REC_OVERHEAD] != bytes(REC_OVERHEAD):
+        return p
+    m = _NONZERO.search(buf, p)
+    return len(buf) if m is None else max(p, m.start() - REC_OVERHEAD + 1)
 
 
 def read_session_log(path: str | os.PathLike) -> Session:
@@ -260,21 +282,15 @@ def parse_session_log(data: bytes, name: str = "<bytes>") -> Session:
     first = True
     while pos < L:
         r = _parse_at(buf, pos)
-        if r == "short":
-            need = "at least %d" % REC_OVERHEAD
-            if L - pos >= _REC.size:
-                need = str(REC_OVERHEAD + _REC.unpack_from(buf, pos)[2])
-            what = "header record" if first else "last record"
-            notes.append(f"cut at byte {L}: {what} incomplete ({L - pos} of {need} bytes)")
-            break
-        if r is None:
+        if not isinstance(r, tuple):  # corrupt, or cut by the end of the file: is there a valid record after it?
             nxt = _resync(buf, pos)
             if nxt is None:
-                notes.append(f"bytes {pos}..{L} are not valid records (corrupt or cut); ignored")
+                notes.append(_cut_note(buf, pos, first) if r == "short" else
+                             f"bytes {pos}..{L} are not valid records (corrupt or cut); ignored")
                 break
-            notes.append(f"bytes {pos}..{nxt} corrupt; skipped")
+            notes.append(f"bytes {pos}..{nxt} corrupt; skipped ({nxt - pos} bytes skipped)")
+            sess.bytes_skipped += nxt - pos
             pos = nxt
-            first = False
             continue
         rtype, port, t, payload = r
         pos += REC_OVERHEAD + len(payload)
@@ -294,6 +310,16 @@ def parse_session_log(data: bytes, name: str = "<bytes>") -> Session:
         notes.append(f"no end record: recording was not closed cleanly (file ends at byte {L} on a record boundary)")
     sess.note = "; ".join(notes) if notes else None
     return sess
+
+
+def _cut_note(buf: memoryview, pos: int, first: bool) -> str:
+    """The note for a last record cut by the end of the file at ``pos``."""
+    L = len(buf)
+    need = "at least %d" % REC_OVERHEAD
+    if L - pos >= _REC.size:
+        need = str(REC_OVERHEAD + _REC.unpack_from(buf, pos)[2])
+    what = "header record" if first else "last record"
+    return f"cut at byte {L}: {what} incomplete ({L - pos} of {need} bytes)"
 
 
 def _header(payload: bytes, notes: list[str], name: str) -> dict:

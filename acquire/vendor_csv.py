@@ -74,7 +74,38 @@ def load_column_map(spec: dict | str | os.PathLike | None) -> dict:
     if unknown:
         raise UserError(f"unknown column map key(s) {', '.join(unknown)}; known: {', '.join(DEFAULT_COLUMN_MAP)}")
     cm.update(spec)
+    problem = _column_map_problem(cm)
+    if problem:
+        where = f"column map {os.fspath(spec)}" if not isinstance(spec, dict) else "column map"
+        raise UserError(f"{where}: {problem}")
     return cm
+
+
+_NAME_KEYS = ["seq"] + _VALUE_KEYS
+
+
+def _column_map_problem(cm: dict) -> str | None:
+    """What is wrong with a column map's values (None if nothing): one short phrase."""
+    def number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+    sid = cm["sensor_id"]
+    if not (isinstance(sid, int) and not isinstance(sid, bool) and 0 <= sid <= 255):
+        return f"sensor_id must be an integer 0..255 (got {sid!r})"
+    for k in ("acc_sign", "gyro_sign", "mag_sign"):
+        if not (number(cm[k]) and cm[k] in (-1, 1)):
+            return f"{k} must be 1 or -1 (got {cm[k]!r})"
+    fs = cm["fs_hz"]
+    if fs is not None and not (number(fs) and 0 < fs < float("inf")):
+        return f"fs_hz must be a number > 0 or null (got {fs!r})"
+    if not isinstance(cm["encoding"], str):
+        return f"encoding must be a text codec name (got {cm['encoding']!r})"
+    if not isinstance(cm["zero_is_missing"], bool):
+        return f"zero_is_missing must be true or false (got {cm['zero_is_missing']!r})"
+    for k in _NAME_KEYS:
+        if not (isinstance(cm[k], str) or cm[k] is None and k.startswith("mag_")):
+            return f"{k} must be a column name (got {cm[k]!r})"
+    return None
 
 
 def looks_like_vendor_csv(head: bytes, encoding: str = "cp932") -> bool:

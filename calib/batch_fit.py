@@ -83,10 +83,21 @@ def _check(mag_uT: np.ndarray, need: int = 20) -> np.ndarray:
     return M
 
 
+#: The smallest |m| scatter (unitless) a fit's covariance assumes: about the noise of a real
+#: magnetometer (0.05 uT at a 50 uT field). A fit to fewer or noise-free samples would otherwise
+#: report a zero uncertainty.
+RESIDUAL_FLOOR = 1e-3
+
+
 def _cov_from_jac(r: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """Parameter covariance s2 (J'J)^-1; one-line error if the data leave a parameter undetermined."""
     dof = max(len(r) - J.shape[1], 1)
-    s2 = float(r @ r) / dof
-    return np.linalg.pinv(J.T @ J) * s2
+    s2 = max(float(r @ r) / dof, RESIDUAL_FLOOR ** 2)
+    JtJ = J.T @ J
+    if not np.linalg.cond(JtJ) < 1e12:
+        raise UserError("the magnetometer data do not determine every calibration parameter; "
+                        "rotate the sensor about all three axes")
+    return np.linalg.inv(JtJ) * s2
 
 
 def fit_ellipsoid_aligned(mag_uT: np.ndarray, t_s=None) -> CalibrationResult:

@@ -7,7 +7,7 @@ geomagnetic direction in the sensor frame. The corrected unit field is
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -88,13 +88,45 @@ def no_correction(mag_uT: np.ndarray | None = None, **kw) -> CalibrationResult:
     return from_diag(np.full(3, g), np.zeros(3), **kw)
 
 
+#: A correction matrix whose condition number exceeds this is singular for our purposes: it would
+#: scale one field direction by a million relative to another (real soft iron is below ~2).
+MAX_CONDITION = 1e6
+
+
+def problem(res: CalibrationResult) -> str | None:
+    """Why ``res`` cannot be applied or stored (None if it can): wrong shapes, non-finite values,
+    a singular or degenerate matrix, a non-positive variance in ``cov``."""
+    shapes = {"gain": (3,), "offset": (3,), "matrix": (3, 3)}
+    for name, shape in shapes.items():
+        v = np.asarray(getattr(res, name))
+        if v.shape != shape:
+            return f"{name} must be {'x'.join(map(str, shape))} (got {'x'.join(map(str, v.shape)) or 'a scalar'})"
+        if not np.all(np.isfinite(v)):
+            return f"{name} has non-finite values (NaN or infinity)"
+    if np.any(np.asarray(res.gain) == 0):
+        return "gain has a zero entry"
+    if not np.linalg.cond(np.asarray(res.matrix)) < MAX_CONDITION:
+        return "matrix is singular (or nearly: condition number above 1e6)"
+    if res.cov is not None:
+        c = np.asarray(res.cov)
+        if c.ndim != 2 or c.shape[0] != c.shape[1] or not np.all(np.isfinite(c)):
+            return "cov must be a finite square matrix"
+        if not np.all(np.diag(c) > 0):
+            return "cov has a zero or negative variance (an uncertainty is never zero)"
+    return None
+
+
 def safe_to_apply(res: CalibrationResult, mag_uT: np.ndarray, prior: CalibrationResult | None = None) -> CalibrationResult:
     """What a calibration file may hold: ``res`` when it converged; otherwise the last safe
     parameters (the prior if one was given, else ``no_correction``), still ``converged: false``
     with the reason, and the unconverged estimate kept under ``extra["unconverged_estimate"]``
-    for diagnosis only."""
-    if res.converged:
+    for diagnosis only. A converged result that cannot be applied (``problem``: NaN, singular)
+    is treated as not converged."""
+    why = problem(res)
+    if res.converged and why is None:
         return res
+    if res.converged:  # converged, but NaN or singular
+        res = replace(res, reason=f"estimate unusable: {why}")
     base = prior if prior is not None else no_correction(mag_uT)
     extra = dict(res.extra)
     extra["unconverged_estimate"] = {"gain": [float(v) for v in res.gain], "offset": [float(v) for v in res.offset],

@@ -36,6 +36,17 @@ def _num(v):
     return v if math.isfinite(v) else None
 
 
+def _json_safe(v):
+    """A diagnostic value with every non-finite float as null (JSON has no NaN)."""
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, (float, np.floating)):
+        return _num(v)
+    return v
+
+
 def to_json_dict(res: CalibrationResult, full: bool = False) -> dict:
     """The issue's ``--json`` fields of one sensor; ``full`` adds the calibration-file fields."""
     d = {
@@ -50,7 +61,7 @@ def to_json_dict(res: CalibrationResult, full: bool = False) -> dict:
     }
     est = res.extra.get("unconverged_estimate") if res.extra else None
     if est is not None:
-        d["unconverged_estimate"] = est  # diagnostic only: never applied
+        d["unconverged_estimate"] = _json_safe(est)  # diagnostic only: never applied
     if full:
         d.update(
             model=res.model,
@@ -67,7 +78,8 @@ def to_json_dict(res: CalibrationResult, full: bool = False) -> dict:
 
 def json_output(results: dict[int, CalibrationResult]) -> str:
     """The exact ``gyromag calibrate --json`` document."""
-    return json.dumps({"sensors": {str(k): to_json_dict(v) for k, v in sorted(results.items())}}, indent=2)
+    return json.dumps({"sensors": {str(k): to_json_dict(v) for k, v in sorted(results.items())}}, indent=2,
+                      allow_nan=False)
 
 
 def from_json_dict(d: dict) -> CalibrationResult:
@@ -95,10 +107,22 @@ def from_json_dict(d: dict) -> CalibrationResult:
 
 
 def save_calibration(path, results: dict[int, CalibrationResult]) -> None:
-    """Write ``{sensor_id: result}`` as a versioned calibration file (overwrites)."""
+    """Write ``{sensor_id: result}`` as a versioned calibration file, atomically (the file appears
+    only when complete; an existing one is replaced). A result that cannot be applied (NaN,
+    singular, zero variance: ``calib.result.problem``) is a UserError and nothing is written."""
+    from acquire.outputs import atomic_open
+
+    from .result import problem
+
+    for sid, r in sorted(results.items()):
+        why = problem(r)
+        if why:
+            raise UserError(f"refusing to write {path}: sensor {sid}: {why}")
     doc = {"format": FORMAT, "version": VERSION,
            "sensors": {str(int(k)): to_json_dict(v, full=True) for k, v in sorted(results.items())}}
-    Path(path).write_text(json.dumps(doc, indent=2) + "\n")
+    text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
+    with atomic_open(path, "w") as f:
+        f.write(text)
 
 
 def load_for_use(path, warn) -> dict[int, CalibrationResult]:
@@ -115,20 +139,34 @@ def load_for_use(path, warn) -> dict[int, CalibrationResult]:
     return cals
 
 
+def _no_constants(name: str):
+    raise ValueError(f"{name} is not JSON")
+
+
 def load_calibration(path) -> dict[int, CalibrationResult]:
-    """Read a calibration file; a missing, malformed or newer-version file is a UserError."""
+    """Read a calibration file; a missing, malformed, newer-version file, or an entry that cannot be
+    applied (NaN, singular, wrong shape: ``calib.result.problem``) is a UserError."""
+    from .result import problem
+
     p = Path(path)
     try:
-        doc = json.loads(p.read_text())
+        doc = json.loads(p.read_text(), parse_constant=_no_constants)  # NaN / Infinity literals refused
     except FileNotFoundError:
         raise UserError(f"calibration file {p} not found; create one with `gyromag calibrate INPUT --out {p}`") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise UserError(f"cannot read calibration file {p}: {e.__class__.__name__}; pass a file written by `gyromag calibrate --out`") from None
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise UserError(f"cannot read calibration file {p}: {e.__class__.__name__}: {str(e).splitlines()[0]}; "
+                        "pass a file written by `gyromag calibrate --out`") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise UserError(f"{p} is not a gyromag calibration file (no \"format\": \"{FORMAT}\"); pass a file written by `gyromag calibrate --out`")
-    if int(doc.get("version", 0)) > VERSION:
-        raise UserError(f"{p} has calibration format version {doc.get('version')}, newer than {VERSION}; upgrade gyromag")
+    version = doc.get("version", 0)
+    if not isinstance(version, int) or version > VERSION:
+        raise UserError(f"{p} has calibration format version {version!r}; this gyromag reads version {VERSION} (upgrade gyromag)")
     try:
-        return {int(k): from_json_dict(v) for k, v in doc["sensors"].items()}
-    except (KeyError, TypeError, ValueError) as e:
+        cals = {int(k): from_json_dict(v) for k, v in doc["sensors"].items()}
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise UserError(f"calibration file {p} is damaged ({e.__class__.__name__}: {e}); recreate it with `gyromag calibrate --out`") from None
+    for sid, r in sorted(cals.items()):
+        why = problem(r)
+        if why:
+            raise UserError(f"calibration file {p}: sensor {sid}: {why}; recreate it with `gyromag calibrate --out`")
+    return cals

@@ -96,8 +96,9 @@ def _check_record_args(args: argparse.Namespace) -> None:
         raise UserError("--duration must be > 0 seconds")
     if args.baud <= 0:
         raise UserError("--baud must be > 0")
-    if os.path.exists(args.out) and not args.overwrite:
-        raise UserError(f"{args.out} already exists: choose another --out (or pass --overwrite)")
+    from .outputs import check_outputs
+
+    check_outputs({"--out": args.out}, [("--port", p) for p in args.port], args.overwrite)
     out_dir = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(out_dir):
         raise UserError(f"directory {out_dir} does not exist (create it first)")
@@ -190,14 +191,17 @@ def _register_export(sub) -> None:
     p.add_argument("--column-map", default=None, metavar="FILE",
                    help="vendor CSV only: JSON or TOML column map (see docs/vendor-csv-import.md)")
     p.add_argument("--sensor-id", type=int, default=None, help="vendor CSV only: sensor id to assign (default 1)")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(func=cmd_export)
 
 
 def cmd_export(args: argparse.Namespace) -> int:
     """gyromag export: any input -> samples CSV; notes (truncation, CRC errors) as one line on stderr."""
     from .importers import load
+    from .outputs import atomic_open, check_outputs
     from .vendor_csv import load_column_map
 
+    check_outputs({"--out": args.out}, {"INPUT": args.input, "--column-map": args.column_map}, args.overwrite)
     cm = None
     if args.column_map is not None or args.sensor_id is not None:
         cm = load_column_map(args.column_map)
@@ -211,7 +215,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         sys.stdout.flush()
     else:
         try:
-            with open(args.out, "w", newline="") as f:
+            with atomic_open(args.out, "w", newline="") as f:  # the CSV appears only when complete
                 write_samples_csv(f, rec.samples)
         except OSError as e:
             raise UserError(f"cannot write {args.out}: {e.strerror}") from None

@@ -24,6 +24,7 @@ def register(sub) -> None:
     p.add_argument("--model", choices=("diag", "full"), default="diag", help="soft-iron model of --method ekf (default diag)")
     p.add_argument("--json", action="store_true", help="print only the JSON result on stdout")
     p.add_argument("--out", metavar="calibration.json", help="write the calibration file here")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(func=run_calibrate)
 
 
@@ -62,6 +63,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
     from .result import safe_to_apply
     from .storage import json_output, load_calibration, save_calibration
 
+    from acquire.outputs import check_outputs
+
+    check_outputs({"--out": args.out}, {"INPUT": args.input, "--prior": args.prior}, args.overwrite)
     if args.method == "ekf-prior" and not args.prior:
         raise UserError("--method ekf-prior needs --prior calibration.json (e.g. from `gyromag calibrate INPUT --method ellipsoid --out calibration.json`)")
     priors = load_calibration(args.prior) if args.prior else {}

@@ -153,10 +153,16 @@ def write_rrd(path: Path, data: list[dict], rows: list[dict]) -> None:
             views.append(rrb.Spatial2DView(origin=base, name=f"{d['name']} {plane.upper()}"))
     rec.save(str(path), default_blueprint=rrb.Blueprint(rrb.Grid(*views)))
     rec.flush()
+    rec.disconnect()  # the file is complete (footer written) once this returns
+
+
+OUTPUTS = ("exp1.md", "exp1.rrd")  # the files main writes into args.out
 
 
 def main(args) -> int:
     """Entry of ``gyromag reproduce exp1``: args.out (dir), args.quick (one site)."""
+    from acquire.outputs import OutputSet
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     sites = SITES[:1] if getattr(args, "quick", False) else SITES
@@ -171,8 +177,9 @@ def main(args) -> int:
         rob = robustness(sites)
         md += ["## Robustness (production filter, arbitrary init)", "", rob, ""]
     text = "\n".join(md)
-    (out / "exp1.md").write_text(text)
-    write_rrd(out / "exp1.rrd", data, rows)
+    with OutputSet() as outs:  # both files appear only when both are complete
+        Path(outs.add(out / "exp1.md")).write_text(text)
+        write_rrd(Path(outs.add(out / "exp1.rrd")), data, rows)
     print(text)
     print(f"wrote {out / 'exp1.md'} and {out / 'exp1.rrd'}")
     return 0

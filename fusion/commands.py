@@ -38,6 +38,7 @@ def register(sub) -> None:
     p.add_argument("--calibration", default=None, help="calibration.json to apply (default: calibrate online)")
     p.add_argument("--thigh", type=int, default=None, help="thigh sensor id (default: lowest id)")
     p.add_argument("--shank", type=int, default=None, help="shank sensor id (default: second-lowest id)")
+    p.add_argument("--overwrite", action="store_true", help="replace the output files in --out if they exist")
     p.add_argument("--sensor-profile", default="default", metavar="NAME",
                    help="settings for a known device (fusion/profiles.py): default, myon-aktos-t; the magnetometer latency is learnt from the data either way, a profile only supplies it until then (default: default)")
     p.set_defaults(func=cmd_process)
@@ -163,20 +164,35 @@ class _Background:
             raise self.exc
 
 
+def _check_process_outputs(args: argparse.Namespace, sensor_ids=()) -> None:
+    """The output rule (acquire/outputs.py) for every file process writes into --out."""
+    import glob
+
+    from acquire.outputs import check_outputs
+
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise UserError(f"--out {args.out} is a file; process writes a directory of files")
+    names = ["samples.csv", "calibration.json", "knee.csv"] + [f"orientation_{sid}.csv" for sid in sensor_ids]
+    outs = [("--out", os.path.join(args.out, n)) for n in names]
+    outs += [("--out", f) for f in sorted(glob.glob(os.path.join(glob.escape(args.out), "orientation_*.csv")))]
+    check_outputs(outs, {"INPUT": args.input, "--calibration": args.calibration}, args.overwrite)
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     """gyromag process INPUT --out DIR."""
     from acquire.importers import load
+    from acquire.outputs import OutputSet
 
-    from calib import save_calibration
-    from calib.result import safe_to_apply
     from calib.storage import load_for_use
 
     t0 = time.perf_counter()
+    _check_process_outputs(args)
     cal = load_for_use(args.calibration, lambda line: sys.stderr.write(f"gyromag: {line}\n")) if args.calibration else None
     rec = load(args.input)
     s = rec.samples
     if len(s) == 0:
         raise UserError(f"{args.input}: no samples to process")
+    _check_process_outputs(args, np.unique(s["sensor_id"]).tolist())
     try:
         os.makedirs(args.out, exist_ok=True)
     except OSError as e:
@@ -186,31 +202,8 @@ def cmd_process(args: argparse.Namespace) -> int:
         if missing:
             raise UserError(f"{args.calibration} has no calibration for sensor(s) {missing}; "
                             "process without --calibration to calibrate online")
-    bar = _Progress(len(s))
-    from .profiles import settings_for
-
-    # samples.csv depends on the input only: written by a thread while the pipeline runs (most of
-    # both is numpy or compiled code, which releases the GIL)
-    csv_job = _Background(_write_samples, os.path.join(args.out, "samples.csv"), s)
-    try:
-        orient, kn, cals, events = process_recording(s, cal, args.thigh, args.shank, bar,
-                                                     settings=settings_for(args.sensor_profile))
-    finally:
-        csv_job.join()
-    bar.close()
-    try:
-        csv_job.result()
-        save_calibration(os.path.join(args.out, "calibration.json"),  # the raw field's norm only where needed
-                         {sid: r if r.converged else safe_to_apply(r, s["mag_uT"][s["sensor_id"] == sid])
-                          for sid, r in cals.items()})
-        for sid, (t, q) in orient.items():
-            qr = np.round(q, QUAT_DECIMALS)
-            _write_rows(os.path.join(args.out, f"orientation_{sid}.csv"), "device_time_s,qw,qx,qy,qz",
-                        [t, qr[:, 0], qr[:, 1], qr[:, 2], qr[:, 3]])
-        if kn is not None:
-            _write_rows(os.path.join(args.out, "knee.csv"), "time_s,knee_deg", [kn[0], np.round(kn[1], KNEE_DECIMALS)])
-    except OSError as e:
-        raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
+    with OutputSet() as outs:  # every file under a temporary name until all are complete
+        orient, kn, events = _process_into(args, rec, cal, outs)
     rec.print_notes(args.input)
     for e in events[:20]:
         sys.stderr.write(f"gyromag: {e}\n")
@@ -222,3 +215,38 @@ def cmd_process(args: argparse.Namespace) -> int:
     print(f"processed {len(s)} samples of sensor(s) {', '.join(map(str, sorted(orient)))} "
           f"in {time.perf_counter() - t0:.1f} s; wrote {', '.join(files)} to {args.out}")
     return 0
+
+
+def _process_into(args: argparse.Namespace, rec, cal, outs):
+    """Run the pipeline over rec and write its files under ``outs``' temporary names."""
+    from calib import save_calibration
+    from calib.result import problem, safe_to_apply
+
+    from .profiles import settings_for
+
+    s = rec.samples
+    out = lambda name: outs.add(os.path.join(args.out, name))  # noqa: E731
+    bar = _Progress(len(s))
+    # samples.csv depends on the input only: written by a thread while the pipeline runs (most of
+    # both is numpy or compiled code, which releases the GIL)
+    csv_job = _Background(_write_samples, out("samples.csv"), s)
+    try:
+        orient, kn, cals, events = process_recording(s, cal, args.thigh, args.shank, bar,
+                                                     settings=settings_for(args.sensor_profile))
+    finally:
+        csv_job.join()
+    bar.close()
+    try:
+        csv_job.result()
+        save_calibration(out("calibration.json"),  # the raw field's norm only where needed
+                         {sid: r if r.converged and problem(r) is None else safe_to_apply(r, s["mag_uT"][s["sensor_id"] == sid])
+                          for sid, r in cals.items()})
+        for sid, (t, q) in orient.items():
+            qr = np.round(q, QUAT_DECIMALS)
+            _write_rows(out(f"orientation_{sid}.csv"), "device_time_s,qw,qx,qy,qz",
+                        [t, qr[:, 0], qr[:, 1], qr[:, 2], qr[:, 3]])
+        if kn is not None:
+            _write_rows(out("knee.csv"), "time_s,knee_deg", [kn[0], np.round(kn[1], KNEE_DECIMALS)])
+    except OSError as e:
+        raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
+    return orient, kn, events

@@ -137,9 +137,28 @@ def _plot(path, site, curves):
         rec.send_columns(ent, indexes=[rr.TimeColumn("time", duration=t[m] - t0)],
                          columns=rr.Scalars.columns(scalars=v[m]))
     rec.save(path)
+    rec.flush()
+    rec.disconnect()  # the file is complete once this returns
+
+
+def _table_rows(site, rows, fits) -> list[str]:
+    """The markdown table rows of one site."""
+    out = []
+    for name, (rmse, head, _) in rows.items():
+        h = " / ".join(f"{head[s][0]:.1f}" for s in sorted(head))
+        d = " / ".join(f"{head[s][1]:+.1f}" for s in sorted(head))
+        note = " (batch fit failed: identity)" if name.startswith("I ") and any(v is None for v in fits.values()) else ""
+        out.append(f"| {site} | {name}{note} | {rmse[0]:.2f} | {rmse[1]:.2f} | {100 * rmse[2]:.0f}% | {h} | {d} | {rmse[3]:.2f} |")
+    return out
+
+
+OUTPUTS = ("exp2.md",) + tuple(f"exp2_{site}.rrd" for site in SITES)  # the files main writes into args.out
 
 
 def main(args) -> int:
+    """Entry of ``gyromag reproduce exp2``: args.out (dir), args.quick (shorter walks)."""
+    from acquire.outputs import OutputSet
+
     out = getattr(args, "out", "out/reproduce")
     quick = bool(getattr(args, "quick", False))
     os.makedirs(out, exist_ok=True)
@@ -151,16 +170,13 @@ def main(args) -> int:
              "trusted, as in the paper), which is where the magnetometer calibration shows.", "",
              "| site | method | knee RMSE (deg) | knee RMSE after 20 s (deg) | coverage | heading RMSE thigh / shank (deg) | heading drift thigh / shank (deg) | knee RMSE, no heading alignment (deg) |",
              "|---|---|---|---|---|---|---|---|"]
-    for site in SITES:
-        rows, curves, fits = run_site(site, quick)
-        for name, (rmse, head, _) in rows.items():
-            h = " / ".join(f"{head[s][0]:.1f}" for s in sorted(head))
-            d = " / ".join(f"{head[s][1]:+.1f}" for s in sorted(head))
-            note = " (batch fit failed: identity)" if name.startswith("I ") and any(v is None for v in fits.values()) else ""
-            lines.append(f"| {site} | {name}{note} | {rmse[0]:.2f} | {rmse[1]:.2f} | {100 * rmse[2]:.0f}% | {h} | {d} | {rmse[3]:.2f} |")
-        _plot(os.path.join(out, f"exp2_{site}.rrd"), site, curves)
-    text = "\n".join(lines) + "\n"
-    with open(os.path.join(out, "exp2.md"), "w") as f:
-        f.write(text)
+    with OutputSet() as outs:  # every file appears only when all are complete
+        for site in SITES:
+            rows, curves, fits = run_site(site, quick)
+            lines += _table_rows(site, rows, fits)
+            _plot(outs.add(os.path.join(out, f"exp2_{site}.rrd")), site, curves)
+        text = "\n".join(lines) + "\n"
+        with open(outs.add(os.path.join(out, "exp2.md")), "w") as f:
+            f.write(text)
     print(text)
     return 0

@@ -196,7 +196,8 @@ def test_export_cli_on_vendor_csv_and_bad_input(tmp_path):
     assert back["sensor_id"].tolist() == [3, 3, 3] and back["acc_g"][0].tolist() == [-0.01, -0.02, 1.0]
     hdr = ["シーケンス番号", "加速度X"]
     _vendor_csv(tmp_path / "bad.csv", [["0", "1"]], header=hdr)
-    r = subprocess.run([GYROMAG, "export", str(tmp_path / "bad.csv"), "--out", str(out)], capture_output=True, text=True)
+    r = subprocess.run([GYROMAG, "export", str(tmp_path / "bad.csv"), "--out", str(out), "--overwrite"],
+                       capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "'加速度Y'" in r.stderr
 

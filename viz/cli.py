@@ -36,18 +36,23 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("experiment", choices=["exp1", "exp2"])
     rp.add_argument("--out", default="out/reproduce", help="output directory (default: out/reproduce)")
     rp.add_argument("--quick", action="store_true", help="shorter scenarios (for smoke tests)")
+    rp.add_argument("--overwrite", action="store_true", help="replace the output files in --out if they exist")
     rp.set_defaults(func=_reproduce)
     return p
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    if args.experiment == "exp1":
-        from calib import exp1
+    import os
 
-        return exp1.main(args)
+    from acquire.outputs import check_outputs
+    from calib import exp1
     from fusion import exp2
 
-    return exp2.main(args)
+    mod = exp1 if args.experiment == "exp1" else exp2
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise UserError(f"--out {args.out} is a file; reproduce writes a directory of files")
+    check_outputs([("--out", os.path.join(args.out, n)) for n in mod.OUTPUTS], {}, args.overwrite)
+    return mod.main(args)
 
 
 _COMPILING_COMMANDS = {"calibrate", "process", "live", "replay", "demo", "reproduce"}

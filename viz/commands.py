@@ -47,6 +47,7 @@ def _register_live(sub) -> None:
     p.add_argument("--sim-speed", type=float, default=1.0, metavar="X",
                    help="--simulate only: the device plays the scenario X times faster than real time (default 1)")
     p.add_argument("--baud", type=int, default=921600, help="baud rate (default 921600)")
+    p.add_argument("--overwrite", action="store_true", help="replace --save / --record if they exist")
     p.set_defaults(func=cmd_live)
 
 
@@ -121,8 +122,12 @@ def _sink_settings(choice):
 
 def run_live(ports: list[str] | None, simulate: str | None, record: str | None, choice, duration_s: float | None,
              calibration=None, fs_hz: float | None = None, seed: int = 0, baud: int = 921600,
-             out=sys.stdout, settings=None, sim_speed: float = 1.0, on_batch=None, flush_period_s: float | None = None):
-    """The live session behind ``gyromag live`` and ``gyromag demo``; returns the LiveSummary."""
+             out=sys.stdout, settings=None, sim_speed: float = 1.0, on_batch=None, flush_period_s: float | None = None,
+             overwrite: bool = False):
+    """The live session behind ``gyromag live`` and ``gyromag demo``; returns the LiveSummary.
+    A saved .rrd is written under a temporary name and renamed to ``choice.target`` at the end
+    (Ctrl-C included); if the session fails, it stays under that name and ``out`` says where."""
+    from acquire.outputs import OutputSet
     from acquire.sessionlog import SessionLogWriter
 
     from .blueprint import build_blueprint
@@ -155,27 +160,35 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         sensor_ids = [1, 2]
         source = "port(s) " + ", ".join(ports)
     try:
-        if record and os.path.exists(record):
-            raise UserError(f"{record} already exists: choose another --record path")
+        if record and os.path.exists(record) and not overwrite:
+            raise UserError(f"--record {record} already exists: pass --overwrite to replace it, or choose another --record")
         rate = float(sim.fs_hz) if simulate else None
         warm_up(calibration, sensor_ids, rate)
         t0 = time.monotonic()  # session start: host_time 0
         processor, thigh = _make_processor(calibration, sensor_ids, fs_hz=rate)
         writer = None
-        rec = open_recording(choice, build_blueprint(sensor_ids, knee=thigh is not None), stream_file=True)
-        ss = _sink_settings(choice)
-        if flush_period_s is not None:
-            ss.flush_period_s = float(flush_period_s)
-        sink = RerunSink(rec, ss, thigh_id=thigh)
-        step = Step(processor, sink)
         if device is not None:
             device.start()
             ports = [device.port_path]
         if record:
             try:
-                writer = SessionLogWriter(record, ports, t0_monotonic_s=t0, extra_header={"source": source})
+                writer = SessionLogWriter(record, ports, t0_monotonic_s=t0, extra_header={"source": source},
+                                          overwrite=overwrite)
             except OSError as e:
                 raise UserError(f"cannot create {record}: {e.strerror or e}") from None
+        outs = OutputSet()
+        save_path = outs.add(choice.target) if choice.kind == "save" else None
+        try:
+            rec = open_recording(choice, build_blueprint(sensor_ids, knee=thigh is not None), stream_file=True,
+                                 save_path=save_path)
+        except BaseException:
+            if writer is not None:
+                writer.close()
+            raise
+        ss = _sink_settings(choice)
+        if flush_period_s is not None:
+            ss.flush_period_s = float(flush_period_s)
+        step = Step(processor, RerunSink(rec, ss, thigh_id=thigh))
         pipe = LivePipeline(ports, step, writer, settings, t0_monotonic_s=t0, on_batch=on_batch)
         print(f"live: {source}", file=out)
         if record:
@@ -184,12 +197,17 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         print("live: running" + (f" for {duration_s:g} s" if duration_s else " until Ctrl-C"), file=out, flush=True)
         try:
             summary = pipe.run(duration_s)
+        except BaseException:
+            if save_path:
+                print(f"live: the unfinished recording is kept as {save_path}", file=out, flush=True)
+            raise
         finally:
             close_recording(rec)  # also when a port cannot be opened or the Processor fails
             if writer is not None and not writer.closed:
                 writer.close()
             if choice.kind == "save":
-                finalize_rrd(choice.target, out)  # written without the footer, so memory stayed flat
+                finalize_rrd(save_path, out, choice.target)  # written without the footer, so memory stayed flat
+        outs.commit()  # the .rrd appears under its name only now
     finally:
         if device is not None:
             device.stop()
@@ -226,6 +244,8 @@ def _stop_on_sigterm() -> None:
 
 
 def cmd_live(args: argparse.Namespace) -> int:
+    from acquire.outputs import check_outputs
+
     from .recording import choose_sink
 
     _stop_on_sigterm()
@@ -241,10 +261,12 @@ def cmd_live(args: argparse.Namespace) -> int:
         raise UserError("--sim-speed only applies to --simulate")
     if not 0.1 <= args.sim_speed <= 50:
         raise UserError("--sim-speed must be between 0.1 and 50")
-    calibration = _load_calibration(args.calibration)
     choice = choose_sink(args.save, args.spawn, args.connect, "gyromag-live.rrd")
+    check_outputs({"--save": choice.target if choice.kind == "save" else None, "--record": args.record},
+                  [("--calibration", args.calibration)] + [("--port", p) for p in args.port or []], args.overwrite)
+    calibration = _load_calibration(args.calibration)
     run_live(args.port, args.simulate, args.record, choice, args.duration, calibration, args.fs, args.seed, args.baud,
-             sim_speed=args.sim_speed)
+             sim_speed=args.sim_speed, overwrite=args.overwrite)
     return 0
 
 
@@ -261,6 +283,7 @@ def _register_replay(sub) -> None:
     p.add_argument("--speed", default="1", help="1 = real time, N = N x real time, max = as fast as possible (default 1)")
     _add_sink_options(p)
     p.add_argument("--calibration", metavar="FILE", help="start from this calibration file")
+    p.add_argument("--overwrite", action="store_true", help="replace the --save file if it exists")
     p.set_defaults(func=cmd_replay)
 
 
@@ -283,6 +306,7 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
     import numpy as np
 
     from acquire.importers import detect_kind
+    from acquire.outputs import OutputSet
 
     from .blueprint import build_blueprint
     from .pipeline import PipelineSettings, Step, data_time_s, replay
@@ -300,12 +324,17 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
     t = data_time_s(loaded.samples)
     total = float(t.max() - t.min()) if t.shape[0] else 0.0
     processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.device_info))
-    rec = open_recording(choice, build_blueprint(ids, knee=thigh is not None), recording_id=recording_id)
-    flush = 10.0 if speed is None else (1.0 if choice.kind == "save" else 0.0)
-    sink = RerunSink(rec, SinkSettings(flush_period_s=flush), thigh_id=thigh)
-    prog = Progress(total, label="replay") if progress else None
-    summary = replay(loaded, Step(processor, sink), speed, settings, prog)
-    close_recording(rec)
+    with OutputSet() as outs:  # a saved .rrd appears under its name only when complete
+        save_path = outs.add(choice.target) if choice.kind == "save" else None
+        rec = open_recording(choice, build_blueprint(ids, knee=thigh is not None), recording_id=recording_id,
+                             save_path=save_path)
+        try:
+            flush = 10.0 if speed is None else (1.0 if choice.kind == "save" else 0.0)
+            sink = RerunSink(rec, SinkSettings(flush_period_s=flush), thigh_id=thigh)
+            prog = Progress(total, label="replay") if progress else None
+            summary = replay(loaded, Step(processor, sink), speed, settings, prog)
+        finally:
+            close_recording(rec)
     print(f"replay: {summary.samples} samples ({summary.kind}, sensors {', '.join(map(str, ids))}), "
           f"{summary.data_duration_s:.1f} s of data in {summary.wall_s:.2f} s ({summary.speed_factor:.1f}x real time)", file=out)
     for sid, tc in sorted(summary.converged.items()):
@@ -315,13 +344,15 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from acquire.outputs import check_outputs
+
     from .recording import choose_sink
 
     speed = parse_speed(args.speed)
     stem = os.path.splitext(os.path.basename(args.input))[0] or "replay"
     choice = choose_sink(args.save, args.spawn, args.connect, f"{stem}.rrd")
-    if choice.kind == "save" and os.path.abspath(choice.target) == os.path.abspath(args.input):
-        raise UserError("the .rrd output would overwrite the input; choose another --save path")
+    check_outputs({"--save": choice.target if choice.kind == "save" else None},
+                  {"LOG": args.input, "--calibration": args.calibration}, args.overwrite)
     run_replay(args.input, choice, speed, _load_calibration(args.calibration))
     return 0
 
@@ -343,6 +374,7 @@ def _register_demo(sub) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from acquire.commands import write_samples_csv
     from acquire.importers import load
+    from acquire.outputs import atomic_open
 
     from .recording import SinkChoice, has_display
 
@@ -364,7 +396,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     run_live(None, "walk", log_path, choice, args.duration)
     rec = load(log_path)
     try:
-        with open(csv_path, "w", newline="") as f:
+        with atomic_open(csv_path, "w", newline="") as f:
             write_samples_csv(f, rec.samples)
     except OSError as e:
         raise UserError(f"cannot write {csv_path}: {e.strerror}") from None

@@ -55,7 +55,7 @@ def choose_sink(save: str | None, spawn: bool, connect: str | None, default_save
 
 
 def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = None,
-                   stream_file: bool = False) -> rr.RecordingStream:
+                   stream_file: bool = False, save_path: str | None = None) -> rr.RecordingStream:
     """An explicit RecordingStream connected to ``choice``, with ``blueprint`` as its default layout.
 
     For files, rows logged with ``rr.log`` are merged into chunks of up to 1 s (fewer, larger
@@ -66,6 +66,10 @@ def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = Non
     the footer after ``close_recording`` (``finalize_rrd``); until then, or if that
     fails, the file is complete and viewable, and ``rerun rrd verify --check-footers false``
     accepts it (plain ``verify`` in 0.41 asks for the footer).
+
+    ``save_path``: the file actually written for a "save" choice (default ``choice.target``): the
+    commands pass a temporary name (acquire.outputs.OutputSet) that is renamed to the target only
+    when the recording is complete.
     """
     batcher = None
     if choice.kind == "save":
@@ -78,14 +82,15 @@ def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = Non
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
     if choice.kind == "save":
-        d = os.path.dirname(os.path.abspath(choice.target))
+        path = save_path or choice.target
+        d = os.path.dirname(os.path.abspath(path))
         try:
             os.makedirs(d, exist_ok=True)
-            if os.path.isfile(choice.target):
-                os.remove(choice.target)  # rerun's file sink does not truncate: a longer old file leaves garbage
+            if os.path.isfile(path):
+                os.remove(path)  # rerun's file sink does not truncate: a longer old file leaves garbage
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                rec.save(choice.target, default_blueprint=blueprint, write_footer=not stream_file)
+                rec.save(path, default_blueprint=blueprint, write_footer=not stream_file)
         except OSError as e:
             raise UserError(f"cannot write {choice.target}: {e.strerror or e}") from None
     elif choice.kind == "spawn":
@@ -108,16 +113,18 @@ def close_recording(rec: rr.RecordingStream) -> None:
     rec.disconnect()
 
 
-def finalize_rrd(path: str, out=None) -> bool:
+def finalize_rrd(path: str, out=None, name: str | None = None) -> bool:
     """Give a footer-less .rrd its footer: ``rerun rrd optimize`` (the pinned rerun's own CLI,
     which also merges small chunks) into a temporary file that replaces ``path`` only when it
-    succeeded. False (and the file left as it was, still valid) if it failed."""
+    succeeded. False (and the file left as it was, still valid) if it failed. ``name``: the file
+    as the messages call it (default ``path``; the final name when ``path`` is a temporary one)."""
     import subprocess
     import sys
 
     tmp = path + ".finalizing"
+    name = name or path
     if out is not None:
-        print(f"live: adding the footer (chunk index) to {path} ...", file=out, flush=True)
+        print(f"live: adding the footer (chunk index) to {name} ...", file=out, flush=True)
     try:
         r = subprocess.run([sys.executable, "-m", "rerun", "rrd", "optimize", path, "-o", tmp],
                            capture_output=True, text=True)
@@ -129,6 +136,6 @@ def finalize_rrd(path: str, out=None) -> bool:
     if os.path.exists(tmp):
         os.remove(tmp)
     if out is not None:
-        print(f"live: note: {path} has no footer (still complete; check it with "
+        print(f"live: note: {name} has no footer (still complete; check it with "
               f"`rerun rrd verify --check-footers false`)", file=out, flush=True)
     return False

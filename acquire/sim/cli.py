@@ -29,6 +29,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="scenario seed (default: 0)")
     p.add_argument("--faults", default="", help="e.g. garbage=0.01,bitflip=0.001,drop=0.001,disconnect=20+3,seed=1")
     p.add_argument("--soft-iron", action="store_true", help="full soft-iron matrix instead of a diagonal gain")
+    p.add_argument("--overwrite", action="store_true", help="replace --out / --truth if they exist")
     p.set_defaults(func=run)
 
 
@@ -46,6 +47,7 @@ def _speed(text: str) -> float | None:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``gyromag simulate``."""
+    from ..outputs import OutputSet, check_outputs
     from . import scenarios
     from .device import DeviceSettings, SyntheticDevice
     from .faults import parse_faults
@@ -56,21 +58,24 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--speed max needs --out FILE (a pty cannot be read at unlimited speed)")
     if args.duration is not None and not args.duration > 0:
         raise UserError(f"--duration {args.duration} must be positive (seconds)")
+    check_outputs({"--out": args.out, "--truth": args.truth}, {}, args.overwrite)
     faults = parse_faults(args.faults)
     overrides = {"soft_iron": True} if args.soft_iron else {}
     sim = scenarios.generate(args.scenario, seed=args.seed, fs_hz=args.rate, duration_s=args.duration, **overrides)
-    if args.truth:
-        try:
-            scenarios.save_truth(args.truth, sim)
-        except OSError as e:
-            raise UserError(f"cannot write truth file {args.truth}: {e.strerror}") from None
     stream = build_stream(sim, faults)
+    with OutputSet() as outs:  # both files appear only when both are complete
+        if args.truth:
+            try:
+                scenarios.save_truth(outs.add(args.truth), sim)
+            except OSError as e:
+                raise UserError(f"cannot write truth file {args.truth}: {e.strerror}") from None
+        if args.out:
+            try:
+                with open(outs.add(args.out), "wb") as fh:
+                    fh.write(stream.data)
+            except OSError as e:
+                raise UserError(f"cannot write {args.out}: {e.strerror}") from None
     if args.out:
-        try:
-            with open(args.out, "wb") as fh:
-                fh.write(stream.data)
-        except OSError as e:
-            raise UserError(f"cannot write {args.out}: {e.strerror}") from None
         r = stream.report
         sys.stderr.write(f"wrote {len(stream.data)} bytes ({r.sample_frames_in} samples, {stream.info_frames} info "
                          f"frames, {sim.duration_s:g} s of {sim.name}) to {args.out}\n")

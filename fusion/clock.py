@@ -163,3 +163,4 @@ class ClockTracker:
                 v = np.array([self.minima[w] for w in sorted(self.minima)])
                 self.fit = fit_minima(v[:, 0], v[:, 1])
         return out
+

@@ -30,15 +30,20 @@ def register(sub) -> None:
     p = sub.add_parser(
         "process",
         help="calibrate, orient and compute the knee angle of a recording",
-        description="Run the online pipeline (calibration, orientation filter, clock alignment, knee angle) over "
-        "INPUT (session log, .bin frame dump or vendor CSV) and write samples.csv, calibration.json, "
-        "orientation_<id>.csv and knee.csv to --out.",
+        description="Run the pipeline over the whole of INPUT (session log, .bin frame dump or vendor CSV) as an "
+        "offline job: clocks aligned (from the motion when there are no host times), the calibration learnt over "
+        "the whole recording and then applied from the first sample, the knee's zero, axes and relative heading "
+        "found from all of it. Writes samples.csv, calibration.json, orientation_<id>.csv and knee.csv (flexion, "
+        "ab/adduction, rotation) to --out.",
     )
     p.add_argument("input", metavar="INPUT", help="session log, .bin or vendor CSV")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument("--calibration", default=None, help="calibration.json to apply (default: calibrate online)")
     p.add_argument("--thigh", type=int, default=None, help="thigh sensor id (default: lowest id)")
     p.add_argument("--shank", type=int, default=None, help="shank sensor id (default: second-lowest id)")
+    p.add_argument("--side", choices=("right", "left"), default="right",
+                   help="the leg the sensors are on: sets the signs of knee_adduction_deg and knee_rotation_deg "
+                        "(docs/fusion.md; default right)")
     p.add_argument("--overwrite", action="store_true", help="replace the output files in --out if they exist")
     p.add_argument("--sensor-profile", default="default", metavar="NAME",
                    help="settings for a known device (fusion/profiles.py): default, myon-aktos-t; the magnetometer latency is learnt from the data either way, a profile only supplies it until then (default: default)")
@@ -53,21 +58,30 @@ def _fs_estimate(t_s: np.ndarray) -> float:
 
 
 class _Progress:
-    """A one-line progress bar on stderr, only when stderr is a terminal."""
+    """A one-line progress bar on stderr, only when stderr is a terminal, over one or more passes
+    of ``total`` samples each."""
 
-    def __init__(self, total: int):
-        self.total = max(1, total)
+    def __init__(self, total: int, passes: int = 1):
+        self.per_pass = max(1, total)
+        self.total = self.per_pass * max(1, passes)
         self.tty = sys.stderr.isatty()
         self.last = -1
+        self.passes_done = -1  # next_pass not called yet: one pass, no label
+        self.label = "processing"
+
+    def next_pass(self, label: str) -> None:
+        """Called as each pass over the recording begins."""
+        self.passes_done += 1
+        self.label = label
 
     def show(self, done: int) -> None:
         if not self.tty:
             return
-        pct = int(100 * done / self.total)
+        pct = int(100 * (max(0, self.passes_done) * self.per_pass + done) / self.total)
         if pct != self.last:
             self.last = pct
             bar = "#" * (pct // 4)
-            sys.stderr.write(f"\rprocessing [{bar:<25}] {pct:3d}%")
+            sys.stderr.write(f"\r{self.label:<24} [{bar:<25}] {pct:3d}%")
             sys.stderr.flush()
 
     def close(self) -> None:
@@ -86,9 +100,10 @@ def _write_rows(path: str, header: str, cols: list[np.ndarray]) -> None:
 
 
 def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shank_id=None, progress=None,
-                      settings=None, threads: int | None = None):
-    """Run the Processor over a whole sample table in arrival order (batches of ~10 s).
-    threads: sensors processed in parallel (default: up to 2, one per core); the output is the same.
+                      settings=None, threads: int | None = None, knee: bool = True):
+    """Run the Processor over a whole sample table in arrival order (batches of ~10 s), as live
+    does (causal). threads: sensors processed in parallel (default: up to 2, one per core); the
+    output is the same. knee: False skips the online knee (the offline job has its own).
 
     Returns (per-sensor dict of (device_time_s, q), knee (time_s, knee_deg) or None, calibrations, events).
     """
@@ -104,7 +119,7 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
         if sid is not None and sid not in per:
             raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, sorted(per)))})")
     proc = Processor(calibration=calibration, thigh_id=thigh_id, shank_id=shank_id, fs_hz=fs, settings=settings,
-                     threads=threads)
+                     threads=threads, knee=knee)
     batch = max(256, int(30 * sum(fs.values())))  # ~30 s per batch (fewer per-batch costs); the output does not depend on it
     qs = {sid: [] for sid in per}
     kt, kd, events = [], [], []
@@ -223,20 +238,24 @@ def _process_into(args: argparse.Namespace, rec, cal, outs):
     from calib import save_calibration
     from calib.result import problem, safe_to_apply
 
+    from .offline import process_offline
     from .profiles import settings_for
 
     s = rec.samples
     out = lambda name: outs.add(os.path.join(args.out, name))  # noqa: E731
-    bar = _Progress(len(s))
+    bar = _Progress(len(s), passes=1 if cal is not None else 2)
     # samples.csv depends on the input only: written by a thread while the pipeline runs (most of
     # both is numpy or compiled code, which releases the GIL)
     csv_job = _Background(_write_samples, out("samples.csv"), s)
     try:
-        orient, kn, cals, events = process_recording(s, cal, args.thigh, args.shank, bar,
-                                                     settings=settings_for(args.sensor_profile))
+        res = process_offline(s, cal, args.thigh, args.shank, bar, settings=settings_for(args.sensor_profile),
+                              side=args.side)
     finally:
         csv_job.join()
     bar.close()
+    orient, cals, events, kn = res.orient, res.calibrations, res.events, res.knee
+    if kn is not None and kn.reason:
+        kn = None
     try:
         csv_job.result()
         save_calibration(out("calibration.json"),  # the raw field's norm only where needed
@@ -246,8 +265,12 @@ def _process_into(args: argparse.Namespace, rec, cal, outs):
             qr = np.round(q, QUAT_DECIMALS)
             _write_rows(out(f"orientation_{sid}.csv"), "device_time_s,qw,qx,qy,qz",
                         [t, qr[:, 0], qr[:, 1], qr[:, 2], qr[:, 3]])
+        stale = os.path.join(args.out, "knee.csv")
+        if kn is None and os.path.exists(stale):  # --overwrite (checked): no knee now, so none from before
+            os.remove(stale)
         if kn is not None:
-            _write_rows(out("knee.csv"), "time_s,knee_deg", [kn[0], np.round(kn[1], KNEE_DECIMALS)])
+            _write_rows(out("knee.csv"), "time_s,knee_deg,knee_adduction_deg,knee_rotation_deg",
+                        [kn.time_s] + [np.round(a, KNEE_DECIMALS) for a in (kn.flexion_deg, kn.adduction_deg, kn.rotation_deg)])
     except OSError as e:
         raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
     return orient, kn, events

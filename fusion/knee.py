@@ -111,6 +111,40 @@ def flexion_deg(q_rel: np.ndarray, q_rel0: np.ndarray, j1: np.ndarray) -> np.nda
     return np.degrees(a)
 
 
+def segment_axes(j_ml: np.ndarray, acc_standing_g: np.ndarray) -> np.ndarray:
+    """A segment's anatomical axes in its sensor's frame, as the columns (x anterior, y the
+    flexion axis, z proximal) of a 3x3 matrix: y = j_ml (signed as orient_axis leaves it, so
+    it points to the walker's left), z = the standing pose's "up" (the accelerometer's mean
+    there) made orthogonal to y, x = y x z."""
+    y = np.asarray(j_ml, dtype=np.float64) / np.linalg.norm(j_ml)
+    up = np.asarray(acc_standing_g, dtype=np.float64)
+    z = up - np.dot(up, y) * y
+    z /= np.linalg.norm(z)
+    return np.stack([np.cross(y, z), y, z], axis=1)
+
+
+def jcs_angles_deg(q1, q2, delta, c_thigh, c_shank, side: str = "right"):
+    """(flexion, ab/adduction, rotation) in deg: the joint coordinate system of Grood & Suntay
+    (1983), as ISB recommends. Its axes are the thigh's flexion axis (e1, fixed in the thigh), the
+    shank's long axis (e3, fixed in the shank) and their common perpendicular (e2, floating);
+    the three angles are the intrinsic y-x'-z'' Cardan angles of the shank's anatomical frame in
+    the thigh's (segment_axes). Signs, stated once: flexion positive (shank backward);
+    adduction positive = varus (the shank's distal end toward the midline); rotation positive
+    = internal (the tibia's front toward the midline). The midline is +y (left) for a right
+    leg, -y for a left one, so ``side="left"`` negates adduction and rotation. q1/q2 thigh and
+    shank sensor-to-ENU, delta the relative heading (rad) that brings the shank into the thigh's
+    world frame (heading_offsets), c_* from segment_axes."""
+    from scipy.spatial.transform import Rotation
+
+    r1 = Rotation.from_quat(np.asarray(q1, dtype=np.float64), scalar_first=True)
+    r2 = Rotation.from_quat(quat.mul(rz(delta), np.asarray(q2, dtype=np.float64)), scalar_first=True)
+    thigh = r1 * Rotation.from_matrix(c_thigh)
+    shank = r2 * Rotation.from_matrix(c_shank)
+    flex, add, rot = np.degrees((thigh.inv() * shank).as_euler("YXZ")).T
+    sign = 1.0 if side == "right" else -1.0
+    return flex, sign * add, sign * rot
+
+
 def orient_axis(q_rel: np.ndarray, q_rel0: np.ndarray, j1: np.ndarray) -> np.ndarray:
     """Flip j1 so that flexion is positive (the sign rule in the module docstring)."""
     a = flexion_deg(q_rel, q_rel0, j1)

@@ -229,8 +229,12 @@ class _Sensor:
         timeline = clock.host_timeline_s(t, host, self.t0_device_s)
         mag = self._usable_field(mag_raw, timeline, t, events)
         lag = self._latency(t, timeline, gyro, mag, events)
+        # the first sample of this batch whose field is calibrated (len(t): none)
+        calibrated_from = 0 if self.cal is None or self.cal_params is not None else len(t)
         if self.cal is not None:
             m_used, reopen = self._online_field(t, timeline, gyro, mag, lag, events)
+            if reopen and calibrated_from:
+                calibrated_from = reopen[0]
             # the snapshot taken at the last chunk boundary (a fresh result() every live batch
             # cost ~1.5 % CPU at 2 x 1 kHz); a fresh one before the first boundary
             res = self.last_res if self.last_res is not None else self.cal.result()
@@ -246,7 +250,7 @@ class _Sensor:
         q, bias, flags, reopened = self._filter(s["acc_g"], gyro, m_used, dt, delay_s, reopen)
         if len(t):
             self.last_t = float(t[-1])
-        self._disturbance_events(flags, dt, timeline, t, events)
+        self._disturbance_events(flags, dt, timeline, t, calibrated_from, events)
         common = self.clock.common_time(t, host) if len(t) else np.zeros(0)
         return SensorOutput(t, host, mag_raw, m_unit, q, bias, flags, common, timeline, res,
                             float(common[reopened[-1]]) if reopened else float("nan"), gyro)
@@ -300,7 +304,7 @@ class _Sensor:
                 np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3)),
                 np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.uint8), reopened)
 
-    def _disturbance_events(self, flags, dt, timeline, t, events):
+    def _disturbance_events(self, flags, dt, timeline, t, calibrated_from, events):
         """One event once the field has been rejected for ``disturbance_event_s`` without a break:
         a magnetic disturbance once the field is calibrated; before that, a rejection says only
         that the raw field disagrees with the heading (after a turn, say), so it is named so."""
@@ -313,12 +317,12 @@ class _Sensor:
                 before = self.rej_s
                 self.rej_s += d
                 if before < self.ps.disturbance_event_s <= self.rej_s:
-                    events.append(self._rejection_event(timeline, t, i))
+                    events.append(self._rejection_event(timeline, t, i, i >= calibrated_from))
             else:
                 self.rej_s = 0.0
 
-    def _rejection_event(self, timeline, t, i) -> Event:
-        if self.cal is None or self.cal_params is not None:
+    def _rejection_event(self, timeline, t, i, calibrated: bool) -> Event:
+        if calibrated:
             return self._event("magnetic-disturbance", f"sensor {self.sid}: magnetic disturbance, field rejected",
                                WARN, timeline, t, i)
         return self._event("field-rejected-uncalibrated", f"sensor {self.sid}: raw field rejected for "
@@ -332,13 +336,15 @@ class Processor:
 
     def __init__(self, calibration: dict | None = None, thigh_id: int | None = None,
                  shank_id: int | None = None, fs_hz: float | dict | None = None,
-                 settings: ProcessorSettings | None = None, calibrator_factory=None, threads: int = 1):
+                 settings: ProcessorSettings | None = None, calibrator_factory=None, threads: int = 1,
+                 knee: bool = True):
         """calibration: {sid: CalibrationResult} to apply, or None to calibrate online with
         ``calibrator_factory(sid, fs_hz)`` (default calib.make_calibrator("ekf")).
         fs_hz: nominal rate (one value or {sid: Hz}); default ProcessorSettings.fs_hz.
         threads: run the sensors of a batch in up to this many threads (their compiled loops
         release the GIL); worth it for large batches (``process``), not for 50 ms live batches.
-        The output is the same for any value; call ``close`` (or ``finish``) to stop them."""
+        The output is the same for any value; call ``close`` (or ``finish``) to stop them.
+        knee: False computes no knee (the sensors only)."""
         self.factory = calibrator_factory
         self.settings = settings or ProcessorSettings()
         self.calibration = calibration
@@ -346,6 +352,7 @@ class Processor:
         self.fs_hz = fs_hz
         self.sensors: dict[int, _Sensor] = {}
         self._knee: KneeSchedule | None = None
+        self._knee_enabled = knee
         self._pending = {}  # sid -> [SensorOutput] not yet given to the knee
         self._finished = False
         self._threads = max(1, int(threads))
@@ -424,6 +431,9 @@ class Processor:
 
     def _run_knee(self, final: bool, events: list):
         th, sh = self._knee_ids()
+        if not self._knee_enabled:
+            self._pending = {}
+            return None
         if th is None or sh is None or th not in self.sensors or sh not in self.sensors:
             return None
         if self._knee is None:

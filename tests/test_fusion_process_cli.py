@@ -37,9 +37,12 @@ def test_process_writes_every_file(walk_bin, tmp_path, capsys):
         q = np.array(rows[1:], dtype=float)[:, 1:]
         np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
     knee = _rows(out / "knee.csv")
-    assert knee[0] == ["time_s", "knee_deg"]
+    assert knee[0] == ["time_s", "knee_deg", "knee_adduction_deg", "knee_rotation_deg"]
     assert [r[0] for r in knee[1:]] == [r[2] for r in samples[1:] if r[0] == "1"]
-    assert knee[1][1] == "" and all(r[1] != "" for r in knee[-100:])  # empty until the axis is known
+    # offline: the final solution from the first sample; empty only where the shank's data ends first
+    empty = [i for i, r in enumerate(knee[1:]) if r[1] == ""]
+    assert len(empty) <= 0.01 * len(knee) and all(i >= len(knee) - 1 - len(empty) for i in empty)
+    assert all(c != "" for r in knee[1:] if r[1] != "" for c in r)
     assert (out / "calibration.json").exists()
     # the calibration written can be given back
     out2 = tmp_path / "out2"

@@ -27,7 +27,7 @@ def inputs(tmp_path_factory):
     """A short two-sensor session log and a calibration file written by calibrate."""
     d = tmp_path_factory.mktemp("inputs")
     log = d / "walk.log"
-    write_session_log(build_stream(scenarios.generate("walk", seed=0, fs_hz=100, duration_s=8.0)), log)
+    write_session_log(build_stream(scenarios.generate("walk", seed=0, fs_hz=100, duration_s=12.0)), log)
     cal = d / "cal.json"
     assert main(["calibrate", str(log), "--out", str(cal)]) == 0
     return {"log": log, "cal": cal}
@@ -140,7 +140,7 @@ def test_overwrite_replaces_the_output(inputs, tmp_path, capsys):
     d.mkdir()
     (d / "knee.csv").write_bytes(b"old")
     assert main(["process", log, "--out", str(d), "--overwrite"]) == 0
-    assert (d / "knee.csv").read_text().startswith("time_s,knee_deg\n")
+    assert (d / "knee.csv").read_text().startswith("time_s,knee_deg,")
     _no_partials(d)
 
 

@@ -2,6 +2,8 @@
 
 Names: jig-park, jig-basement, jig-floor28 (sensor 1 on the rotation jig), walk-park,
 walk-basement, walk-floor28 (walk = walk-park; sensor 1 right thigh, sensor 2 right shank),
+walk3d-park, walk3d-basement, walk3d-floor28 (the same walk with a knee that is not a pure
+hinge, heel-strike transients and a longer stand: trajectory.WALK3D),
 static (sensor 1 at rest, park). Conventions and every default: docs/scenarios.md.
 
 Quaternions are scalar-first (w, x, y, z), sensor-to-ENU. Deterministic for a given seed.
@@ -134,9 +136,10 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
 
     if kind == "jig":
         traj = trajectory.JigTrajectory(overrides.get("jig"), duration_s)
-    elif kind == "walk":
+    elif kind in ("walk", "walk3d"):
         mount = {sid: _mount_error(sid, overrides, seed) for sid in trajectory.WalkTrajectory.sensor_ids}
-        traj = trajectory.WalkTrajectory(overrides.get("walk"), duration_s or 60.0, mount)
+        walk = overrides.get("walk") or (trajectory.WALK3D if kind == "walk3d" else None)
+        traj = trajectory.WalkTrajectory(walk, duration_s or 60.0, mount)
     else:
         traj = trajectory.StaticTrajectory(overrides.get("static_pose"), duration_s or 30.0)
     duration_s = float(traj.duration_s)
@@ -171,7 +174,7 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
             offset_uT=offset, field_norm_uT=F_norm, gyro_bias_dps=np.asarray(spec.gyro_bias_dps, float).copy(),
             clock_offset_s=float(spec.clock_offset_s), clock_drift_ppm=float(spec.clock_drift_ppm),
             omega_dps=np.degrees(motion.omega_body_rps), position_m=motion.pos_m)
-        if kind == "walk":
+        if kind in ("walk", "walk3d"):
             seg = traj.segment_of[sid]
             tr.segment, tr.q_segment_sensor, tr.q_world_segment = seg, traj.mount[sid].copy(), motion.q_segment
         truths[sid] = tr
@@ -181,11 +184,13 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
     samples = samples[np.argsort(t_all, kind="stable")]  # device emission order: by true time
 
     knee = None
-    if kind == "walk":
+    if kind in ("walk", "walk3d"):
         th = truths[1]
         hip = traj.hip_flexion_rad(th.t_s)[0]
         knee = dict(t_s=th.device_time_s.copy(), t_true_s=th.t_s.copy(), knee_deg=traj.knee_truth_deg(th.t_s),
                     hip_flexion_deg=np.degrees(hip))
+        if traj.s.knee_adduction_deg or traj.s.knee_rotation_deg:
+            _, knee["knee_adduction_deg"], knee["knee_rotation_deg"] = traj.knee_jcs_truth_deg(th.t_s)
     return SimResult(cname, fs_hz, tuple(traj.sensor_ids), samples, truths, knee, site.name, duration_s, int(seed))
 
 

@@ -56,6 +56,17 @@ def _sinus(t: np.ndarray, amp: float, rate_rps: float, phase: float) -> Signal:
     return amp * s, amp * rate_rps * c, -amp * rate_rps ** 2 * s
 
 
+def _swing_bump(x: np.ndarray, cadence_hz: float) -> Signal:
+    """sin^2 over the swing phase (gait cycle fraction x in 0.6-1.0), 0 elsewhere, as a Signal in t."""
+    u = (x - 0.6) / 0.4
+    inside = (u > 0) & (u < 1)
+    du = cadence_hz / 0.4
+    v = np.where(inside, np.sin(np.pi * u) ** 2, 0.0)
+    d1 = np.where(inside, np.pi * np.sin(2 * np.pi * u) * du, 0.0)
+    d2 = np.where(inside, 2 * np.pi ** 2 * np.cos(2 * np.pi * u) * du ** 2, 0.0)
+    return v, d1, d2
+
+
 def _smooth(t: np.ndarray, t0: float, T: float, scale: float = 1.0) -> Signal:
     """scale * S((t - t0) / T), quintic smoothstep."""
     s, ds, d2s, _ = smoothstep5((t - t0) / T)
@@ -199,6 +210,21 @@ class WalkSettings:
     #: nominal sensor-to-segment rotation (columns: sensor x, y, z in segment axes): sensor x up the
     #: segment, z lateral (out of the right leg's skin), y posterior
     mount_matrix: tuple = ((0.0, -1.0, 0.0), (0.0, 0.0, -1.0), (1.0, 0.0, 0.0))
+    #: knee ab/adduction (varus positive, right leg) at its peak in swing, deg: a smooth bump over
+    #: the swing phase (gait cycle 0.6-1.0); 0 = a pure hinge
+    knee_adduction_deg: float = 0.0
+    #: tibial internal rotation at its peak in swing, deg (the same bump); 0 = a pure hinge
+    knee_rotation_deg: float = 0.0
+    #: heel-strike transient on each segment's long axis at every right heel strike: a 25 Hz
+    #: oscillation decaying in 20 ms, this peak on the shank (half on the thigh), g; 0 = none.
+    #: It is vibration of the soft tissue and the sensor: it reaches the accelerometers only.
+    heel_strike_g: float = 0.0
+
+
+#: the walk3d scenarios: 4 s standing, 5 deg varus and 10 deg internal tibial rotation at their
+#: peaks in swing, 4 g heel-strike transients on the shank (2 g on the thigh); mounting errors,
+#: turns, gyro bias and uncalibrated magnetometers as in every walk
+WALK3D = WalkSettings(standing_s=4.0, knee_adduction_deg=5.0, knee_rotation_deg=10.0, heel_strike_g=4.0)
 
 
 class WalkTrajectory:
@@ -277,7 +303,10 @@ class WalkTrajectory:
         t_rel = t - s.standing_s
         pelvis_yaw = _add(self._heading(t), _mul(env, _sinus(t_rel, np.radians(s.pelvis_yaw_deg), w, 0.5 * np.pi)))
         hip_rot = _mul(env, _sinus(t_rel, np.radians(s.hip_rotation_deg), w, 0.3))
+        swing = _mul(env, _swing_bump(x, fk))
         return dict(
+            knee_add=_mul(swing, (np.radians(s.knee_adduction_deg),) + (0.0, 0.0)),
+            knee_rot=_mul(swing, (np.radians(s.knee_rotation_deg),) + (0.0, 0.0)),
             env=env, pelvis_yaw=pelvis_yaw,
             thigh_yaw=_add(pelvis_yaw, hip_rot),
             hip_adduction=_mul(env, _sinus(t_rel, np.radians(s.hip_adduction_deg), w, 0.2)),
@@ -294,7 +323,13 @@ class WalkTrajectory:
         thigh = chain([(EZ, *a["thigh_yaw"]), (EX, *a["hip_adduction"]), (EY, *hip)], t.shape[0], order)
         if not shank:
             return thigh, None
-        return thigh, append(*thigh, EY, *a["knee"]) if order else append(thigh[0], None, None, EY, a["knee"][0])
+        factors = [(EY, a["knee"])]  # the joint coordinate system's order: flexion, ab/adduction, rotation
+        if self.s.knee_adduction_deg or self.s.knee_rotation_deg:
+            factors += [(EX, a["knee_add"]), (EZ, a["knee_rot"])]
+        shank = thigh
+        for axis, sig in factors:
+            shank = append(*shank, axis, *sig) if order else append(shank[0], None, None, axis, sig[0])
+        return thigh, shank
 
     def segment_rotation(self, segment: str, t: np.ndarray):
         """wxyz segment-to-ENU orientation of 'thigh' or 'shank' at true times t."""
@@ -327,14 +362,32 @@ class WalkTrajectory:
             seg, r = shank, np.asarray(s.shank_sensor_m, float)
         pos += qrot(seg[0], r)
         acc += accel_of_body_point(*seg, r)
+        if s.heel_strike_g:
+            amp = s.heel_strike_g * (1.0 if sid == 2 else 0.5) * 9.80665
+            acc += qrot(seg[0], np.array([0.0, 0.0, 1.0])) * (amp * self._heel_strike(t))[:, None]
         m = self.mount[sid]
         q = qmul(seg[0], m)
         w = qrot(qconj(m), seg[1])  # body rate of R_seg M: M^T omega_seg (M constant)
         return Motion(q, w, pos, acc, seg[0])
 
+    def _heel_strike(self, t: np.ndarray) -> np.ndarray:
+        """The unit heel-strike transient: since the latest right heel strike, tau,
+        exp(-tau / 20 ms) sin(2 pi 25 Hz tau), during gait only."""
+        tau = (self._phase(t) % 1.0) / self.s.cadence_hz
+        return self._envelope(t)[0] * np.exp(-tau / 0.02) * np.sin(2 * np.pi * 25.0 * tau)
+
+    def knee_jcs_truth_deg(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(flexion, ab/adduction, rotation) of the knee, deg: the joint coordinate system's angles
+        (Grood & Suntay 1983), which for these segment frames are the factors of the chain."""
+        a = self._angles(np.asarray(t, float))
+        return (np.degrees(a["knee"][0]), np.degrees(a["knee_add"][0]), np.degrees(a["knee_rot"][0]))
+
     def knee_truth_deg(self, t: np.ndarray) -> np.ndarray:
-        """Knee flexion from the true segment frames: angle of R_thigh^T R_shank about the thigh's y axis."""
+        """Knee flexion from the true segment frames: angle of R_thigh^T R_shank about the thigh's y axis
+        (with ab/adduction or rotation: the joint coordinate system's flexion)."""
         t = np.asarray(t, float)
+        if self.s.knee_adduction_deg or self.s.knee_rotation_deg:
+            return self.knee_jcs_truth_deg(t)[0]
         out = np.empty(t.shape[0])
         for i in range(0, t.shape[0], 1 << 16):
             tb = t[i:i + (1 << 16)]

@@ -1,0 +1,165 @@
+"""``gyromag process``: the pipeline as an offline job over the whole recording. Live and
+replay stay causal (processor.py); docs/fusion.md says which does what.
+
+1. clocks: where a sensor has no host times (a .bin dump, vendor CSVs), the shank's clock is
+   aligned to the thigh's from the motion (motion_align); when that fails the knee is left out,
+   with the reason, rather than written from misaligned clocks;
+2. pass 1: the online pipeline (Processor) over everything gives each sensor's final
+   calibration;
+3. pass 2: the Processor again with that calibration applied from the first sample, so every
+   orientation has the calibrated heading throughout (an unconverged sensor gets the file's
+   safe stand-in: the prior or no correction, calib.result.safe_to_apply);
+4. the knee from pass 2's orientations over the whole recording (knee_offline).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from acquire.errors import UserError
+from acquire.events import INFO, WARN, Event
+from acquire.samples import by_sensor
+
+from .knee_offline import OfflineKnee, OfflineKneeSettings, whole_recording_knee
+from .motion_align import MotionAlignment, align_from_motion
+
+
+@dataclass
+class OfflineResult:
+    orient: dict  # sid -> (device_time_s, q) from pass 2
+    knee: OfflineKnee | None  # None with fewer than two sensors
+    calibrations: dict  # sid -> CalibrationResult (pass 1's, or the one given)
+    events: list = field(default_factory=list)
+    alignment: MotionAlignment | None = None  # set when the clocks were aligned from the motion
+    heading_calibrated: dict = field(default_factory=dict)  # sid -> bool: pass 2 applied a converged calibration
+
+
+def knee_ids(sensor_ids, thigh_id=None, shank_id=None):
+    """Thigh and shank: as given, else the two lowest ids (lower = thigh), as the Processor picks."""
+    ids = sorted(sensor_ids)
+    th = thigh_id if thigh_id is not None else next((i for i in ids if i != shank_id), None)
+    sh = shank_id if shank_id is not None else next((i for i in ids if i != th), None)
+    return th, sh
+
+
+def _no_host_times(per, sid) -> bool:
+    return not np.isfinite(per[sid]["host_time_s"]).any()
+
+
+def align_clocks(samples, th, sh):
+    """The table with host-time stand-ins from the motion when the thigh or the shank has no
+    host times: thigh device time for the thigh, shank device time minus the offset found for
+    the shank (so the Processor's clock fit pairs them). Returns (table, alignment or None)."""
+    per = by_sensor(samples)
+    if th is None or sh is None or not (_no_host_times(per, th) or _no_host_times(per, sh)):
+        return samples, None
+    a = align_from_motion(per[th]["device_time_s"], per[th]["gyro_dps"], per[sh]["device_time_s"], per[sh]["gyro_dps"])
+    if not a.found:
+        return samples, a
+    out = samples.copy()
+    for sid, off in ((th, 0.0), (sh, a.offset_s)):
+        m = out["sensor_id"] == sid
+        out["host_time_s"][m] = out["device_time_s"][m] - off
+    return out, a
+
+
+def _alignment_event(a: MotionAlignment, th, sh) -> Event:
+    if a.found:
+        return Event("clock-aligned", f"clocks: no host times; sensor {sh}'s clock aligned to sensor {th}'s from the "
+                     f"motion: offset {a.offset_s:+.4f} s (correlation {a.peak:.2f}, confidence {a.confidence:.2f}, "
+                     f"hinge residual {a.hinge_residual_dps:.1f} deg/s)", INFO)
+    return Event("clock-unaligned", f"clocks: no host times and sensor {th}'s and {sh}'s clocks could not be aligned "
+                 f"from the motion ({a.reason}): no knee", WARN)
+
+
+def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, progress=None, settings=None,
+                    threads=None, side: str = "right", knee_settings: OfflineKneeSettings | None = None,
+                    safe_calibration=None) -> OfflineResult:
+    """The offline job (module docstring). ``safe_calibration(sid, result)``: the calibration pass 2
+    applies for pass 1's result (default: calib.result.safe_to_apply with that sensor's field)."""
+    from calib.result import problem, safe_to_apply
+
+    from .commands import process_recording
+
+    ids = np.unique(samples["sensor_id"]).tolist()
+    for sid in (thigh_id, shank_id):
+        if sid is not None and sid not in ids:
+            raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, ids))})")
+    th, sh = knee_ids(ids, thigh_id, shank_id)
+    events: list = []
+    ks = knee_settings or OfflineKneeSettings()
+    no_gait = _no_gait(samples, th, sh, ks)
+    aligned, alignment = (samples, None) if no_gait else align_clocks(samples, th, sh)
+    if alignment is not None:
+        events.append(_alignment_event(alignment, th, sh))
+    cals = calibration
+    if cals is None:  # pass 1: the online calibration over the whole recording
+        _pass(progress, "pass 1/2: calibrating")
+        _, _, cals, ev1 = process_recording(aligned, None, thigh_id, shank_id, progress, settings, threads, knee=False)
+        events += ev1
+    usable = {}
+    for sid, r in cals.items():
+        ok = r.converged and problem(r) is None
+        usable[sid] = r if ok else (safe_calibration(sid, r) if safe_calibration else
+                                    safe_to_apply(r, samples["mag_uT"][samples["sensor_id"] == sid]))
+    # pass 2: every sample with the final calibration (the knee is the whole-recording one below)
+    _pass(progress, "pass 2/2: orientation" if calibration is None else "orientation")
+    orient, _, _, _ = process_recording(aligned, usable, thigh_id, shank_id, progress, settings, threads, knee=False)
+    result = OfflineResult(orient, None, cals, events, alignment,
+                           {sid: bool(r.converged and problem(r) is None) for sid, r in cals.items()})
+    if th is None or sh is None or (alignment is not None and not alignment.found):
+        return result
+    result.knee = OfflineKnee(reason=no_gait) if no_gait else _knee(aligned, orient, th, sh, side, ks)
+    if result.knee.reason:
+        events.append(Event("knee-none", f"knee: {result.knee.reason}", WARN))
+    events += [Event("knee-quality", w, WARN) for w in result.knee.warnings]
+    events += [Event("knee-gap", n, INFO) for n in result.knee.notes]
+    return result
+
+
+def _no_gait(samples, th, sh, ks: OfflineKneeSettings) -> str:
+    """The reason there can be no knee for want of gait ("" when either sensor has enough)."""
+    if th is None or sh is None:
+        return ""
+    per = by_sensor(samples)
+    gait_s = []
+    for sid in (th, sh):
+        t = per[sid]["device_time_s"]
+        fs = 1.0 / float(np.median(np.diff(t))) if len(t) > 1 else 100.0
+        gait_s.append(float((np.linalg.norm(per[sid]["gyro_dps"], axis=1) > ks.gait_dps).sum()) / fs)
+    if max(gait_s) < ks.min_gait_s:
+        return f"the recording has {max(gait_s):.1f} s of gait (at least {ks.min_gait_s:g} s needed): no knee"
+    return ""
+
+
+def _pass(progress, label: str) -> None:
+    if progress is not None and hasattr(progress, "next_pass"):
+        progress.next_pass(label)
+
+
+def _knee(samples, orient, th, sh, side, knee_settings) -> OfflineKnee:
+    """Pair the shank with the thigh on the common time axis (the clock fit of the samples' host
+    times) and run the whole-recording knee."""
+    from . import clock, knee
+
+    per = by_sensor(samples)
+    common = {}
+    for sid in (th, sh):
+        fit = clock.fit_clock(per[sid]["device_time_s"], per[sid]["host_time_s"])
+        common[sid] = fit.to_common(per[sid]["device_time_s"])
+    t1, q1 = orient[th]
+    q2 = knee.interp_compiled(common[sh], orient[sh][1], common[th])
+    g2 = np.stack([np.interp(common[th], common[sh], per[sh]["gyro_dps"][:, i].astype(np.float64)) for i in range(3)], 1)
+    a2 = np.stack([np.interp(common[th], common[sh], per[sh]["acc_g"][:, i].astype(np.float64)) for i in range(3)], 1)
+    fs = 1.0 / float(np.median(np.diff(t1))) if len(t1) > 1 else 100.0
+    k = whole_recording_knee(t1, q1, q2, per[th]["gyro_dps"].astype(np.float64), g2,
+                             per[th]["acc_g"].astype(np.float64), a2, fs, knee_settings, side)
+    inside = (common[th] >= common[sh][0]) & (common[th] <= common[sh][-1])
+    if len(k.time_s) and not inside.all():  # no shank there: no knee (never an extrapolated shank)
+        for a in (k.flexion_deg, k.adduction_deg, k.rotation_deg):
+            a[~inside] = np.nan
+        k.notes.append(f"knee: {int((~inside).sum())} thigh sample(s) have no value: the shank's data does not "
+                       f"reach them ({float(np.mean(~inside)) * 100:.2f} % of the recording, at its ends)")
+    return k
+

@@ -1,0 +1,125 @@
+"""`gyromag process` as an offline job: the knee from the first sample to the last, in three
+degrees of freedom, clocks aligned from the motion when there are no host times, and no knee
+(with the reason) when there is no standing pose, no gait or no alignment."""
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from acquire.samples import by_sensor
+from acquire.sim import scenarios
+from acquire.sim.stream import build_stream, write_session_log
+from acquire.wire import encode_samples
+from fusion.motion_align import align_from_motion
+from viz.cli import main
+
+
+def _knee_csv(path):
+    with open(path) as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["time_s", "knee_deg", "knee_adduction_deg", "knee_rotation_deg"]
+    return np.array([[float(c) if c else np.nan for c in r] for r in rows[1:]])
+
+
+def _bin(path, s):
+    path.write_bytes(encode_samples(s["sensor_id"], s["seq"], s["device_time_us"], s["acc_g"], s["gyro_dps"],
+                                    s["mag_uT"]).tobytes())
+    return path
+
+
+@pytest.fixture(scope="module")
+def walk3d(tmp_path_factory):
+    """The walk3d scenario (knee not a pure hinge, heel-strike transients, mounting errors, turns,
+    uncalibrated magnetometers) as a session log (host times) and as a .bin (none; the shank's
+    clock 0.37 s ahead of the thigh's)."""
+    d = tmp_path_factory.mktemp("walk3d")
+    sim = scenarios.generate("walk3d-park", seed=4, duration_s=45.0)
+    log = d / "walk.log"
+    write_session_log(build_stream(sim), str(log), chunk_s=0.005, port="sim://walk3d")
+    return sim, log, _bin(d / "walk.bin", sim.samples)
+
+
+def _score(sim, k, key_cols=(("knee_deg", 1), ("knee_adduction_deg", 2), ("knee_rotation_deg", 3))):
+    """RMSE per angle from 5 s after walking starts, and the share of those rows with a value."""
+    walking = k[:, 0] >= sim.truth[1].device_time_s[0] + 4.0 + 5.0
+    out = {}
+    for key, col in key_cols:
+        truth = np.interp(k[walking, 0], sim.knee["t_s"], sim.knee[key])
+        e = k[walking, col] - truth
+        out[key] = float(np.sqrt(np.nanmean(e ** 2)))
+    out["coverage"] = float(np.isfinite(k[walking, 1]).mean())
+    return out
+
+
+def test_whole_recording_knee_in_three_degrees_of_freedom(walk3d, tmp_path):
+    sim, log, bin_path = walk3d
+    assert main(["process", str(log), "--out", str(tmp_path / "log")]) == 0
+    k = _knee_csv(tmp_path / "log" / "knee.csv")
+    sc = _score(sim, k)
+    assert sc["coverage"] >= 0.99  # the thigh's last samples after the shank's last are empty
+    assert sc["knee_deg"] <= 2.0
+    assert sc["knee_adduction_deg"] <= 3.0 and sc["knee_rotation_deg"] <= 3.0
+    # a left leg: the same flexion, ab/adduction and rotation with their signs turned
+    assert main(["process", str(log), "--out", str(tmp_path / "left"), "--side", "left"]) == 0
+    kl = _knee_csv(tmp_path / "left" / "knee.csv")
+    np.testing.assert_allclose(kl[:, 1], k[:, 1])
+    np.testing.assert_allclose(kl[:, 2:], -k[:, 2:], atol=1e-9)
+
+
+def test_a_bin_without_host_times_gets_its_clocks_from_the_motion(walk3d, tmp_path, capsys):
+    sim, log, bin_path = walk3d
+    assert main(["process", str(log), "--out", str(tmp_path / "log")]) == 0
+    assert main(["process", str(bin_path), "--out", str(tmp_path / "bin")]) == 0
+    err = capsys.readouterr().err
+    assert "aligned to sensor 1's from the motion: offset +0.37" in err
+    a = _score(sim, _knee_csv(tmp_path / "log" / "knee.csv"))
+    b = _score(sim, _knee_csv(tmp_path / "bin" / "knee.csv"))
+    assert b["coverage"] >= 0.99 and abs(b["knee_deg"] - a["knee_deg"]) <= 0.5
+
+
+def test_motion_alignment_finds_a_known_offset_and_refuses_unrelated_motion():
+    sim = scenarios.generate("walk-park", seed=2, duration_s=40.0)
+    per = by_sensor(sim.samples)
+    t1, g1, t2, g2 = per[1]["device_time_s"], per[1]["gyro_dps"], per[2]["device_time_s"], per[2]["gyro_dps"]
+    true = float(np.interp(20.0, sim.truth[2].t_s, t2) - np.interp(20.0, sim.truth[1].t_s, t1))
+    for extra_s in (0.0, -1.9, 12.5):  # any offset, beyond a stride too
+        a = align_from_motion(t1, g1, t2 + extra_s, g2)
+        assert a.found and abs(a.offset_s - (true + extra_s)) < 0.005, a
+    rng = np.random.default_rng(0)
+    blocks = np.array_split(np.arange(len(g2)), 40)
+    shuffled = np.concatenate([blocks[i] for i in rng.permutation(len(blocks))])
+    a = align_from_motion(t1, g1, t2, g2[shuffled])
+    assert not a.found and a.reason
+
+
+def test_unalignable_clocks_leave_the_knee_out(tmp_path, capsys):
+    sim = scenarios.generate("walk-park", seed=2, duration_s=30.0)
+    s = sim.samples.copy()
+    sh = np.flatnonzero(s["sensor_id"] == 2)
+    rng = np.random.default_rng(1)
+    blocks = np.array_split(sh, 30)
+    src = np.concatenate([blocks[i] for i in rng.permutation(len(blocks))])
+    for f in ("acc_g", "gyro_dps", "mag_uT"):
+        s[f][sh] = s[f][src]  # the shank's motion no longer matches the thigh's
+    assert main(["process", str(_bin(tmp_path / "x.bin", s)), "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    assert "could not be aligned from the motion" in err and "no knee" in err
+    assert not (tmp_path / "o" / "knee.csv").exists()
+
+
+@pytest.mark.parametrize("case", ["starts mid-walk", "never walks"])
+def test_no_standing_pose_or_no_gait_gives_no_knee_and_says_why(case, tmp_path, capsys):
+    if case == "starts mid-walk":
+        sim = scenarios.generate("walk-park", seed=3, duration_s=40.0)
+        s = sim.samples[sim.samples["device_time_s"] >= 12.0]  # recording began 9 s into the walk
+        want = "no standing pose found"
+    else:
+        sim = scenarios.generate("walk-park", seed=3, duration_s=2.5)  # the standing start only
+        s = sim.samples
+        want = "s of gait"
+    assert main(["process", str(_bin(tmp_path / "x.bin", s)), "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    assert want in err
+    assert not (tmp_path / "o" / "knee.csv").exists()

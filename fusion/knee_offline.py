@@ -38,7 +38,7 @@ class OfflineKneeSettings:
     axis_samples: int = 6000
     """at most this many gait pairs, evenly spaced over the recording, enter the axis fit; default 6000."""
     world_axis_fit: bool = True
-    """refine the gyro hinge fit's axes on the orientations (``_world_axis_fit``); default True."""
+    """refine the gyro hinge fit's thigh axis on the orientations (segment.refine_thigh_axis); default True."""
 
 
 @dataclass
@@ -116,7 +116,7 @@ def whole_recording_knee(t_s, q1, q2, g1_dps, g2_dps, acc1_g, acc2_g, fs_hz: flo
     j1, j2, resid = fit
     delta, delta0, _ = _headings(q1, q2, j1, j2, zero, t_s, moving, st)
     if st.world_axis_fit:
-        j1, j2 = _world_axis_fit(q1[gi], q2[gi], j1, j2, float(np.median(delta[gi])))
+        j1 = segment.refine_thigh_axis(q1[gi], q2[gi], j1, j2, float(np.median(delta[gi])))
         delta, delta0, _ = _headings(q1, q2, j1, j2, zero, t_s, moving, st)
     z1, z2 = np.broadcast_to(zero[0], q1.shape), np.broadcast_to(zero[1], q2.shape)
     q_rel, q_rel0 = knee.relative_pair(q1[moving], q2[moving], zero[0], zero[1], delta[moving], delta0)
@@ -135,30 +135,6 @@ def whole_recording_knee(t_s, q1, q2, g1_dps, g2_dps, acc1_g, acc2_g, fs_hz: flo
         out.warnings.append(f"knee: poor hinge fit (residual {resid:.1f} deg/s > {st.poor_hinge_dps:g}): "
                             "the flexion axis is uncertain (a loose strap, or a recording that starts mid-walk?)")
     return out
-
-
-def _world_axis_fit(q1, q2, j1, j2, delta):
-    """The thigh's hinge axis refined on the orientations: j1 and one relative heading delta that
-    minimise sum |R1 j1 - Rz(delta) R2 j2|^2 over gait (for a hinge the axis is one vector in
-    the world), with the gyro fit's j2. Seel's gyro fit leaves j1 loose when the thigh turns
-    about one axis only, and a knee that is not a pure hinge (ab/adduction, tibial rotation in
-    swing) then tilts it by tens of degrees; j2, which the shank's richer motion pins down, and
-    the thigh's tilt through the stride pin it down here. Returns (j1 signed as given, j2)."""
-    from scipy.optimize import least_squares
-
-    from . import quat
-
-    a2 = quat.rotate(q2, np.broadcast_to(j2, (len(q2), 3)))
-
-    def residual(p):
-        a1 = quat.rotate(q1, np.broadcast_to(segment._unit(p[0], p[1]), (len(q1), 3)))
-        c, s_ = np.cos(p[2]), np.sin(p[2])
-        b = np.stack([c * a2[:, 0] - s_ * a2[:, 1], s_ * a2[:, 0] + c * a2[:, 1], a2[:, 2]], axis=1)
-        return (a1 - b).ravel()
-
-    sol = least_squares(residual, np.r_[segment._angles(j1), delta], method="lm", max_nfev=400)
-    n1 = segment._unit(sol.x[0], sol.x[1])
-    return n1 if float(np.dot(n1, j1)) >= 0 else -n1, j2
 
 
 def _aligned_shank_axis(zero, j1, j2, delta0):

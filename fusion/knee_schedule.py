@@ -81,6 +81,9 @@ class KneeSchedule:
         self.next_fit = None
         self.next_delta = -1
         self.reopens: list[float] = []  # heading re-opens (common time, either sensor) not reached yet
+        self.reopen_at: dict[float, int] = {}  # re-open (common time) -> knee sample index where it is reached
+        self.n_settle = max(1, int(round(ps.heading_settle_s * fs_hz)))  # knee samples a re-opened heading settles
+        self.no_zero_said = False
         self.reopen_c = -np.inf  # the latest one reached: relative-heading fits use no older pairs
         self.moving = 0
         self.stride = max(1, int(round(fs_hz / ps.axis_pairs_hz)))
@@ -125,6 +128,10 @@ class KneeSchedule:
         axes = np.full((n, 3), np.nan)
         delta, delta0 = np.empty(n), np.empty(n)
         k0 = self.k
+        for r in self.reopens:  # where each pending re-open is reached, in knee samples
+            i = int(np.searchsorted(c, r))
+            if r not in self.reopen_at and i < n:
+                self.reopen_at[r] = k0 + i
         seg_start = pk = pos = 0
         while (ev := self._next_event(pos, marks, cm, c, k0, n)) is not None:
             kk, kind = ev
@@ -145,7 +152,18 @@ class KneeSchedule:
         self.k = k0 + n
         self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:], c[pk:])
         out = knee.flexion_compiled(q1, q2, z1, z2, delta, delta0, axes)  # NaN before the flexion axis is known
-        return KneeOutput(tt.copy(), out, np.isfinite(axes[:, 0]), th.copy())
+        out[self._settling(k0, n)] = np.nan
+        return KneeOutput(tt.copy(), out, np.isfinite(out), th.copy())
+
+    def _settling(self, k0, n):
+        """Knee samples k0..k0+n-1 within heading_settle_s of samples after a heading re-open:
+        the relative heading is the old one until the settled refit, and the knee there can be
+        tens of degrees off, so it is withheld (NaN) rather than published."""
+        k = k0 + np.arange(n)
+        hold = np.zeros(n, bool)
+        for g in list(self.reopen_at.values())[-8:]:
+            hold |= (k >= g) & (k < g + self.n_settle)
+        return hold
 
     def _paired(self, final: bool):
         """The thigh samples the shank has reached, with the shank's orientation at their times:
@@ -209,12 +227,12 @@ class KneeSchedule:
             cand.append((self.next_fit - k0, "fit"))
             if self.j1 is not None:
                 cand.append((self.next_delta - k0, "delta"))
-                if self.reopens:  # a heading re-opened: refit once it has settled
-                    cand.append((max(pos, int(np.searchsorted(c, self.reopens[0] + ps.heading_settle_s))), "settled"))
+                if self.reopens and self.reopens[0] in self.reopen_at:  # a heading re-opened: refit once it has settled
+                    cand.append((max(pos, self.reopen_at[self.reopens[0]] + self.n_settle - k0), "settled"))
         cand = [c_ for c_ in cand if pos <= c_[0] < n]
         if not cand:
             return None
-        order = {"zero": 0, "first": 1, "fit": 1, "delta": 2, "settled": 2}
+        order = {"zero": 0, "first": 1, "fit": 1, "settled": 2, "delta": 3}  # settled first: it also resets the delta schedule
         return min(cand, key=lambda x: (x[0], order[x[1]]))
 
     def _set_zero(self, mark, at, events):
@@ -229,8 +247,13 @@ class KneeSchedule:
     def _refit(self, kind, k, at, events):
         """At knee sample k: an axis fit (first / fit) or a relative-heading refit (delta, settled)."""
         if kind in ("first", "fit"):
-            self._fit_axis(at, events)
-            self.next_fit = k + max(1, int(round(self.ps.axis_refit_s * self.fs)))
+            taken = self._fit_axis(at, events)
+            retry = self.j1 is None and not taken  # a first solution failed the quality test: try again soon
+            self.next_fit = k + max(1, int(round((self.ps.axis_retry_s if retry else self.ps.axis_refit_s) * self.fs)))
+            if taken and not self.zero_final and not self.no_zero_said:
+                self.no_zero_said = True
+                events.append(self._event("knee-no-standing-pose", "knee: no standing pose found yet (both sensors "
+                                          f"still for {self.ps.zero_rest_s:g} s): no knee until one is", at, "WARN"))
         else:
             if kind == "settled":
                 self.reopen_c = self.reopens.pop(0)
@@ -240,10 +263,11 @@ class KneeSchedule:
         self.next_delta = k + (max(1, int(round(self.fs))) if kind == "settled" else dn)
 
     def _fill(self, z1, z2, delta, delta0, axes, a, b):
-        """Samples a..b-1 use the state in force now."""
+        """Samples a..b-1 use the state in force now; no axis (no value) while the zero is only the
+        provisional one, so no angle is published against a standing pose not seen."""
         z1[a:b], z2[a:b] = self.zero
         delta[a:b], delta0[a:b] = self.delta, self.delta0
-        if self.j1 is not None:
+        if self.j1 is not None and self.zero_final:
             axes[a:b] = self.j1
 
     def _add_pairs(self, g1, g2, q1, q2, c):
@@ -261,23 +285,67 @@ class KneeSchedule:
             self.delta, self.delta0, self.flip = knee.heading_offsets(q1[mv], q2[mv], self.j1, self.j2,
                                                                       self.zero, self.flip)
 
-    def _fit_axis(self, at, events):
+    def _fit_axis(self, at, events) -> bool:
+        """An axis fit on the kept pairs: the gyro hinge fit, its thigh axis refined on the
+        orientations, the relative heading, the flexion sign. A first solution is taken only if
+        it passes the quality test (hinge residual, strides); a later one that moves the angle
+        by more than ``knee_change_event_deg`` is an event. Returns whether it was taken."""
         g1, g2, q1, q2 = self.pairs.last()
         r = segment.fit_hinge_axes(g1, g2, self.j1, self.j2)
         if r is None:
-            return
+            return False
         j1, j2, resid = r
+        strides = segment.count_strides(g2, self.fs / self.stride)
         first = self.j1 is None
+        if first and (resid > self.ps.knee_max_residual_dps or strides < self.ps.knee_min_strides):
+            events.append(self._event("knee-axis-rejected", f"knee: flexion-axis fit not used yet (hinge residual "
+                                      f"{resid:.1f} deg/s, limit {self.ps.knee_max_residual_dps:g}; {strides} strides, "
+                                      f"{self.ps.knee_min_strides} needed); no knee until one passes", at, "WARN"))
+            return False
+        old = (self.j1, self.j2, self.delta, self.delta0, self.flip)
         self.j1, self.j2 = j1, j2
         self.flip = None  # new axes: choose the relative-heading branch afresh
         self._fit_delta()
+        self._refine_thigh_axis()
         recent = max(1, int(round(2 * self.ps.heading_refit_s * self.fs / self.stride)))  # pairs in today's frames
-        q_rel, q_rel0 = knee.relative_pair(q1[-recent:], q2[-recent:], self.zero[0], self.zero[1], self.delta,
-                                           self.delta0)
+        q1r, q2r = q1[-recent:], q2[-recent:]
+        q_rel, q_rel0 = knee.relative_pair(q1r, q2r, self.zero[0], self.zero[1], self.delta, self.delta0)
+        j1 = self.j1
         self.j1 = knee.orient_axis(q_rel, q_rel0, j1)
         if float(np.dot(self.j1, j1)) < 0:
             self.flip = None  # j1 flipped: so does the branch
+            self._fit_delta()
         if first:
-            events.append(Event("knee-axis", f"knee: flexion axis estimated (hinge residual {resid:.1f} deg/s, "
-                                f"relative heading {np.degrees(self.delta):.1f} deg)",
-                                time_s=float(at[0]), device_time_s=float(at[1]), sensor_id=self.thigh_id))
+            events.append(self._event("knee-axis", f"knee: flexion axis estimated (hinge residual {resid:.1f} deg/s, "
+                                      f"{strides} strides, relative heading {np.degrees(self.delta):.1f} deg)", at))
+        else:
+            self._change_event(old, q1r, q2r, resid, strides, at, events)
+        return True
+
+    def _refine_thigh_axis(self):
+        """segment.refine_thigh_axis on the gait pairs since the latest heading re-open (one
+        relative heading holds across them), then the relative heading again."""
+        g1, g2, q1, q2 = self.pairs.last(since_s=self.reopen_c)
+        mv = np.maximum(np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)) > 30.0
+        if mv.sum() < 200:
+            return
+        j2 = -self.j2 if self.flip else self.j2  # the sign for which Rz(delta) R2 j2 is R1 j1
+        self.j1 = segment.refine_thigh_axis(q1[mv], q2[mv], self.j1, j2, self.delta)
+        self.flip = None
+        self._fit_delta()
+
+    def _change_event(self, old, q1, q2, resid, strides, at, events):
+        """An event when the new solution moves the recent knee angles by more than knee_change_event_deg."""
+        j1o, _, do, d0o, _ = old
+        if j1o is None or not len(q1):
+            return
+        before = knee.flexion_deg(*knee.relative_pair(q1, q2, self.zero[0], self.zero[1], do, d0o), j1o)
+        after = knee.flexion_deg(*knee.relative_pair(q1, q2, self.zero[0], self.zero[1], self.delta, self.delta0), self.j1)
+        change = float(np.sqrt(np.mean((after - before) ** 2)))
+        if change > self.ps.knee_change_event_deg:
+            events.append(self._event("knee-solution-changed", f"knee: new flexion-axis solution moves the angle by "
+                                      f"{change:.1f} deg RMS over the last {2 * self.ps.heading_refit_s:g} s (hinge "
+                                      f"residual {resid:.1f} deg/s, {strides} strides)", at, "WARN"))
+
+    def _event(self, kind, text, at, level="INFO") -> Event:
+        return Event(kind, text, level, self.thigh_id, float(at[0]), float(at[1]))

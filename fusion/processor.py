@@ -66,6 +66,16 @@ class ProcessorSettings:
     """first flexion-axis fit after this much gait (|w| > 30 deg/s) has accumulated (s); default 10."""
     axis_refit_s: float = 30.0
     """refit the flexion axis every this many seconds of knee samples (s); default 30."""
+    axis_retry_s: float = 5.0
+    """a first axis fit that failed the quality test is tried again this much later (s); default 5."""
+    knee_max_residual_dps: float = 20.0
+    """quality: a first axis fit is taken only with a hinge residual at most this (deg/s); default
+    20 (good walks give 1-10, a knee with 5 deg varus and 10 deg tibial rotation in swing 16;
+    a recording that starts mid-walk or a loose strap more)."""
+    knee_min_strides: int = 6
+    """quality: ... and at least this many strides among the pairs; default 6."""
+    knee_change_event_deg: float = 3.0
+    """a later axis fit that moves the last 10 s of knee angles by more than this RMS is an event (deg); default 3."""
     axis_window_s: float = 120.0
     """pairs kept for the axis fit: the last this many seconds (s); default 120."""
     axis_pairs_hz: float = 100.0
@@ -82,9 +92,10 @@ class ProcessorSettings:
     heading_settle_s: float = 0.3
     """after either sensor's heading is re-opened (its calibration converged), the knee's relative
     heading is refitted this long later and again 1 s after, from the pairs since then only, so the
-    knee does not carry the old heading until the regular refit (s); default 0.3 (the re-opened
-    heading settles within a few field samples; each 0.1 s longer adds ~0.5 deg to the knee RMSE
-    of the 15 s around the hand-over on the simulated walk)."""
+    knee does not carry the old heading until the regular refit; the knee is withheld (NaN) until
+    the first of those refits (s); default 0.3 (the re-opened heading settles within a few field
+    samples; each 0.1 s longer adds ~0.5 deg to the knee RMSE of the 15 s around the hand-over on
+    the simulated walk)."""
     heading_reopen_sigma_deg: float = 60.0
     """heading std set when the online calibration converges, so the field re-sets it (deg); default 60."""
     calib_chunk_s: float = 1.0

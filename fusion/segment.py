@@ -69,3 +69,43 @@ def fit_hinge_axes(gyro1_dps: np.ndarray, gyro2_dps: np.ndarray, j1_init=None, j
     sol = least_squares(hinge_residual, p0, jac=hinge_jacobian, args=(w1, w2), method="lm", max_nfev=200)
     j1, j2 = _unit(sol.x[0], sol.x[1]), _unit(sol.x[2], sol.x[3])
     return j1, j2, float(np.degrees(np.sqrt(np.mean(sol.fun ** 2))))
+
+
+def refine_thigh_axis(q1, q2, j1, j2, delta):
+    """The thigh's hinge axis refined on the orientations: j1 and one relative heading delta that
+    minimise sum |R1 j1 - Rz(delta) R2 j2|^2 over gait (for a hinge the axis is one vector in
+    the world), with the gyro fit's j2. Seel's gyro fit leaves j1 loose when the thigh turns
+    about one axis only, and a knee that is not a pure hinge (ab/adduction, tibial rotation in
+    swing) then tilts it by tens of degrees; j2, which the shank's richer motion pins down, and
+    the thigh's tilt through the stride pin it down here. q1/q2 paired thigh and shank
+    orientations over gait; delta the relative heading to start from (rad). Returns j1, signed as given."""
+    from scipy.optimize import least_squares
+
+    from . import quat
+
+    a2 = quat.rotate(q2, np.broadcast_to(j2, (len(q2), 3)))
+
+    def residual(p):
+        a1 = quat.rotate(q1, np.broadcast_to(_unit(p[0], p[1]), (len(q1), 3)))
+        c, s_ = np.cos(p[2]), np.sin(p[2])
+        b = np.stack([c * a2[:, 0] - s_ * a2[:, 1], s_ * a2[:, 0] + c * a2[:, 1], a2[:, 2]], axis=1)
+        return (a1 - b).ravel()
+
+    sol = least_squares(residual, np.r_[_angles(j1), delta], method="lm", max_nfev=400)
+    n1 = _unit(sol.x[0], sol.x[1])
+    return n1 if float(np.dot(n1, j1)) >= 0 else -n1
+
+
+def count_strides(shank_gyro_dps: np.ndarray, fs_hz: float, swing_dps: float = 100.0,
+                  min_stride_s: float = 0.6) -> int:
+    """Strides among evenly spaced shank gyro samples: rises of |w| above ``swing_dps`` (the
+    shank swings at 200-500 deg/s, stands at a few), at least ``min_stride_s`` apart."""
+    w = np.linalg.norm(np.asarray(shank_gyro_dps, dtype=np.float64), axis=1)
+    up = np.flatnonzero((w[1:] > swing_dps) & (w[:-1] <= swing_dps)) + 1
+    n, last = 0, -np.inf
+    gap = min_stride_s * fs_hz
+    for i in up.tolist():
+        if i - last >= gap:
+            n += 1
+            last = i
+    return n

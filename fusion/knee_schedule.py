@@ -153,7 +153,20 @@ class KneeSchedule:
         self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:], c[pk:])
         out = knee.flexion_compiled(q1, q2, z1, z2, delta, delta0, axes)  # NaN before the flexion axis is known
         out[self._settling(k0, n)] = np.nan
+        if final and n and (self.j1 is None or not self.zero_final):
+            self._no_knee_event((th[-1], tt[-1]), events)
         return KneeOutput(tt.copy(), out, np.isfinite(out), th.copy())
+
+    def _no_knee_event(self, at, events):
+        """At the end of a stream that never gave a knee: why (the viewer's event log and stderr)."""
+        if not self.zero_final:
+            why = f"no standing pose was found (both sensors still for {self.ps.zero_rest_s:g} s)"
+        elif self.next_fit is None:
+            why = (f"the recording has {self.moving / self.fs:.1f} s of gait; the flexion axis needs "
+                   f"{self.ps.axis_min_motion_s:g} s")
+        else:
+            why = "no flexion-axis solution passed the quality test"
+        events.append(self._event("knee-none", f"knee: no knee angle in this recording: {why}", at, "WARN"))
 
     def _settling(self, k0, n):
         """Knee samples k0..k0+n-1 within heading_settle_s of samples after a heading re-open:

@@ -32,3 +32,11 @@ def test_a_recording_that_starts_mid_walk_publishes_no_knee_and_says_why():
     _, (t, knee_deg), _, events = process_recording(s)
     assert len(t) and not np.isfinite(knee_deg).any()
     assert any(e.kind == "knee-no-standing-pose" for e in events)
+
+
+def test_a_recording_without_gait_says_so_at_its_end():
+    sim = scenarios.generate("walk-park", seed=3, duration_s=8.0)  # 3 s standing, 5 s of walking
+    _, (t, knee_deg), _, events = process_recording(_with_host_times(sim))
+    assert not np.isfinite(knee_deg).any()
+    ev = [e for e in events if e.kind == "knee-none"]
+    assert len(ev) == 1 and "s of gait" in ev[0].text and ev[0].level == "WARN"

@@ -49,8 +49,9 @@ def _no_host_times(per, sid) -> bool:
 
 def align_clocks(samples, th, sh):
     """The table with host-time stand-ins from the motion when the thigh or the shank has no
-    host times: thigh device time for the thigh, shank device time minus the offset found for
-    the shank (so the Processor's clock fit pairs them). Returns (table, alignment or None)."""
+    host times: the thigh's device time since its first sample, and the shank's device time
+    minus the offset found, on the same origin (so the Processor's clock fit pairs them).
+    Returns (table, alignment or None: no alignment was needed)."""
     per = by_sensor(samples)
     if th is None or sh is None or not (_no_host_times(per, th) or _no_host_times(per, sh)):
         return samples, None
@@ -58,13 +59,14 @@ def align_clocks(samples, th, sh):
     if not a.found:
         return samples, a
     out = samples.copy()
+    t0 = float(per[th]["device_time_s"][0])
     for sid, off in ((th, 0.0), (sh, a.offset_s)):
         m = out["sensor_id"] == sid
-        out["host_time_s"][m] = out["device_time_s"][m] - off
+        out["host_time_s"][m] = out["device_time_s"][m] - off - t0
     return out, a
 
 
-def _alignment_event(a: MotionAlignment, th, sh) -> Event:
+def alignment_event(a: MotionAlignment, th, sh) -> Event:
     if a.found:
         return Event("clock-aligned", f"clocks: no host times; sensor {sh}'s clock aligned to sensor {th}'s from the "
                      f"motion: offset {a.offset_s:+.4f} s (correlation {a.peak:.2f}, confidence {a.confidence:.2f}, "
@@ -92,7 +94,7 @@ def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, pro
     no_gait = _no_gait(samples, th, sh, ks)
     aligned, alignment = (samples, None) if no_gait else align_clocks(samples, th, sh)
     if alignment is not None:
-        events.append(_alignment_event(alignment, th, sh))
+        events.append(alignment_event(alignment, th, sh))
     cals = calibration
     if cals is None:  # pass 1: the online calibration over the whole recording
         _pass(progress, "pass 1/2: calibrating")

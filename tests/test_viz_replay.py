@@ -128,3 +128,22 @@ def test_a_cut_off_log_replays_what_it_holds_and_says_so(session_log, tmp_path, 
     assert 1000 < s.samples < 4000
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"gyromag: note: {cut}: cut at byte")
+
+
+def test_replay_of_a_bin_aligns_the_clocks_from_the_motion(tmp_path, capsys):
+    """A .bin has no host times and the simulated shank's clock runs 0.37 s ahead: replay aligns
+    the clocks from the motion, says so, and the knee it logs follows the truth."""
+    from acquire.sim import scenarios
+    from acquire.sim.stream import build_stream
+
+    sim = scenarios.generate("walk", seed=5, duration_s=30.0)
+    path = tmp_path / "walk.bin"
+    path.write_bytes(build_stream(sim).data)
+    _replay(str(path), tmp_path / "b.rrd")
+    assert "aligned to sensor 1's from the motion: offset +0.37" in capsys.readouterr().err
+    knee = read_rrd(str(tmp_path / "b.rrd"))[E.KNEE]["Scalars:scalars"]
+    v, t = knee.flat(), knee.time(E.device_time(1))
+    ok = np.isfinite(v)
+    assert ok.sum() > 1000
+    err = v[ok] - np.interp(t[ok], sim.knee["t_s"], sim.knee["knee_deg"])
+    assert np.sqrt(np.mean(err ** 2)) < 3.0

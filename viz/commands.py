@@ -61,13 +61,30 @@ def _load_calibration(path: str | None):
     return load_for_use(path, lambda line: print(f"gyromag: {line}", file=sys.stderr))
 
 
-def _make_processor(calibration, sensor_ids, fs_hz=None):
-    """The Processor for ``sensor_ids`` (two sensors: the lower id is the thigh), with their rates."""
+def _make_processor(calibration, sensor_ids, fs_hz=None, knee: bool = True):
+    """The Processor for ``sensor_ids`` (two sensors: the lower id is the thigh), with their rates;
+    knee=False: no knee (thigh None)."""
     from fusion.processor import Processor
 
     ids = sorted(int(s) for s in sensor_ids)
-    thigh, shank = (ids[0], ids[1]) if len(ids) >= 2 else (None, None)
-    return Processor(calibration=calibration, thigh_id=thigh, shank_id=shank, fs_hz=fs_hz), thigh
+    thigh, shank = (ids[0], ids[1]) if len(ids) >= 2 and knee else (None, None)
+    return Processor(calibration=calibration, thigh_id=thigh, shank_id=shank, fs_hz=fs_hz, knee=knee), thigh
+
+
+def _replay_clocks(loaded, ids):
+    """Inputs without host times: the two sensors' clocks aligned from the motion, as process
+    does (fusion.offline.align_clocks), so the knee is not computed from misaligned clocks.
+    Returns (whether a knee can be computed, the alignment Event or None); the samples are
+    replaced by the aligned table."""
+    from fusion.offline import align_clocks, alignment_event
+
+    if len(ids) < 2:
+        return True, None
+    aligned, a = align_clocks(loaded.samples, ids[0], ids[1])
+    if a is None:
+        return True, None
+    loaded.samples = aligned
+    return a.found, alignment_event(a, ids[0], ids[1])
 
 
 def warm_up(calibration, sensor_ids, fs_hz=None) -> None:
@@ -323,9 +340,12 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
     loaded = load(path)
     loaded.print_notes(path)
     ids = sorted(int(s) for s in np.unique(loaded.samples["sensor_id"])) if loaded.samples.shape[0] else [1]
+    knee, clock_event = _replay_clocks(loaded, ids)
+    if clock_event is not None:
+        print(f"gyromag: {'warning: ' if clock_event.level != 'INFO' else ''}{clock_event.text}", file=sys.stderr)
     t = recording_timeline_s(loaded.samples)
     total = float(t.max() - t.min()) if t.shape[0] else 0.0
-    processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.device_info))
+    processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.device_info), knee)
     with OutputSet() as outs:  # a saved .rrd appears under its name only when complete
         save_path = outs.add(choice.target) if choice.kind == "save" else None
         rec = open_recording(choice, build_blueprint(ids, knee=thigh is not None), recording_id=recording_id,
@@ -333,6 +353,8 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
         try:
             flush = 10.0 if speed is None else (1.0 if choice.kind == "save" else 0.0)
             sink = RerunSink(rec, SinkSettings(flush_period_s=flush), thigh_id=thigh)
+            if clock_event is not None:
+                sink.log_event(clock_event)
             prog = Progress(total, label="replay") if progress else None
             summary = replay(loaded, Step(processor, sink), speed, settings, prog)
         finally:

@@ -186,7 +186,8 @@ def _register_export(sub) -> None:
         "columns sensor_id,seq,device_time_s,host_time_s,ax_g,...,mz_uT. Values round-trip exactly; "
         "host_time_s is seconds since the session start, empty where the input has none.",
     )
-    p.add_argument("input", metavar="INPUT", help="session log, .bin or vendor CSV")
+    p.add_argument("input", metavar="INPUT", nargs="+",
+                   help="session log, .bin or vendor CSV; several: one recording (e.g. one vendor CSV per sensor)")
     p.add_argument("--out", required=True, help="CSV file to write ('-' for stdout)")
     p.add_argument("--column-map", default=None, metavar="FILE",
                    help="vendor CSV only: JSON or TOML column map (see docs/vendor-csv-import.md)")
@@ -201,7 +202,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     from .outputs import atomic_open, check_outputs
     from .vendor_csv import load_column_map
 
-    check_outputs({"--out": args.out}, {"INPUT": args.input, "--column-map": args.column_map}, args.overwrite)
+    check_outputs({"--out": args.out}, [("INPUT", p) for p in args.input] + [("--column-map", args.column_map)],
+                  args.overwrite)
     cm = None
     if args.column_map is not None or args.sensor_id is not None:
         cm = load_column_map(args.column_map)

@@ -64,9 +64,11 @@ class Recording:
     def notes(self) -> list[str]:
         return list(self.meta.notes)
 
-    def print_notes(self, path: str) -> None:
+    def print_notes(self, path) -> None:
         """What the import recovered from (a cut-off tail, CRC failures), as one line on stderr;
-        export, process and replay all say it."""
+        export, process and replay all say it. ``path``: the input, or the list of them."""
+        if isinstance(path, (list, tuple)):
+            path = " + ".join(map(str, path))
         if self.notes:
             sys.stderr.write(f"gyromag: note: {path}: {'; '.join(self.notes)}\n")
 
@@ -157,8 +159,11 @@ def load_bin(path: str) -> Recording:
     return Recording(samples, "bin", counters, meta, None)
 
 
-def load(path: str | os.PathLike, column_map: dict | str | None = None) -> Recording:
-    """Import any supported input file; UserError (one line) if it is not importable."""
+def load(path, column_map: dict | str | None = None) -> Recording:
+    """Import any supported input file, or several (a list: ``load_many``); UserError (one line)
+    if one is not importable."""
+    if isinstance(path, (list, tuple)):
+        return load_many(path, column_map) if len(path) != 1 else load(path[0], column_map)
     path = os.fspath(path)
     kind = detect_kind(path)
     if kind == "session-log":
@@ -169,3 +174,39 @@ def load(path: str | os.PathLike, column_map: dict | str | None = None) -> Recor
     if samples.shape[0] == 0:
         raise UserError(f"{path}: the vendor CSV has a header but no data rows")
     return Recording(samples, "vendor-csv", counters, RecordingMeta(**meta), None)
+
+
+def load_many(paths, column_map: dict | str | None = None) -> Recording:
+    """Several inputs as one recording, e.g. one vendor CSV per sensor. Vendor CSVs carry no
+    sensor id, so with several of them the i-th vendor CSV in ``paths`` becomes sensor i
+    (1, 2, ...); session logs and .bin dumps keep their ids. Two inputs with one sensor id are a
+    UserError (never merged). The samples are each input's, one input after the other (every
+    consumer works per sensor); no host times are invented."""
+    recs = [load(os.fspath(p), column_map) for p in paths]
+    n_csv = 0
+    owner: dict[int, str] = {}
+    for p, r in zip(paths, recs):
+        if r.kind == "vendor-csv":
+            n_csv += 1
+            r.samples["sensor_id"] = n_csv
+        for sid in np.unique(r.samples["sensor_id"]).tolist():
+            if sid in owner:
+                raise UserError(f"sensor {sid} is in both {owner[sid]} and {os.fspath(p)}; two inputs must hold "
+                                f"different sensors (give a vendor CSV's column map its own sensor_id)")
+            owner[sid] = os.fspath(p)
+    meta = RecordingMeta(file=" + ".join(os.fspath(p) for p in paths))
+    for p, r in zip(paths, recs):
+        m = r.meta
+        meta.ports += list(m.ports) or [os.fspath(p)]
+        meta.device_info.update(m.device_info)
+        meta.sensor_counters.update(m.sensor_counters)
+        meta.notes += [f"{os.fspath(p)}: {n}" for n in m.notes]
+        meta.port_counters += list(m.port_counters)
+        meta.events += list(m.events)
+    if n_csv > 1:
+        meta.notes.append("vendor CSVs as sensors " + ", ".join(
+            f"{i + 1} ({os.path.basename(os.fspath(p))})"
+            for i, p in enumerate(p for p, r in zip(paths, recs) if r.kind == "vendor-csv")))
+    kinds = sorted({r.kind for r in recs})
+    return Recording(np.concatenate([r.samples for r in recs]), kinds[0] if len(kinds) == 1 else "+".join(kinds),
+                     _sum_counters([r.counters for r in recs]), meta, None)

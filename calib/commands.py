@@ -16,7 +16,7 @@ def register(sub) -> None:
     p = sub.add_parser("calibrate", help="estimate magnetometer calibration from a recording",
                        description="Estimate hard/soft-iron calibration of every sensor in INPUT "
                                    "(session log, .bin frame dump or vendor CSV).")
-    p.add_argument("input", metavar="INPUT", help="recording to calibrate from")
+    p.add_argument("input", metavar="INPUT", nargs="+", help="recording(s) to calibrate from (several: one recording)")
     p.add_argument("--method", choices=METHODS, default="ekf",
                    help="ekf: production filter (default); ekf-prior: paper EKF from --prior; "
                         "ekf-seed: paper EKF from arbitrary init; ellipsoid / circle: batch fits")
@@ -65,13 +65,13 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
     from acquire.outputs import check_outputs
 
-    check_outputs({"--out": args.out}, {"INPUT": args.input, "--prior": args.prior}, args.overwrite)
+    check_outputs({"--out": args.out}, [("INPUT", p) for p in args.input] + [("--prior", args.prior)], args.overwrite)
     if args.method == "ekf-prior" and not args.prior:
         raise UserError("--method ekf-prior needs --prior calibration.json (e.g. from `gyromag calibrate INPUT --method ellipsoid --out calibration.json`)")
     priors = load_calibration(args.prior) if args.prior else {}
     samples = _load_samples(args.input)
     if len(samples) == 0:
-        raise UserError(f"{args.input}: no samples decoded; is it a gyromag recording?")
+        raise UserError(f"{' + '.join(args.input)}: no samples decoded; is it a gyromag recording?")
     results = {}
     for sid, rows in by_sensor(samples).items():
         prior = None

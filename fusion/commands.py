@@ -36,7 +36,9 @@ def register(sub) -> None:
         "found from all of it. Writes samples.csv, calibration.json, orientation_<id>.csv and knee.csv (flexion, "
         "ab/adduction, rotation) to --out.",
     )
-    p.add_argument("input", metavar="INPUT", help="session log, .bin or vendor CSV")
+    p.add_argument("input", metavar="INPUT", nargs="+",
+                   help="session log, .bin or vendor CSV; several: one recording, e.g. thigh.csv shank.csv (vendor CSVs "
+                        "become sensors 1, 2, ... in that order)")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument("--calibration", default=None, help="calibration.json to apply (default: calibrate online)")
     p.add_argument("--thigh", type=int, default=None, help="thigh sensor id (default: lowest id)")
@@ -191,7 +193,7 @@ def _check_process_outputs(args: argparse.Namespace, sensor_ids=()) -> None:
     names = ["samples.csv", "calibration.json", "knee.csv"] + [f"orientation_{sid}.csv" for sid in sensor_ids]
     outs = [("--out", os.path.join(args.out, n)) for n in names]
     outs += [("--out", f) for f in sorted(glob.glob(os.path.join(glob.escape(args.out), "orientation_*.csv")))]
-    check_outputs(outs, {"INPUT": args.input, "--calibration": args.calibration}, args.overwrite)
+    check_outputs(outs, [("INPUT", p) for p in args.input] + [("--calibration", args.calibration)], args.overwrite)
 
 
 def cmd_process(args: argparse.Namespace) -> int:
@@ -207,7 +209,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     rec = load(args.input)
     s = rec.samples
     if len(s) == 0:
-        raise UserError(f"{args.input}: no samples to process")
+        raise UserError(f"{' + '.join(args.input)}: no samples to process")
     _check_process_outputs(args, np.unique(s["sensor_id"]).tolist())
     try:
         os.makedirs(args.out, exist_ok=True)

@@ -123,3 +123,44 @@ def test_no_standing_pose_or_no_gait_gives_no_knee_and_says_why(case, tmp_path, 
     err = capsys.readouterr().err
     assert want in err
     assert not (tmp_path / "o" / "knee.csv").exists()
+
+
+def _vendor_csv(path, s):
+    """One sensor's samples as the vendor software writes them (docs/vendor-csv.md: Shift-JIS,
+    metadata lines, seq at 100 Hz, acc with the vendor's sign)."""
+    head = ["シーケンス番号", "加速度X", "加速度Y", "加速度Z", "角速度X", "角速度Y", "角速度Z", "地磁気X", "地磁気Y", "地磁気Z"]
+    lines = ["機種,WS1792", "計測開始時刻,2026/12/16,10:00", "サンプリング周波数,100", "", ",".join(head)]
+    for i, r in enumerate(s):
+        lines.append(",".join([str(i)] + [repr(float(v)) for v in (-r["acc_g"])] +
+                              [repr(float(v)) for v in r["gyro_dps"]] + [repr(float(v)) for v in r["mag_uT"]]))
+    path.write_bytes(("\r\n".join(lines) + "\r\n").encode("cp932"))
+    return path
+
+
+def test_two_vendor_csvs_one_per_sensor_give_the_knee(tmp_path, capsys):
+    """Vendor CSVs come one sensor per file, each with its own clock from its first row: the
+    shank's recording here began 0.42 s after the thigh's."""
+    sim = scenarios.generate("walk-park", seed=6, duration_s=40.0)
+    per = by_sensor(sim.samples)
+    thigh = _vendor_csv(tmp_path / "thigh.csv", per[1])
+    shank = _vendor_csv(tmp_path / "shank.csv", per[2][42:])
+    assert main(["process", str(thigh), str(shank), "--thigh", "1", "--shank", "2", "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    assert "vendor CSVs as sensors 1 (thigh.csv), 2 (shank.csv)" in err
+    import re
+
+    off = float(re.search(r"from the motion: offset ([-+0-9.]+) s", err).group(1))
+    assert abs(off + 0.42) < 0.005  # the shank's clock reads 0.42 s less at the same instant
+    k = _knee_csv(tmp_path / "o" / "knee.csv")
+    walking = k[:, 0] >= 8.0
+    e = k[walking, 1] - np.interp(k[walking, 0], sim.knee["t_s"], sim.knee["knee_deg"])
+    assert np.isfinite(e).mean() > 0.95 and np.sqrt(np.nanmean(e ** 2)) < 2.0
+
+
+def test_two_inputs_with_one_sensor_id_are_refused(tmp_path, capsys):
+    sim = scenarios.generate("walk-park", seed=6, duration_s=5.0)
+    a = _bin(tmp_path / "a.bin", sim.samples)
+    b = _bin(tmp_path / "b.bin", sim.samples)
+    assert main(["process", str(a), str(b), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sensor 1 is in both" in err[0]

@@ -296,7 +296,8 @@ def _register_replay(sub) -> None:
         "orientation, knee angle, rerun logging). --speed max is deterministic: the same input gives the same "
         "logged data. Without --save/--spawn/--connect: a viewer when there is a display, else LOG-stem.rrd.",
     )
-    p.add_argument("input", metavar="LOG", help="session log, .bin frame dump or vendor CSV")
+    p.add_argument("input", metavar="LOG", nargs="+",
+                   help="session log, .bin frame dump or vendor CSV; several: one recording (vendor CSVs become sensors 1, 2, ...)")
     p.add_argument("--speed", default="1", help="1 = real time, N = N x real time, max = as fast as possible (default 1)")
     _add_sink_options(p)
     p.add_argument("--calibration", metavar="FILE", help="start from this calibration file")
@@ -333,7 +334,8 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
     from .recording import close_recording, open_recording
     from .rerun_sink import RerunSink, SinkSettings
 
-    detect_kind(path)  # one-line UserError for a missing / unimportable file before any sink opens
+    for p in (path if isinstance(path, (list, tuple)) else [path]):
+        detect_kind(p)  # one-line UserError for a missing / unimportable file before any sink opens
     from acquire.importers import load
 
     settings = settings or PipelineSettings()
@@ -373,10 +375,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from .recording import choose_sink
 
     speed = parse_speed(args.speed)
-    stem = os.path.splitext(os.path.basename(args.input))[0] or "replay"
+    stem = os.path.splitext(os.path.basename(args.input[0]))[0] or "replay"
     choice = choose_sink(args.save, args.spawn, args.connect, f"{stem}.rrd")
     check_outputs({"--save": choice.target if choice.kind == "save" else None},
-                  {"LOG": args.input, "--calibration": args.calibration}, args.overwrite)
+                  [("LOG", p) for p in args.input] + [("--calibration", args.calibration)], args.overwrite)
     run_replay(args.input, choice, speed, _load_calibration(args.calibration))
     return 0
 

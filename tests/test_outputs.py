@@ -100,7 +100,7 @@ def test_every_command_refuses_an_existing_output_without_overwrite(inputs, tmp_
     d = tmp_path / "dir"
     d.mkdir()
     (d / "knee.csv").write_bytes(b"keep me")
-    log, cal = str(inputs["log"]), str(inputs["cal"])
+    log = str(inputs["log"])
     for argv in (["export", log, "--out", str(old)],
                  ["calibrate", log, "--out", str(old)],
                  ["process", log, "--out", str(d)],

@@ -84,6 +84,8 @@ class KneeSchedule:
         self.reopen_at: dict[float, int] = {}  # re-open (common time) -> knee sample index where it is reached
         self.n_settle = max(1, int(round(ps.heading_settle_s * fs_hz)))  # knee samples a re-opened heading settles
         self.no_zero_said = False
+        self.no_shank = np.zeros(0, bool)  # this batch's thigh samples the shank's data does not cover
+        self.gap_open = False  # the last batch ended inside such a gap
         self.reopen_c = -np.inf  # the latest one reached: relative-heading fits use no older pairs
         self.moving = 0
         self.stride = max(1, int(round(fs_hz / ps.axis_pairs_hz)))
@@ -153,9 +155,21 @@ class KneeSchedule:
         self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:], c[pk:])
         out = knee.flexion_compiled(q1, q2, z1, z2, delta, delta0, axes)  # NaN before the flexion axis is known
         out[self._settling(k0, n)] = np.nan
+        self._shank_gap_events(self.no_shank, th, tt, events)
+        out[self.no_shank] = np.nan
         if final and n and (self.j1 is None or not self.zero_final):
             self._no_knee_event((th[-1], tt[-1]), events)
         return KneeOutput(tt.copy(), out, np.isfinite(out), th.copy())
+
+    def _shank_gap_events(self, gap, th, tt, events):
+        """One event where the shank's data stops covering the thigh's samples (a gap, or its end)."""
+        starts = np.flatnonzero(gap & ~np.r_[self.gap_open, gap[:-1]]) if len(gap) else []
+        for i in starts:
+            events.append(self._event("knee-no-shank", f"knee: no shank data from {tt[i]:.2f} s (thigh clock) for more "
+                                      f"than {self.ps.knee_max_shank_gap_s:g} s: no knee until it is back",
+                                      (th[i], tt[i]), "WARN"))
+        if len(gap):
+            self.gap_open = bool(gap[-1])
 
     def _no_knee_event(self, at, events):
         """At the end of a stream that never gave a knee: why (the viewer's event log and stderr)."""
@@ -193,6 +207,7 @@ class KneeSchedule:
         c = tc[:i1]
         q2 = knee.interp_compiled(sc, sq, c)  # quat.interp
         j = np.minimum(np.searchsorted(sc, c), len(sc) - 1)  # searchsorted is >= 0 (np.clip's Python layer costs more)
+        self.no_shank = knee.unpaired(sc, c, self.ps.knee_max_shank_gap_s)
         out = (tt[:i1], th[:i1], c, tq[:i1], q2, tg[:i1], sg[j])
         # drop what no later knee sample needs: done thigh samples, shank samples before them
         keep_s = max(0, int(np.searchsorted(sc, tc[i1 - 1], side="right")) - 2)

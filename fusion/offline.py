@@ -23,6 +23,7 @@ from acquire.samples import by_sensor
 
 from .knee_offline import OfflineKnee, OfflineKneeSettings, whole_recording_knee
 from .motion_align import MotionAlignment, align_from_motion
+from .processor import ProcessorSettings
 
 
 @dataclass
@@ -112,7 +113,7 @@ def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, pro
                            {sid: bool(r.converged and problem(r) is None) for sid, r in cals.items()})
     if th is None or sh is None or (alignment is not None and not alignment.found):
         return result
-    result.knee = OfflineKnee(reason=no_gait) if no_gait else _knee(aligned, orient, th, sh, side, ks)
+    result.knee = OfflineKnee(reason=no_gait) if no_gait else _knee(aligned, orient, th, sh, side, ks, settings)
     if result.knee.reason:
         events.append(Event("knee-none", f"knee: {result.knee.reason}", WARN))
     events += [Event("knee-quality", w, WARN) for w in result.knee.warnings]
@@ -140,7 +141,7 @@ def _pass(progress, label: str) -> None:
         progress.next_pass(label)
 
 
-def _knee(samples, orient, th, sh, side, knee_settings) -> OfflineKnee:
+def _knee(samples, orient, th, sh, side, knee_settings, settings=None) -> OfflineKnee:
     """Pair the shank with the thigh on the common time axis (the clock fit of the samples' host
     times) and run the whole-recording knee."""
     from . import clock, knee
@@ -157,11 +158,12 @@ def _knee(samples, orient, th, sh, side, knee_settings) -> OfflineKnee:
     fs = 1.0 / float(np.median(np.diff(t1))) if len(t1) > 1 else 100.0
     k = whole_recording_knee(t1, q1, q2, per[th]["gyro_dps"].astype(np.float64), g2,
                              per[th]["acc_g"].astype(np.float64), a2, fs, knee_settings, side)
-    inside = (common[th] >= common[sh][0]) & (common[th] <= common[sh][-1])
-    if len(k.time_s) and not inside.all():  # no shank there: no knee (never an extrapolated shank)
+    gap = knee.unpaired(common[sh], common[th], (settings or ProcessorSettings()).knee_max_shank_gap_s)
+    if len(k.time_s) and gap.any():  # no shank there: no knee (never an interpolated or held shank)
         for a in (k.flexion_deg, k.adduction_deg, k.rotation_deg):
-            a[~inside] = np.nan
-        k.notes.append(f"knee: {int((~inside).sum())} thigh sample(s) have no value: the shank's data does not "
-                       f"reach them ({float(np.mean(~inside)) * 100:.2f} % of the recording, at its ends)")
+            a[gap] = np.nan
+        k.notes.append(f"knee: {int(gap.sum())} thigh sample(s) have no value: the shank's data does not cover "
+                       f"them ({float(np.mean(gap)) * 100:.2f} % of the recording: its ends, or gaps over "
+                       f"{(settings or ProcessorSettings()).knee_max_shank_gap_s:g} s)")
     return k
 

@@ -74,6 +74,9 @@ class ProcessorSettings:
     a recording that starts mid-walk or a loose strap more)."""
     knee_min_strides: int = 6
     """quality: ... and at least this many strides among the pairs; default 6."""
+    knee_max_shank_gap_s: float = 0.1
+    """no knee where the shank's samples are further apart than this, or have ended (s); default 0.1
+    (a lost frame or two is interpolated, a stopped or stuck shank never is)."""
     knee_change_event_deg: float = 3.0
     """a later axis fit that moves the last 10 s of knee angles by more than this RMS is an event (deg); default 3."""
     axis_window_s: float = 120.0

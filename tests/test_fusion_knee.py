@@ -39,7 +39,8 @@ def test_knee_rmse_on_simulated_walk_with_mounting_errors(mount_deg):
     truth = np.interp(kt, sim.knee["t_s"], sim.knee["knee_deg"])
     assert len(kt) == len(sim.knee["t_s"])
     ok = np.isfinite(kd)
-    assert ok[kt > 20.0].all() and not ok[kt < 3.0].any()  # an estimate once the axis is known
+    # an estimate once the axis is known, up to where the shank's data ends (its clock is ahead of the thigh's)
+    assert ok[(kt > 20.0) & (kt < kt[-1] - 0.5)].all() and not ok[kt < 3.0].any()
     rmse = np.sqrt(np.mean((kd - truth)[ok] ** 2))
     assert rmse < 2.0, rmse
     # each sensor's own orientation is right too (the knee is not right by accident)

@@ -40,3 +40,52 @@ def test_a_recording_without_gait_says_so_at_its_end():
     assert not np.isfinite(knee_deg).any()
     ev = [e for e in events if e.kind == "knee-none"]
     assert len(ev) == 1 and "s of gait" in ev[0].text and ev[0].level == "WARN"
+
+
+@pytest.mark.parametrize("fault", ["shank stops", "shank gap", "shank clock stuck"])
+def test_no_knee_without_the_shank(fault, tmp_path, capsys):
+    """Where the shank's data stops, pauses 3 s or its clock sticks, neither the live knee nor
+    process's knee.csv has a value, and an event says so. (Times in the shank's clock, which runs
+    0.37 s ahead of the thigh's: its 20 s is the thigh's 19.63 s.)"""
+    from viz.cli import main
+
+    sim = scenarios.generate("walk-park", seed=1, duration_s=30.0)
+    s = _with_host_times(sim)
+    sh = s["sensor_id"] == 2
+    t = s["device_time_s"].copy()
+    if fault == "shank stops":
+        s, lo, hi = s[~(sh & (t > 20.0))], 19.8, 30.0
+    elif fault == "shank gap":
+        s, lo, hi = s[~(sh & (t > 20.0) & (t < 23.0))], 19.8, 22.4
+    else:
+        stuck = sh & (t > 20.0)
+        s["device_time_s"][stuck] = t[sh & (t <= 20.0)][-1]
+        s["host_time_s"][stuck] = s["host_time_s"][sh & (t <= 20.0)][-1]
+        lo, hi = 19.8, 30.0
+    _, (kt, kd), _, events = process_recording(s)
+    inside = (kt > lo) & (kt < hi)
+    assert inside.sum() > 100 and not np.isfinite(kd[inside]).any()
+    assert np.isfinite(kd[(kt > 15) & (kt < 19.3)]).all()
+    assert any(e.kind == "knee-no-shank" for e in events)
+    # offline, the same
+    assert main(["process", str(_as_log(tmp_path, s)), "--out", str(tmp_path / "o")]) == 0
+    assert "the shank's data does not cover" in capsys.readouterr().err
+    k = np.genfromtxt(tmp_path / "o" / "knee.csv", delimiter=",", skip_header=1)
+    inside = (k[:, 0] > lo) & (k[:, 0] < hi)
+    assert inside.sum() > 100 and not np.isfinite(k[inside, 1]).any()
+
+
+def _as_log(tmp_path, s):
+    """The sample table as a session log with its host times: one chunk of frames per sample."""
+    from acquire.sessionlog import SessionLogWriter
+    from acquire.wire import encode_samples
+
+    path = tmp_path / "x.log"
+    w = SessionLogWriter(str(path), ["sim://walk"], t0_monotonic_s=0.0)
+    frames = encode_samples(s["sensor_id"], s["seq"], np.round(s["device_time_s"] * 1e6).astype(np.int64),
+                            s["acc_g"], s["gyro_dps"], s["mag_uT"])
+    order = np.argsort(s["host_time_s"], kind="stable")
+    for i in order:
+        w.write_chunk(0, float(s["host_time_s"][i]), frames[i].tobytes())
+    w.close()
+    return path

@@ -122,7 +122,7 @@ def _fill_row(buf, p, k0, k1, k2, seq, t_us, host_s, r):  # pragma: no cover - c
 
 
 # Columns of the per-sensor state and counter tables of the sequential kernel (FrameDecoder).
-_ST_SEQ_RAW, _ST_SEQ, _ST_TIME_RAW, _ST_TIME_US = range(4)  # _ST_SEQ_RAW < 0: no sample yet
+_ST_SEQ_RAW, _ST_SEQ, _ST_TIME_RAW, _ST_TIME_US, _ST_SEQ_MAX = range(5)  # _ST_SEQ_RAW < 0: no sample yet
 _COUNTER_NAMES = tuple(f.name for f in fields(SensorCounters))  # ok, samples, info, unknown_type, gaps, duplicates, out_of_order
 _C_OK, _C_SAMPLES, _C_INFO, _C_UNKNOWN, _C_GAPS, _C_DUP, _C_OOO = range(7)
 _D_CRC_FAIL, _D_SKIPPED = 0, 1  # the port-level counters the kernel adds to (the rest are sums over sensors)
@@ -169,7 +169,9 @@ def _take_info(buf, p, sid, default_k, k, cnt):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True, inline="always")  # one loop after compilation
 def _unwrap(buf, p, sid, st, cnt):  # pragma: no cover - compiled
     """A sample frame's seq and device time, unwrapped against the sensor's previous sample, with the
-    gap, out-of-order and duplicate counts. Returns whether the sample is new (not a duplicate)."""
+    gap, out-of-order and duplicate counts. Returns whether the sample is new (not a duplicate).
+    Gaps count the frames skipped past the highest seq seen; a late frame (out of order, below
+    it) fills one of them, so two swapped frames are one out of order and no loss."""
     seq_raw = np.int64(buf[p + 5]) | (np.int64(buf[p + 6]) << 8)
     t_raw = np.int64(0)
     for j in range(4):
@@ -178,6 +180,7 @@ def _unwrap(buf, p, sid, st, cnt):  # pragma: no cover - compiled
     if first:
         st[sid, _ST_SEQ] = seq_raw
         st[sid, _ST_TIME_US] = t_raw
+        st[sid, _ST_SEQ_MAX] = seq_raw - 1
         dseq = np.int64(0)
     else:
         dseq = (seq_raw - st[sid, _ST_SEQ_RAW] + 32768) % 65536 - 32768
@@ -185,13 +188,17 @@ def _unwrap(buf, p, sid, st, cnt):  # pragma: no cover - compiled
         st[sid, _ST_TIME_US] += (t_raw - st[sid, _ST_TIME_RAW] + 2147483648) % 4294967296 - 2147483648
     st[sid, _ST_SEQ_RAW] = seq_raw
     st[sid, _ST_TIME_RAW] = t_raw
-    if dseq > 1:
-        cnt[sid, _C_GAPS] += dseq - 1
-    elif dseq < 0:
+    if dseq < 0:
         cnt[sid, _C_OOO] += 1
     if dseq == 0 and not first:
         cnt[sid, _C_DUP] += 1
         return False
+    seq = st[sid, _ST_SEQ]
+    if seq > st[sid, _ST_SEQ_MAX]:
+        cnt[sid, _C_GAPS] += seq - st[sid, _ST_SEQ_MAX] - 1
+        st[sid, _ST_SEQ_MAX] = seq
+    elif cnt[sid, _C_GAPS] > 0:
+        cnt[sid, _C_GAPS] -= 1  # a late frame: one of the frames counted lost has come
     cnt[sid, _C_SAMPLES] += 1
     return True
 
@@ -259,7 +266,7 @@ class FrameDecoder:
         self._buf = bytearray()
         self._ends: list[int] = []  # chunk end offsets within _buf
         self._times: list[float] = []
-        self._st = np.zeros((256, 4), np.int64)  # per sensor id: _ST_* columns
+        self._st = np.zeros((256, 5), np.int64)  # per sensor id: _ST_* columns
         self._st[:, _ST_SEQ_RAW] = -1
         self._k = np.tile(_DEFAULT_K, (256, 1))  # per sensor id: current scales
         self._cnt = np.zeros((256, len(_COUNTER_NAMES)), np.int64)  # per sensor id: cumulative counters

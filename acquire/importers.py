@@ -100,6 +100,19 @@ def _counters_dict(c) -> dict:
     return c.as_dict()
 
 
+def _stream_notes(sensor_counters: dict) -> list[str]:
+    """One note per sensor whose frames had gaps, duplicates or came out of order (the decoder's
+    counters, which live shows in its status line)."""
+    out = []
+    for sid in sorted(sensor_counters):
+        c = sensor_counters[sid]
+        parts = [f"{c[k]} {label}" for k, label in (("gaps", "frame(s) lost"), ("duplicates", "duplicate(s) dropped"),
+                                                   ("out_of_order", "out of order")) if c.get(k)]
+        if parts:
+            out.append(f"sensor {sid}: " + ", ".join(parts))
+    return out
+
+
 def _sum_counters(dicts: list[dict]) -> dict:
     out: dict = {}
     for d in dicts:
@@ -134,6 +147,7 @@ def load_session_log(path: str) -> Recording:
         # host times are non-decreasing within a port, so a stable sort keeps each port's order
         samples = samples[np.argsort(samples["host_time_s"], kind="stable")]
     notes = [sess.note] if sess.note else []
+    notes += _stream_notes({int(sid): _sum_counters(v) for sid, v in sensor_counters.items()})
     meta = RecordingMeta(
         file=path, ports=ports, start_time_utc=sess.header.get("start_time_utc"), header=sess.header,
         device_info={int(k): v for k, v in info.items()}, port_counters=port_counters,
@@ -152,6 +166,7 @@ def load_bin(path: str) -> Recording:
     notes = []
     if counters["crc_fail"] or counters["bytes_skipped"]:
         notes.append(f"{counters['crc_fail']} CRC failure(s), {counters['bytes_skipped']} byte(s) skipped")
+    notes += _stream_notes({int(sid): sc.as_dict() for sid, sc in dec.sensor_counters.items()})
     meta = RecordingMeta(file=path, ports=[path],
                          device_info={int(sid): inf.to_json() for sid, inf in dec.info.items()},
                          sensor_counters={int(sid): sc.as_dict() for sid, sc in dec.sensor_counters.items()},

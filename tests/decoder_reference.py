@@ -30,9 +30,26 @@ class _SensorState:
 
     seq_raw: int = -1  # -1: no sample yet
     seq: int = 0
+    seq_max: int = 0  # the highest unwrapped seq seen
     time_raw: int = 0
     time_us: int = 0
     scales: Scales = DEFAULT_SCALES
+
+
+def _gaps(seq_new: np.ndarray, st: _SensorState, sc) -> int:
+    """The change of the gap count over these new (non-duplicate) unwrapped seqs: frames skipped
+    past the highest seq seen, less one for each late frame while any are counted lost."""
+    m = np.maximum.accumulate(np.concatenate(([st.seq_max], seq_new)))
+    ahead = seq_new > m[:-1]
+    add = np.where(ahead, seq_new - m[:-1] - 1, 0)
+    if len(m) > 1:
+        st.seq_max = int(m[-1])
+    if ahead.all():
+        return int(add.sum())
+    g = g0 = sc.gaps  # late frames: the clamp at zero makes it sequential
+    for a, x in zip(ahead.tolist(), add.tolist()):
+        g = g + x if a else max(g - 1, 0)
+    return g - g0
 
 
 def _signed_step(d: np.ndarray, modulus: int) -> np.ndarray:
@@ -243,6 +260,7 @@ class VectorDecoder:
             first_is_new = st.seq_raw < 0
             if first_is_new:
                 st.seq_raw, st.seq, st.time_raw, st.time_us = int(seq_raw[0]), int(seq_raw[0]), int(t_raw[0]), int(t_raw[0])
+                st.seq_max = int(seq_raw[0]) - 1
             dseq = _signed_step(np.diff(seq_raw, prepend=st.seq_raw), 1 << 16)
             dt = _signed_step(np.diff(t_raw, prepend=st.time_raw), 1 << 32)
             dup = dseq == 0
@@ -254,8 +272,8 @@ class VectorDecoder:
             n_dup = int(dup.sum())
             if n_dup:
                 keep[rows[dup]] = False
-            gaps = int(np.clip(dseq - 1, 0, None).sum())
             ooo = int((dseq < 0).sum())
+            gaps = _gaps(seq_s[~dup], st, sc)
             st.seq_raw, st.time_raw, st.seq, st.time_us = int(seq_raw[-1]), int(t_raw[-1]), int(seq_s[-1]), int(t_s[-1])
             for cc in (sc, c):
                 cc.duplicates += n_dup

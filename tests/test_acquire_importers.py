@@ -214,3 +214,30 @@ def test_vendor_csv_toml_column_map_and_zero_as_missing(tmp_path):
     assert rec.samples["acc_g"][0, 2] == -1.0  # sign kept as the file has it
     with pytest.raises(UserError, match="unknown column map key"):
         load(p, column_map={"acc_q": "x"})
+
+
+@pytest.mark.parametrize("command", ["export", "process", "replay"])
+def test_lost_duplicate_and_reordered_frames_are_reported(command, tmp_path, capsys):
+    """A .bin with 5 frames of sensor 2 lost, one frame of sensor 1 sent twice and two swapped:
+    export, process and replay say so, as live's status line does; a swap is no loss."""
+    from acquire.sim import scenarios
+    from acquire.wire import encode_samples
+    from viz.cli import main
+
+    s = scenarios.generate("walk", seed=0, duration_s=12.0).samples
+    fr = encode_samples(s["sensor_id"], s["seq"], s["device_time_us"], s["acc_g"], s["gyro_dps"], s["mag_uT"])
+    i1 = np.flatnonzero(s["sensor_id"] == 1)
+    i2 = np.flatnonzero(s["sensor_id"] == 2)
+    order = [i for i in range(len(s)) if i not in set(i2[100:105].tolist())]
+    order.insert(order.index(i1[50]) + 1, int(i1[50]))  # sent twice
+    a, b = order.index(i1[200]), order.index(i1[201])
+    order[a], order[b] = order[b], order[a]  # swapped
+    p = tmp_path / "x.bin"
+    p.write_bytes(fr[order].tobytes())
+    out = tmp_path / ("o.csv" if command == "export" else "o" if command == "process" else "o.rrd")
+    args = {"export": ["export", str(p), "--out", str(out)], "process": ["process", str(p), "--out", str(out)],
+            "replay": ["replay", str(p), "--speed", "max", "--save", str(out)]}[command]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "sensor 1: 1 duplicate(s) dropped, 1 out of order;" in err  # two swapped frames: none lost
+    assert "sensor 2: 5 frame(s) lost" in err

@@ -39,7 +39,7 @@ def _build(recs) -> tuple[bytes, list[tuple[int, int]]]:
 def _read_back(sess) -> list[tuple[int, int, float, bytes]]:
     """Data and event records as read (type, port, t, payload); events compared by their JSON name."""
     got = [(DATA, p, t, b) for p, t, b in sess.chunks]
-    got += [(EVENT, e["port_index"], e["host_time_s"], e["event"]) for e in sess.events]
+    got += [(EVENT, e.port_index, e.time_s, e.kind) for e in sess.events]
     return sorted(got, key=lambda r: (r[2], r[0]))
 
 

@@ -89,7 +89,7 @@ def test_knee_series_exists(live):
     v = k.flat()
     assert k.rows() > 1000
     ok = np.isfinite(v)  # the Processor gives NaN until it knows the standing pose and flexion axis
-    assert ok.sum() > 500 and ok[-100:].all()
+    assert ok.sum() > 500 and ok[-100:-5].all()  # (the last thigh samples may be past the shank's last: none)
     assert np.ptp(v[ok]) > 20.0  # walking bends the knee by tens of degrees
     assert E.device_time(1) in k.times and E.HOST_TIME in k.times
 

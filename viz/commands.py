@@ -139,11 +139,12 @@ def _sink_settings(choice):
 
 def run_live(ports: list[str] | None, simulate: str | None, record: str | None, choice, duration_s: float | None,
              calibration=None, fs_hz: float | None = None, seed: int = 0, baud: int = 921600,
-             out=sys.stdout, settings=None, sim_speed: float = 1.0, on_batch=None, flush_period_s: float | None = None,
+             out=None, settings=None, sim_speed: float = 1.0, on_batch=None, flush_period_s: float | None = None,
              overwrite: bool = False):
     """The live session behind ``gyromag live`` and ``gyromag demo``; returns the LiveSummary.
     A saved .rrd is written under a temporary name and renamed to ``choice.target`` at the end
     (Ctrl-C included); if the session fails, it stays under that name and ``out`` says where."""
+    out = out or sys.stdout  # looked up now: a default bound at import would outlive a replaced stdout
     from acquire.outputs import OutputSet
     from acquire.sessionlog import SessionLogWriter
 
@@ -318,10 +319,13 @@ def parse_speed(text: str) -> float | None:
     return v
 
 
-def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys.stdout, settings=None,
+def run_replay(path, choice, speed: float | None, calibration=None, out=None, settings=None,
                progress: bool = True, recording_id: str | None = None):
-    """The replay behind ``gyromag replay``; returns the ReplaySummary."""
+    """The replay behind ``gyromag replay``; returns the ReplaySummary (its lines go to ``out``,
+    default the current sys.stdout)."""
     import numpy as np
+
+    out = out or sys.stdout
 
     from acquire.importers import detect_kind
     from acquire.outputs import OutputSet

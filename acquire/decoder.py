@@ -68,6 +68,7 @@ class SensorCounters:
     gaps: int = 0  #: frames lost, from seq steps (modulo 65536)
     duplicates: int = 0
     out_of_order: int = 0
+    seq_conflicts: int = 0  #: frames with the previous frame's seq but another device time (dropped as duplicates): two devices with one sensor id
 
     def as_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -123,8 +124,8 @@ def _fill_row(buf, p, k0, k1, k2, seq, t_us, host_s, r):  # pragma: no cover - c
 
 # Columns of the per-sensor state and counter tables of the sequential kernel (FrameDecoder).
 _ST_SEQ_RAW, _ST_SEQ, _ST_TIME_RAW, _ST_TIME_US, _ST_SEQ_MAX = range(5)  # _ST_SEQ_RAW < 0: no sample yet
-_COUNTER_NAMES = tuple(f.name for f in fields(SensorCounters))  # ok, samples, info, unknown_type, gaps, duplicates, out_of_order
-_C_OK, _C_SAMPLES, _C_INFO, _C_UNKNOWN, _C_GAPS, _C_DUP, _C_OOO = range(7)
+_COUNTER_NAMES = tuple(f.name for f in fields(SensorCounters))  # ok, samples, info, unknown_type, gaps, duplicates, out_of_order, seq_conflicts
+_C_OK, _C_SAMPLES, _C_INFO, _C_UNKNOWN, _C_GAPS, _C_DUP, _C_OOO, _C_CONFLICT = range(8)
 _D_CRC_FAIL, _D_SKIPPED = 0, 1  # the port-level counters the kernel adds to (the rest are sums over sensors)
 _DEFAULT_K = np.array([DEFAULT_SCALES.acc_lsb_per_g, DEFAULT_SCALES.gyro_lsb_per_dps_x10, DEFAULT_SCALES.mag_nT_per_lsb], float)
 
@@ -177,6 +178,7 @@ def _unwrap(buf, p, sid, st, cnt):  # pragma: no cover - compiled
     for j in range(4):
         t_raw |= np.int64(buf[p + 7 + j]) << (8 * j)
     first = st[sid, _ST_SEQ_RAW] < 0
+    t_prev = st[sid, _ST_TIME_RAW]
     if first:
         st[sid, _ST_SEQ] = seq_raw
         st[sid, _ST_TIME_US] = t_raw
@@ -192,6 +194,8 @@ def _unwrap(buf, p, sid, st, cnt):  # pragma: no cover - compiled
         cnt[sid, _C_OOO] += 1
     if dseq == 0 and not first:
         cnt[sid, _C_DUP] += 1
+        if t_raw != t_prev:
+            cnt[sid, _C_CONFLICT] += 1
         return False
     seq = st[sid, _ST_SEQ]
     if seq > st[sid, _ST_SEQ_MAX]:

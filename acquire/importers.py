@@ -108,6 +108,9 @@ def _stream_notes(sensor_counters: dict) -> list[str]:
         c = sensor_counters[sid]
         parts = [f"{c[k]} {label}" for k, label in (("gaps", "frame(s) lost"), ("duplicates", "duplicate(s) dropped"),
                                                    ("out_of_order", "out of order")) if c.get(k)]
+        if c.get("seq_conflicts") or c.get("out_of_order", 0) > 0.05 * max(1, c.get("samples", 0)):
+            parts.append("its frames' seq and device times interleave as two devices' would: two devices report "
+                         f"sensor id {sid}? (give each its own id; its samples mix both)")
         if parts:
             out.append(f"sensor {sid}: " + ", ".join(parts))
     return out

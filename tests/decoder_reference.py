@@ -266,6 +266,7 @@ class VectorDecoder:
             dup = dseq == 0
             if first_is_new:
                 dup[0] = False
+            conflicts = int((dup & (np.diff(t_raw, prepend=st.time_raw) != 0)).sum())
             seq_s = st.seq + np.cumsum(dseq)
             t_s = st.time_us + np.cumsum(dt)
             seq[rows], t_us[rows] = seq_s, t_s
@@ -279,6 +280,7 @@ class VectorDecoder:
                 cc.duplicates += n_dup
                 cc.gaps += gaps
                 cc.out_of_order += ooo
+                cc.seq_conflicts += conflicts
                 cc.samples += rows.size - n_dup
         host_s = host[is_sample]
         if not keep.all():

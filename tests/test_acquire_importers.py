@@ -241,3 +241,25 @@ def test_lost_duplicate_and_reordered_frames_are_reported(command, tmp_path, cap
     err = capsys.readouterr().err
     assert "sensor 1: 1 duplicate(s) dropped, 1 out of order;" in err  # two swapped frames: none lost
     assert "sensor 2: 5 frame(s) lost" in err
+
+
+@pytest.mark.parametrize("seq_b", [0, 20000])
+def test_two_devices_with_one_sensor_id_on_one_port_are_reported(seq_b, tmp_path, capsys):
+    """Two devices that both say they are sensor 1, interleaved on one port: with seqs in step
+    (the second's frames look like duplicates but carry other times) or far apart (every frame
+    jumps back and forth), export says two devices report that id."""
+    from acquire.wire import encode_samples
+    from viz.cli import main
+
+    n = 500
+    seq = np.arange(n)
+    rng = np.random.default_rng(0)
+    fa = encode_samples(1, seq, seq * 10000, rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), rng.normal(size=(n, 3)))
+    fb = encode_samples(1, seq + seq_b, seq * 10000 + 3333, rng.normal(size=(n, 3)), rng.normal(size=(n, 3)),
+                        rng.normal(size=(n, 3)))
+    both = np.empty((2 * n, fa.shape[1]), np.uint8)
+    both[0::2], both[1::2] = fa, fb
+    p = tmp_path / "x.bin"
+    p.write_bytes(both.tobytes())
+    assert main(["export", str(p), "--out", str(tmp_path / "x.csv")]) == 0
+    assert "two devices report sensor id 1?" in capsys.readouterr().err

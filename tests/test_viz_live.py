@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import time
 import os
 import subprocess
 import sys
@@ -147,3 +148,37 @@ def test_a_streamed_file_gets_its_footer_at_the_end(tmp_path):
     assert finalize_rrd(path)
     assert subprocess.run(verify, capture_output=True, timeout=60).returncode == 0
     assert read_rrd(path)["/p"]["Points2D:positions"].rows() == 1
+
+
+def test_one_sensor_id_on_two_ports_is_never_merged(tmp_path):
+    """Two receivers both report sensor 1: the first port's samples are processed, the other's
+    are not mixed in; an event says so, and the session log keeps both ports' bytes."""
+    import threading
+
+    from acquire.sessionlog import read_session_log
+    from test_acquire_live import Pty, _frames
+
+    a, b = Pty(), Pty()
+    fa, _ = _frames(1, 0, 600, 1)
+    fb, _ = _frames(1, 30000, 600, 2)
+
+    def feed():
+        time.sleep(1.0)
+        for i in range(0, 600, 20):
+            a.write(fa[i:i + 20].tobytes())
+            b.write(fb[i:i + 20].tobytes())
+            time.sleep(0.02)
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    rrd, log = str(tmp_path / "x.rrd"), str(tmp_path / "x.log")
+    run_live([a.path, b.path], None, log, SinkChoice("save", rrd), 3.5, out=io.StringIO())
+    th.join()
+    data = read_rrd(rrd)
+    texts = list(data[E.EVENTS]["TextLog:text"].flat())
+    assert any("sensor 1 is reported on two ports" in t and "two devices with one sensor id" in t for t in texts)
+    dev = data[E.norm(1)]["Scalars:scalars"].time(E.device_time(1))
+    assert len(dev) > 50 and dev.max() < 1.0  # the first port's only (the other's clock reads 30 s)
+    s = read_session_log(log)
+    assert {p for p, _, _ in s.chunks} == {0, 1} and sum(len(c) for p, _, c in s.chunks if p == 1) == fb.size
+    a.close(), b.close()

@@ -142,6 +142,8 @@ class LivePipeline:
         self.log_writer = log_writer
         self.t0 = time.monotonic() if t0_monotonic_s is None else float(t0_monotonic_s)
         self.ports = list(ports)
+        self._sensor_port: dict[int, int] = {}  # sensor id -> the port its samples are processed from
+        self._clashes: set = set()
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         # a reader puts a token after it pushed samples; a SimpleQueue's timed get costs about half
         # an Event's wait in CPU per wake-up (docs/viewer.md has the figures)
@@ -200,12 +202,27 @@ class LivePipeline:
 
     # -- processing thread ----------------------------------------------------------------------
     def _drain(self) -> dict[int, np.ndarray]:
-        """New samples per sensor id, from every port's rings (kept split: the Processor works per sensor)."""
+        """New samples per sensor id, from every port's rings (kept split: the Processor works per
+        sensor). A sensor id is processed from the first port it came on: two receivers that report
+        one id are two devices, never merged (an event says so once; the session log keeps both)."""
         out: dict[int, np.ndarray] = {}
-        for rings in self.rings:
+        for port, rings in enumerate(self.rings):
             for sid, a in rings.read().items():
-                out[sid] = np.concatenate((out[sid], a)) if sid in out else a  # one id on two ports: port order
+                home = self._sensor_port.setdefault(sid, port)
+                if home != port:
+                    self._id_clash(sid, home, port)
+                    continue
+                out[sid] = a
         return out
+
+    def _id_clash(self, sid: int, home: int, port: int) -> None:
+        if (sid, port) in self._clashes:
+            return
+        self._clashes.add((sid, port))
+        self._events.put(Event("sensor-id-clash", f"sensor {sid} is reported on two ports ({self.ports[home]} and "
+                               f"{self.ports[port]}): two devices with one sensor id; only {self.ports[home]}'s are "
+                               "processed (the session log keeps both); give each sensor its own id", WARN, sid,
+                               self.now_s()))
 
     def _log_events(self) -> None:
         while True:

@@ -162,12 +162,15 @@ def test_one_sensor_id_on_two_ports_is_never_merged(tmp_path):
     fa, _ = _frames(1, 0, 600, 1)
     fb, _ = _frames(1, 30000, 600, 2)
 
-    def feed():
+    def feed():  # port a's sensor 1 first: the id is processed from the port it came on first
         time.sleep(1.0)
-        for i in range(0, 600, 20):
+        a.write(fa[:20].tobytes())
+        time.sleep(0.3)
+        for i in range(20, 600, 20):
             a.write(fa[i:i + 20].tobytes())
-            b.write(fb[i:i + 20].tobytes())
+            b.write(fb[i - 20:i].tobytes())
             time.sleep(0.02)
+        b.write(fb[580:].tobytes())
 
     th = threading.Thread(target=feed, daemon=True)
     th.start()

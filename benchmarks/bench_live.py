@@ -1,4 +1,4 @@
-"""Live pipeline under load: 2 sensors at 1 kHz over a pty, into rerun (an .rrd file).
+"""Live pipeline under load: 2 sensors at 1 kHz over a pty, into rerun (an .rrd file, or a real viewer server).
 
 Runs ``gyromag live --simulate walk --fs 1000``'s code path (viz.commands.run_live) for N seconds
 and prints: frames lost, ring overruns, latency from a chunk's read (host_time_s) to the sink's
@@ -9,11 +9,14 @@ for the hardware), and RSS over time (bounded memory; the simulated scenario is 
 before the clock starts, so the first figure includes it).
 Targets: 0 frames lost, 0 ring overruns, p99 <= 50 ms, CPU <= 15 %.
 
-    .venv/bin/python benchmarks/bench_live.py [--seconds 60] [--fs 1000] [--flush 0]
+    .venv/bin/python benchmarks/bench_live.py [--seconds 60] [--fs 1000] [--flush 0] [--connect]
 
 ``--flush`` is the sink's flush period (s). The default is what ``gyromag live --save`` uses (1 s:
 rows are buffered and handed to rerun once a second, which keeps files small); 0 sends every
 batch, which is what a spawned or connected live viewer gets (lowest latency, about twice the CPU).
+``--connect`` is ``gyromag live --connect URL``: the bench starts a real rerun server (rerun's own
+binary, ``rerun --port P --save FILE``, tests/rerun_server.py), sends to it, and reports what it
+received; the server's CPU is its own process, not counted.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ import threading
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
 CLK = os.sysconf("SC_CLK_TCK")
 
@@ -82,6 +86,8 @@ def main() -> int:
     ap.add_argument("--fs", type=float, default=1000.0)
     ap.add_argument("--flush", type=float, default=None,
                     help="sink flush period (s); default: live --save's (1 s); 0 = every batch (the live-viewer setting)")
+    ap.add_argument("--connect", action="store_true",
+                    help="send to a real rerun server that the bench starts (live --connect's settings)")
     ap.add_argument("--keep", default=None, help="directory to keep live.rrd in")
     ap.add_argument("--coalesce", type=float, default=None, help="reader coalesce time (s); default PipelineSettings'")
     ap.add_argument("--batch", type=float, default=None, help="processing batch period (s); default PipelineSettings'")
@@ -122,15 +128,27 @@ def main() -> int:
         ps.reader_coalesce_s = args.coalesce
     if args.batch is not None:
         ps.batch_period_s = args.batch
-    s = run_live(None, "walk", None, SinkChoice("save", rrd), args.seconds, fs_hz=args.fs, out=out,
-                 on_batch=on_batch, flush_period_s=args.flush, settings=ps)
+    server = None
+    choice = SinkChoice("save", rrd)
+    if args.connect:
+        from rerun_server import RerunServer
+
+        rrd = os.path.join(d, "received.rrd")
+        server = RerunServer(rrd).start()
+        choice = SinkChoice("connect", server.url)
+    try:
+        s = run_live(None, "walk", None, choice, args.seconds, fs_hz=args.fs, out=out,
+                     on_batch=on_batch, flush_period_s=args.flush, settings=ps)
+    finally:
+        if server is not None:
+            server.stop()
     mon.stop()
     wall = time.monotonic() - started["t"]
     cpu = time.process_time() - started["cpu"]
     dev = mon.device_cpu_s - started["dev"]
     print(out.getvalue().rstrip())
     flush = steps[-1].sink.settings.flush_period_s
-    mode = "the live-viewer setting" if flush == 0 else "live --save's setting" if args.flush is None else "set"
+    mode = ("live --connect to a real rerun server" if args.connect else "the live-viewer setting") if flush == 0 else "live --save's setting" if args.flush is None else "set"
     print(f"\nbench_live: 2 sensors x {args.fs:g} Hz over a pty for {args.seconds:g} s (sink flush {flush:g} s, {mode})")
     print(f"  samples processed    {s.samples}  ({s.samples / max(s.duration_s, 1e-9):.0f}/s)")
     print(f"  frames lost          {s.frames_lost}   (target 0)")
@@ -138,6 +156,9 @@ def main() -> int:
     co = 1e3 * ps.reader_coalesce_s
     print(f"  latency p50/p99/max  {s.latency_p50_ms:.1f} / {s.latency_p99_ms:.1f} / {s.latency_max_ms:.1f} ms from the read; "
           f"with the OS-buffer wait (<= {co:.0f} ms) p99 <= {s.latency_p99_ms + co:.1f} ms   (target p99 <= 50 ms)")
+    if s.points_latency_p99_ms == s.points_latency_p99_ms:
+        print(f"  points latency p99   {s.points_latency_p99_ms:.1f} ms from the read (point clouds and pose at 20 Hz; "
+              f"target <= 100 ms)")
     print(f"  CPU, pipeline        {100 * (cpu - dev) / wall:.1f} % of one core   (target <= 15 %; "
           f"whole process {100 * cpu / wall:.1f} %, synthetic device thread {100 * dev / wall:.1f} %)")
     st = steps[-1]

@@ -7,7 +7,7 @@ import rerun as rr
 
 from acquire.errors import UserError
 from viz import geometry as geo
-from viz.columns import POINTS2D, QUATERNION, SCALARS, STRIPS2D, ColumnBatch
+from viz.columns import ARROWS3D, POINTS2D, POINTS3D, QUATERNION, SCALARS, STRIPS2D, ColumnBatch, log_row
 from viz.readback import logged_digest
 from viz.recording import choose_sink
 from viz.rerun_sink import _Decimator
@@ -44,6 +44,42 @@ def test_arrow_batch_logs_the_same_data_as_send_columns(tmp_path):
     _write(tmp_path / "b.rrd", False)
     a, b = logged_digest(str(tmp_path / "a.rrd")), logged_digest(str(tmp_path / "b.rrd"))
     assert set(a) == {"/p:Points2D:positions", "/s:Scalars:scalars", "/q:Transform3D:quaternion", "/l:LineStrips2D:strips"}
+    assert a == b
+
+
+def _write_rows(path, fast: bool):
+    """Rows of several instances each, with rr.log or with log_row (the live viewer's path)."""
+    rng = np.random.default_rng(2)
+    rec = rr.RecordingStream("gyromag-test", recording_id="rows" + str(fast))
+    rec.set_log_time_enabled(False)  # as viz.recording.open_recording: data times only
+    rec.set_log_tick_enabled(False)
+    rec.save(str(path))
+    for k in range(5):
+        rec.set_time("host_time", duration=0.25 * k)
+        rec.set_time("device_time_1", duration=3.0 + 0.25 * k)
+        pts2, pts3, vec = rng.normal(size=(3 + k, 2)), rng.normal(size=(2 + k, 3)), rng.normal(size=(1, 3))
+        sc, q, strip = rng.normal(size=3), rng.normal(size=(1, 4)), rng.normal(size=(9, 2))
+        if fast:
+            for ent, kind, v in (("/p2", POINTS2D, pts2), ("/p3", POINTS3D, pts3), ("/a", ARROWS3D, vec),
+                                 ("/s", SCALARS, sc), ("/q", QUATERNION, q), ("/l", STRIPS2D, strip)):
+                log_row(rec, ent, kind, v)
+        else:
+            rec.log("/p2", rr.Points2D(pts2))
+            rec.log("/p3", rr.Points3D(pts3))
+            rec.log("/a", rr.Arrows3D(vectors=vec))
+            rec.log("/s", rr.Scalars(sc))
+            rec.log("/q", rr.Transform3D.from_fields(quaternion=q[0]))
+            rec.log("/l", rr.LineStrips2D([strip]))
+    rec.flush()
+    rec.disconnect()
+
+
+def test_log_row_logs_the_same_data_as_rr_log(tmp_path):
+    _write_rows(tmp_path / "a.rrd", True)
+    _write_rows(tmp_path / "b.rrd", False)
+    a, b = logged_digest(str(tmp_path / "a.rrd")), logged_digest(str(tmp_path / "b.rrd"))
+    assert {"/p2:Points2D:positions", "/p3:Points3D:positions", "/a:Arrows3D:vectors", "/s:Scalars:scalars",
+            "/q:Transform3D:quaternion", "/l:LineStrips2D:strips"} <= set(a)
     assert a == b
 
 

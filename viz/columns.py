@@ -25,12 +25,13 @@ class Kind:
     component_type: str
     list_type: pa.DataType
     width: int  # values per fixed-size element (2 for Position2D); 0 = scalars; -2 = one 2D strip per row
+    descriptor: object = None  # rerun's ComponentDescriptor (for log_row)
 
 
 def _kind(cols, width: int) -> Kind:
     c = list(cols)[0]
     d = c.component_descriptor()
-    return Kind(d.archetype, d.component, d.component_type, c.as_arrow_array().type, width)
+    return Kind(d.archetype, d.component, d.component_type, c.as_arrow_array().type, width, d)
 
 
 POINTS2D = _kind(rr.Points2D.columns(positions=np.zeros((1, 2))), 2)
@@ -79,6 +80,28 @@ def _one_per_row(values: np.ndarray, kind: Kind) -> pa.Array:
     v = pa.array(np.ascontiguousarray(values, dtype=np.float32).ravel())
     inner = pa.FixedSizeListArray.from_arrays(v, type=kind.list_type.value_type)
     return pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32)), inner, type=kind.list_type)
+
+
+def _instances(values: np.ndarray, kind: Kind) -> pa.Array:
+    """The instances of one row: (n, width) points / vectors / quaternions, (k,) scalars, or one
+    (m, 2) strip for LineStrips2D."""
+    if kind.width == -2:
+        return _one_per_row(np.asarray(values)[None], kind).flatten()
+    if kind.width == 0:
+        return pa.array(np.ascontiguousarray(values, dtype=np.float64).ravel())
+    v = pa.array(np.ascontiguousarray(values, dtype=np.float32).ravel())
+    return pa.FixedSizeListArray.from_arrays(v, type=kind.list_type.value_type)
+
+
+def log_row(rec: rr.RecordingStream, entity: str, kind: Kind, values: np.ndarray) -> None:
+    """One row of ``entity`` holding all of ``values`` as instances, at the stream's current time:
+    what ``rec.log(entity, Archetype(values))`` logs for this one component, at about 35 us
+    instead of 80 us (rerun-sdk 0.41's archetype building and checks are skipped; the component
+    descriptor and Arrow type are rerun's own, tests/test_viz_sink.py compares both)."""
+    from rerun_bindings import log_arrow_msg
+
+    log_arrow_msg(entity, components={kind.descriptor: _instances(values, kind)}, static_=False,
+                  recording=rec.to_native())
 
 
 class ColumnBatch:

@@ -224,6 +224,8 @@ def _print_live_summary(s, choice, out, latency_note: str = "") -> None:
     if s.latency_p99_ms == s.latency_p99_ms:
         print(f"live: latency chunk read -> sink: p50 {s.latency_p50_ms:.1f} ms, p99 {s.latency_p99_ms:.1f} ms, "
               f"max {s.latency_max_ms:.1f} ms" + (f" ({latency_note})" if latency_note else ""), file=out)
+    if s.points_latency_p99_ms == s.points_latency_p99_ms:
+        print(f"live: point clouds and pose (sent at 20 Hz): p99 {s.points_latency_p99_ms:.1f} ms from the read", file=out)
     for sid, t in sorted(s.converged.items()):
         print(f"live: sensor {sid}: calibration converged" + (f" at {t:.1f} s" if t == t else ""), file=out)
     if s.record_path:

@@ -115,6 +115,7 @@ class LiveSummary:
     latency_p50_ms: float = math.nan
     latency_p99_ms: float = math.nan
     latency_max_ms: float = math.nan
+    points_latency_p99_ms: float = math.nan  # live viewer: chunk read -> the points' rr.log (20 Hz)
     converged: dict = field(default_factory=dict)
     per_sensor: dict = field(default_factory=dict)
     record_path: str | None = None
@@ -292,6 +293,9 @@ class LivePipeline:
         s.latency_p50_ms = self.latency.percentile(50)
         s.latency_p99_ms = self.latency.percentile(99)
         s.latency_max_ms = self.latency.max_ms
+        points = getattr(self.sink, "points_latency", None)
+        if points is not None:
+            s.points_latency_p99_ms = points.percentile(99)
         s.converged = dict(self.step.converged)
         for d in self.decoders:
             for sid, sc in d.sensor_counters.items():

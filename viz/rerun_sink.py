@@ -4,10 +4,10 @@
 the rings; replay: every batch of data time). Everything per sample (norms, the plane and
 sphere points, the orientation; decimated to ``max_points_hz``) is sent as columns, one row per
 sample, in one record batch per sensor per flush, and computed at the flush from the buffered
-batches; the knee likewise. A live viewer (no flush
-period) gets the point clouds and the pose as one ``rr.log`` row per batch instead (see
-``_log_batch_rows``). Calibration parameters, fitted ellipses, the field vector and health at
-most every ``slow_period_s``. Never one ``rr.log`` per sample. Which rows are logged depends
+batches; the knee likewise. A live viewer (no flush period) gets the time series every batch,
+and the point clouds and the pose as one ``rr.log`` row per entity at most every
+``points_period_s`` (20 Hz; see ``_send_points``). Calibration parameters, fitted ellipses,
+the field vector and health at most every ``slow_period_s``. Never one ``rr.log`` per sample. Which rows are logged depends
 only on the data (device and host times), so the same input batches give the same logged data
 (tests/test_viz_replay.py).
 """
@@ -24,7 +24,8 @@ from calib import apply_calibration
 
 from . import entities as E
 from . import geometry as geo
-from .columns import ARROWS3D, POINTS2D, POINTS3D, QUATERNION, SCALARS, STRIPS2D, ColumnBatch
+from .health import LatencyStats
+from .columns import ARROWS3D, POINTS2D, POINTS3D, QUATERNION, SCALARS, STRIPS2D, ColumnBatch, log_row
 
 RAW_COLOR = (255, 140, 0)  # orange
 CORRECTED_COLOR = (30, 144, 255)  # blue
@@ -45,6 +46,9 @@ class SinkSettings:
     """Calibration parameters, fitted ellipses, field vector and health: at most one row per this (s). Default 0.2."""
     fit_points: int = 97
     """Points per fitted-ellipse outline. Default 97."""
+    points_period_s: float = 0.05
+    """Live viewer (flush_period_s 0): the point clouds, sphere points and pose are sent at most
+    once per this much host time (s; 20 Hz: for the eye), the time series every batch. Default 0.05."""
     flush_period_s: float = 0.0
     """Rows are buffered and sent when they span this much host time (s). 0 = send every batch
     (live viewer: lowest latency); about 1 s for files and fast replay, where fewer, larger
@@ -102,14 +106,21 @@ class _SensorState:
         self.outlines: tuple | None = None  # (calibration result, its plane outlines)
         self.last_device_s = math.nan
         self.next_slow_s = -math.inf
+        # live viewer: (host, device, raw/scale, m, unit, q) of decimated samples not yet sent
+        self.live_points: list[tuple[np.ndarray, ...]] = []
+        self.next_points_s = -math.inf
 
 
 class RerunSink:
     """Logs ``fusion.processor.Output`` batches, health snapshots and events to one RecordingStream."""
 
     def __init__(self, rec: rr.RecordingStream, settings: SinkSettings | None = None,
-                 thigh_id: int | None = None) -> None:
+                 thigh_id: int | None = None, clock_s=None) -> None:
         self.rec = rec
+        #: live: the host-time clock (s since the session start); with it, ``points_latency`` holds
+        #: each point's latency from its chunk's read to its rr.log (ms)
+        self.clock_s = clock_s
+        self.points_latency = LatencyStats()
         self.settings = settings or SinkSettings()
         self.thigh_id = thigh_id
         self._sensors: dict[int, _SensorState] = {}
@@ -249,35 +260,46 @@ class RerunSink:
         if not k.any():
             return
         raw_s, m_k = M[k] / self.settings.raw_scale_uT, m[k]
-        cols = [(E.norm(sid), SCALARS, np.stack((np.linalg.norm(raw_s, axis=1), np.linalg.norm(m_k, axis=1)), axis=1))]
-        for p in E.PLANES:
-            cols.append((E.raw(sid, p), POINTS2D, geo.project(raw_s, p)))
-            cols.append((E.corrected(sid, p), POINTS2D, geo.project(m_k, p)))
-        cols.append((f"{E.sphere(sid)}/field", POINTS3D, unit[k]))
-        cols.append((f"{E.sphere(sid)}/world", QUATERNION, geo.conjugate_xyzw(geo.wxyz_to_xyzw(q[k]))))
+        norm = (E.norm(sid), SCALARS, np.stack((np.linalg.norm(raw_s, axis=1), np.linalg.norm(m_k, axis=1)), axis=1))
         times = {E.HOST_TIME: t_host[k], E.device_time(sid): t_dev[k]}
         if self.settings.flush_period_s > 0:
-            self._add(("samples", sid), times, cols)
+            self._add(("samples", sid), times, [norm] + self._point_cols(sid, raw_s, m_k, unit[k], q[k]))
         else:
-            self._log_batch_rows(sid, times, cols)
+            self._add(("norm", sid), times, [norm])
+            self._buffer_points(sid, st, times[E.HOST_TIME], times[E.device_time(sid)], raw_s, m_k, unit[k], q[k])
         self.rows_logged += int(k.sum())
 
-    def _log_batch_rows(self, sid: int, times: dict, cols: list) -> None:
-        """Live viewer (no flush period): the time series go out as columns now; the point clouds
-        and the pose as one ``rr.log`` row per batch (all the batch's points, stamped with its last
-        sample), which rerun's batcher merges into chunks in the background. Sending them as
-        columns every batch would make one chunk per entity per batch (about 150 us each)."""
-        self._add(("norm", sid), times, cols[:1])
-        t_host, t_dev = float(times[E.HOST_TIME][-1]), float(times[E.device_time(sid)][-1])
-        self._stamp(t_host, sid, t_dev)
-        rec = self.rec
-        for ent, kind, v in cols[1:]:
-            if kind is POINTS2D:
-                rec.log(ent, rr.Points2D(v))
-            elif kind is POINTS3D:
-                rec.log(ent, rr.Points3D(v))
-            else:
-                rec.log(ent, rr.Transform3D(quaternion=v[-1]))
+    @staticmethod
+    def _point_cols(sid: int, raw_s, m, unit, q) -> list:
+        """The plane points, sphere points and poses of decimated samples, as (entity, kind, values)."""
+        cols = []
+        for p in E.PLANES:
+            cols.append((E.raw(sid, p), POINTS2D, geo.project(raw_s, p)))
+            cols.append((E.corrected(sid, p), POINTS2D, geo.project(m, p)))
+        cols.append((f"{E.sphere(sid)}/field", POINTS3D, unit))
+        cols.append((f"{E.sphere(sid)}/world", QUATERNION, geo.conjugate_xyzw(geo.wxyz_to_xyzw(q))))
+        return cols
+
+    def _buffer_points(self, sid: int, st: _SensorState, t_host, t_dev, *arrays) -> None:
+        """Live viewer: the points and the pose wait for the next points_period_s bin of host time."""
+        st.live_points.append((t_host, t_dev, *arrays))
+        if t_host[-1] >= st.next_points_s:
+            st.next_points_s = (math.floor(t_host[-1] / self.settings.points_period_s) + 1) * self.settings.points_period_s
+            self._send_points(sid, st)
+
+    def _send_points(self, sid: int, st: _SensorState) -> None:
+        """Live viewer: the buffered point clouds as one ``rr.log`` row per entity (all their points,
+        stamped with the last sample) and the latest pose, which rerun's batcher merges into chunks
+        in the background. Columns sent this often would make one chunk per entity per send."""
+        if not st.live_points:
+            return
+        parts, st.live_points = st.live_points, []
+        t_host, t_dev, raw_s, m, unit, q = (np.concatenate(a) for a in zip(*parts))
+        self._stamp(float(t_host[-1]), sid, float(t_dev[-1]))
+        for ent, kind, v in self._point_cols(sid, raw_s, m, unit, q[-1:]):
+            log_row(self.rec, ent, kind, v)
+        if self.clock_s is not None:
+            self.points_latency.add((self.clock_s() - t_host) * 1e3)
 
     def _outlines(self, sid: int, res) -> list[np.ndarray]:
         """The fitted ellipse's (1, fit_points, 2) outline on each plane. Cached per calibration
@@ -307,15 +329,10 @@ class RerunSink:
             times = {E.HOST_TIME: np.array([t_host]), E.device_time(sid): np.array([t_dev])}
             self._add(("slow", sid, res is not None), times, rows)
             return
-        # live viewer: rr.log rows, which rerun's batcher merges into chunks in the background
+        # live viewer: rows, which rerun's batcher merges into chunks in the background
         self._stamp(t_host, sid, t_dev)
         for ent, kind, v in rows:
-            if kind is ARROWS3D:
-                self.rec.log(ent, rr.Arrows3D(vectors=v))
-            elif kind is STRIPS2D:
-                self.rec.log(ent, rr.LineStrips2D([v[0]]))
-            else:
-                self.rec.log(ent, rr.Scalars(v[0]))
+            log_row(self.rec, ent, kind, v if kind is ARROWS3D else v[0])
 
     def _log_knee(self, knee) -> None:
         """The knee at its thigh samples: on the host timeline and the thigh's device clock."""
@@ -356,9 +373,11 @@ class RerunSink:
             return
         self._stamp(float(host_time_s))
         for k in sorted(health):
-            self.rec.log(k, rr.Scalars(np.asarray(health[k], dtype=np.float64).reshape(-1)))
+            log_row(self.rec, k, SCALARS, np.asarray(health[k], dtype=np.float64).reshape(-1))
 
     def close(self) -> None:
         """Called once at the end: send everything buffered and flush the recording."""
+        for sid in sorted(self._sensors):
+            self._send_points(sid, self._sensors[sid])
         self.flush(force=True)
         self.rec.flush()

@@ -30,7 +30,7 @@ def _angle_deg(qa, qb):
     return np.degrees(2 * np.arccos(np.clip(np.abs(d[:, 0]), 0, 1)))
 
 
-@pytest.mark.parametrize("name,dur", [("jig-floor28", 40.0), ("walk-basement", 15.0)])
+@pytest.mark.parametrize("name,dur", [("jig-floor28", 40.0), ("walk-basement", 15.0), ("session", 35.0)])
 def test_gyro_integrates_to_truth_orientation(name, dur):
     sim = scenarios.generate(name, fs_hz=1000, duration_s=dur, noise=0.0)
     for sid, s in by_sensor(sim.samples).items():
@@ -93,7 +93,7 @@ def test_gyro_matches_orientation_derivative():
         assert np.abs(w_fd - traj.motion(sid, t).omega_body_rps).max() < 1e-4
 
 
-@pytest.mark.parametrize("name", ["jig-park", "jig-basement", "walk-floor28"])
+@pytest.mark.parametrize("name", ["jig-park", "jig-basement", "walk-floor28", "session"])
 def test_mag_follows_the_model(name):
     sim = scenarios.generate(name, noise=0.0, soft_iron=True, duration_s=40.0)
     for sid, s in by_sensor(sim.samples).items():

@@ -1,5 +1,5 @@
 """Scenario names, importable without numpy/scipy (the CLI lists them at start-up)."""
 
 SCENARIOS = ("jig-park", "jig-basement", "jig-floor28", "walk-park", "walk-basement", "walk-floor28",
-             "walk", "static")
+             "walk", "static", "session")
 ALIASES = {"walk": "walk-park"}

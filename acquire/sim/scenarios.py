@@ -2,7 +2,8 @@
 
 Names: jig-park, jig-basement, jig-floor28 (sensor 1 on the rotation jig), walk-park,
 walk-basement, walk-floor28 (walk = walk-park; sensor 1 right thigh, sensor 2 right shank),
-static (sensor 1 at rest, park). Conventions and every default: docs/scenarios.md.
+static (sensor 1 at rest, park), session (the demo's: both sensors turned in their planes, then
+strapped on and walking, park; acquire/sim/session.py). Conventions and every default: docs/scenarios.md.
 
 Quaternions are scalar-first (w, x, y, z), sensor-to-ENU. Deterministic for a given seed.
 """
@@ -18,6 +19,7 @@ from ..errors import UserError
 from ..samples import SAMPLE_DTYPE
 from . import imu, sites, trajectory
 from .rotations import axis_angle, qrot_inv
+from .session import SessionTrajectory
 
 from .names import ALIASES, SCENARIOS  # noqa: E402  (re-exported)
 DEFAULT_FS_HZ = 100.0
@@ -25,7 +27,7 @@ DEFAULT_MOUNTING_ERROR_DEG = 8.0
 #: per-sensor overrides: a value for every sensor, or a dict {sensor_id: value}
 PER_SENSOR_KEYS = ("gain", "offset_uT", "soft_iron", "offset_drift_uT", "gyro_bias_dps", "clock_offset_s",
                    "clock_drift_ppm", "mounting_error_deg", "seq_start")
-OTHER_KEYS = ("noise", "site", "jig", "walk", "static_pose")
+OTHER_KEYS = ("noise", "site", "jig", "walk", "static_pose", "session")
 
 
 @dataclass
@@ -64,6 +66,7 @@ class SimResult:
     site: str = "park"
     duration_s: float = 0.0
     seed: int = 0
+    phases: tuple = ()  #: session: its parts (session.Phase: start_s on true time, name, text)
 
 
 def canonical_name(name: str) -> str:
@@ -137,6 +140,9 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
     elif kind == "walk":
         mount = {sid: _mount_error(sid, overrides, seed) for sid in trajectory.WalkTrajectory.sensor_ids}
         traj = trajectory.WalkTrajectory(overrides.get("walk"), duration_s or 60.0, mount)
+    elif kind == "session":
+        mount = {sid: _mount_error(sid, overrides, seed) for sid in SessionTrajectory.sensor_ids}
+        traj = SessionTrajectory(overrides.get("session"), duration_s or 60.0, mount)
     else:
         traj = trajectory.StaticTrajectory(overrides.get("static_pose"), duration_s or 30.0)
     duration_s = float(traj.duration_s)
@@ -171,7 +177,7 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
             offset_uT=offset, field_norm_uT=F_norm, gyro_bias_dps=np.asarray(spec.gyro_bias_dps, float).copy(),
             clock_offset_s=float(spec.clock_offset_s), clock_drift_ppm=float(spec.clock_drift_ppm),
             omega_dps=np.degrees(motion.omega_body_rps), position_m=motion.pos_m)
-        if kind == "walk":
+        if kind in ("walk", "session"):
             seg = traj.segment_of[sid]
             tr.segment, tr.q_segment_sensor, tr.q_world_segment = seg, traj.mount[sid].copy(), motion.q_segment
         truths[sid] = tr
@@ -181,12 +187,14 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
     samples = samples[np.argsort(t_all, kind="stable")]  # device emission order: by true time
 
     knee = None
-    if kind == "walk":
+    if kind in ("walk", "session"):
         th = truths[1]
         hip = traj.hip_flexion_rad(th.t_s)[0]
         knee = dict(t_s=th.device_time_s.copy(), t_true_s=th.t_s.copy(), knee_deg=traj.knee_truth_deg(th.t_s),
                     hip_flexion_deg=np.degrees(hip))
-    return SimResult(cname, fs_hz, tuple(traj.sensor_ids), samples, truths, knee, site.name, duration_s, int(seed))
+    phases = traj.phases() if kind == "session" else ()
+    return SimResult(cname, fs_hz, tuple(traj.sensor_ids), samples, truths, knee, site.name, duration_s, int(seed),
+                     phases)
 
 
 # --------------------------------------------------------------------------- truth file

@@ -12,8 +12,9 @@ class StatusLine:
     readers: the ReaderThreads (for reconnects / connected state).
     """
 
-    def __init__(self, decoders, readers, stream=None, t0_monotonic_s: float | None = None) -> None:
+    def __init__(self, decoders, readers, stream=None, t0_monotonic_s: float | None = None, extra=None) -> None:
         self.decoders = decoders
+        self.extra = extra  # optional callable -> text appended to the line (e.g. the session's phase)
         self.readers = readers
         self.stream = stream if stream is not None else sys.stderr
         self.t0 = time.monotonic() if t0_monotonic_s is None else t0_monotonic_s
@@ -48,7 +49,8 @@ class StatusLine:
         line += f" | crc {crc} | gaps {gaps} | reconnects {rec} | {now - self.t0:7.1f} s"
         if down:
             line += " | DISCONNECTED " + ",".join(down)
-        return line
+        more = self.extra() if self.extra is not None else ""
+        return line + (f" | {more}" if more else "")
 
     def update(self) -> None:
         """Redraw the status line in place (only on a TTY)."""

@@ -61,13 +61,28 @@ class _PairWindow:
         return r[:, 0:3], r[:, 3:6], r[:, 6:10], r[:, 10:14]
 
 
+def _since(o: SensorOutput, start_device_s: float):
+    """The samples of ``o`` at or after ``start_device_s`` (its device time), as the knee reads them."""
+    from types import SimpleNamespace
+
+    k = o.device_time_s >= start_device_s
+    c = o.common_time_s[k]
+    reopened = o.heading_reopened_s if len(c) and o.heading_reopened_s >= c[0] else np.nan
+    return SimpleNamespace(device_time_s=o.device_time_s[k], timeline_s=o.timeline_s[k], common_time_s=c,
+                           q_world_sensor=o.q_world_sensor[k], gyro_dps=o.gyro_dps[k], heading_reopened_s=reopened)
+
+
 class KneeSchedule:
     """Thigh/shank pairing, standing zero, axis and relative-heading schedule (see knee.py); fed
     by the Processor with each sensor's SensorOutput (``push``), run once per batch (``run``)."""
 
-    def __init__(self, fs_hz: float, ps: ProcessorSettings, thigh_id: int | None = None):
+    def __init__(self, fs_hz: float, ps: ProcessorSettings, thigh_id: int | None = None,
+                 start_device_s: float = -np.inf):
         self.ps = ps
         self.thigh_id = thigh_id  # the knee's events are timed on the thigh's clock
+        #: the knee starts at this thigh device time (s): earlier thigh samples are not used
+        #: (+inf: held; Processor.start_knee starts a fresh schedule)
+        self.start_device_s = float(start_device_s)
         self.fs = fs_hz
         self.th = {k: [] for k in ("t", "h", "c", "q", "g")}
         self.sh = {k: [] for k in ("c", "q", "g")}
@@ -87,6 +102,10 @@ class KneeSchedule:
         self.pairs = _PairWindow(max(1, int(round(ps.axis_window_s * fs_hz / self.stride))), self.stride)
 
     def push(self, th: SensorOutput | None, sh: SensorOutput | None):
+        if self.start_device_s == np.inf:
+            return  # held: nothing is kept
+        if th is not None and len(th.device_time_s) and th.device_time_s[0] < self.start_device_s:
+            th = _since(th, self.start_device_s)
         for o in (th, sh):
             if o is not None and o.heading_reopened_s == o.heading_reopened_s:
                 self.reopens = sorted(self.reopens + [o.heading_reopened_s])

@@ -332,13 +332,17 @@ class Processor:
 
     def __init__(self, calibration: dict | None = None, thigh_id: int | None = None,
                  shank_id: int | None = None, fs_hz: float | dict | None = None,
-                 settings: ProcessorSettings | None = None, calibrator_factory=None, threads: int = 1):
+                 settings: ProcessorSettings | None = None, calibrator_factory=None, threads: int = 1,
+                 knee_start_device_s: float = -np.inf):
         """calibration: {sid: CalibrationResult} to apply, or None to calibrate online with
         ``calibrator_factory(sid, fs_hz)`` (default calib.make_calibrator("ekf")).
         fs_hz: nominal rate (one value or {sid: Hz}); default ProcessorSettings.fs_hz.
         threads: run the sensors of a batch in up to this many threads (their compiled loops
         release the GIL); worth it for large batches (``process``), not for 50 ms live batches.
-        The output is the same for any value; call ``close`` (or ``finish``) to stop them."""
+        The output is the same for any value; call ``close`` (or ``finish``) to stop them.
+        knee_start_device_s: the knee uses thigh samples from this thigh device time on (s);
+        +inf holds it until ``start_knee`` (a session that calibrates before the sensors are
+        strapped on)."""
         self.factory = calibrator_factory
         self.settings = settings or ProcessorSettings()
         self.calibration = calibration
@@ -346,6 +350,7 @@ class Processor:
         self.fs_hz = fs_hz
         self.sensors: dict[int, _Sensor] = {}
         self._knee: KneeSchedule | None = None
+        self._knee_start_device_s = float(knee_start_device_s)
         self._pending = {}  # sid -> [SensorOutput] not yet given to the knee
         self._finished = False
         self._threads = max(1, int(threads))
@@ -427,7 +432,7 @@ class Processor:
         if th is None or sh is None or th not in self.sensors or sh not in self.sensors:
             return None
         if self._knee is None:
-            self._knee = KneeSchedule(self.sensors[th].fs, self.settings, th)
+            self._knee = KneeSchedule(self.sensors[th].fs, self.settings, th, self._knee_start_device_s)
         for sid, lst in list(self._pending.items()):
             for o in lst:
                 if sid == th:
@@ -436,6 +441,14 @@ class Processor:
                     self._knee.push(None, o)
         self._pending = {}
         return self._knee.run(final, events)
+
+    def start_knee(self, thigh_device_time_s: float) -> None:
+        """The sensors are on the leg from ``thigh_device_time_s`` (the thigh's device clock, s): the
+        knee starts afresh there (its standing zero, axis and heading fits use no earlier
+        samples). Call it before the batch that holds that time, so the same samples are used
+        whatever the batching."""
+        self._knee_start_device_s = float(thigh_device_time_s)
+        self._knee = None
 
     def finish(self) -> Output:
         """End of stream: flush the knee samples still waiting for the shank."""

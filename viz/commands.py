@@ -37,7 +37,7 @@ def _register_live(sub) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--port", action="append", metavar="P", help="serial port (repeat for a second receiver)")
     src.add_argument("--simulate", metavar="SCENARIO",
-                     help="run the synthetic device on a pty: jig-park, jig-basement, jig-floor28, walk-park, walk-basement, walk-floor28, walk, static")
+                     help="run the synthetic device on a pty: jig-park, jig-basement, jig-floor28, walk-park, walk-basement, walk-floor28, walk, static, session")
     p.add_argument("--record", metavar="SESSION.log", help="also record the raw bytes to this session log")
     _add_sink_options(p)
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
@@ -61,13 +61,26 @@ def _load_calibration(path: str | None):
     return load_for_use(path, lambda line: print(f"gyromag: {line}", file=sys.stderr))
 
 
-def _make_processor(calibration, sensor_ids, fs_hz=None):
-    """The Processor for ``sensor_ids`` (two sensors: the lower id is the thigh), with their rates."""
+KNEE_HELD_FIRST_FIT_S = 3.0
+"""A session whose knee starts when the sensors are strapped on: gait (s) before the first flexion-axis fit."""
+
+
+def _make_processor(calibration, sensor_ids, fs_hz=None, knee_held: bool = False):
+    """The Processor for ``sensor_ids`` (two sensors: the lower id is the thigh), with their rates;
+    ``knee_held``: no knee until ``Processor.start_knee`` (a session that calibrates first)."""
     from fusion.processor import Processor
 
     ids = sorted(int(s) for s in sensor_ids)
     thigh, shank = (ids[0], ids[1]) if len(ids) >= 2 else (None, None)
-    return Processor(calibration=calibration, thigh_id=thigh, shank_id=shank, fs_hz=fs_hz), thigh
+    if not knee_held:
+        return Processor(calibration=calibration, thigh_id=thigh, shank_id=shank, fs_hz=fs_hz), thigh
+    from fusion.processor import ProcessorSettings
+
+    # started once the sensors are on the leg, everything after is gait: the first axis fit after
+    # KNEE_HELD_FIRST_FIT_S of it (3-4 strides) instead of the default 10 s
+    ps = ProcessorSettings(axis_min_motion_s=KNEE_HELD_FIRST_FIT_S)
+    return Processor(calibration=calibration, thigh_id=thigh, shank_id=shank, fs_hz=fs_hz, settings=ps,
+                     knee_start_device_s=math.inf), thigh
 
 
 def warm_up(calibration, sensor_ids, fs_hz=None) -> None:
@@ -129,6 +142,7 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
     (Ctrl-C included); if the session fails, it stays under that name and ``out`` says where."""
     from acquire.outputs import OutputSet
     from acquire.sessionlog import SessionLogWriter
+    from acquire.status import StatusLine
 
     from .blueprint import build_blueprint
     from .pipeline import LivePipeline, PipelineSettings, Step
@@ -147,6 +161,9 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         except (KeyError, ValueError) as e:
             raise UserError(f"--simulate {simulate}: {e}") from None
         device = SyntheticDevice(sim, settings=DeviceSettings(speed=sim_speed))
+        from .phases import PhaseFollower
+
+        phases = PhaseFollower.of_sim(sim)
         ports = [device.port_path]
         sensor_ids = list(sim.sensor_ids)
         source = f"synthetic device '{sim.name}' ({sim.fs_hz:g} Hz, sensors {', '.join(map(str, sensor_ids))}) on pty {device.port_path}"
@@ -159,13 +176,14 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
             open_port(url, baud).close()
         sensor_ids = [1, 2]
         source = "port(s) " + ", ".join(ports)
+        phases = None
     try:
         if record and os.path.exists(record) and not overwrite:
             raise UserError(f"--record {record} already exists: pass --overwrite to replace it, or choose another --record")
         rate = float(sim.fs_hz) if simulate else None
         warm_up(calibration, sensor_ids, rate)
         t0 = time.monotonic()  # session start: host_time 0
-        processor, thigh = _make_processor(calibration, sensor_ids, fs_hz=rate)
+        processor, thigh = _make_processor(calibration, sensor_ids, fs_hz=rate, knee_held=phases is not None)
         writer = None
         if device is not None:
             device.start()
@@ -188,15 +206,17 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         ss = _sink_settings(choice)
         if flush_period_s is not None:
             ss.flush_period_s = float(flush_period_s)
-        step = Step(processor, RerunSink(rec, ss, thigh_id=thigh))
+        step = Step(processor, RerunSink(rec, ss, thigh_id=thigh, clock_s=lambda: time.monotonic() - t0), phases)
         pipe = LivePipeline(ports, step, writer, settings, t0_monotonic_s=t0, on_batch=on_batch)
+        status = StatusLine(pipe.decoders, pipe.readers, stream=sys.stderr, t0_monotonic_s=t0,
+                            extra=phases.status if phases is not None else None)
         print(f"live: {source}", file=out)
         if record:
             print(f"live: recording raw bytes to {record}", file=out)
         print(f"live: {choice.describe()}" + (" (no display, so saving a file)" if choice.defaulted and choice.kind == "save" else ""), file=out)
         print("live: running" + (f" for {duration_s:g} s" if duration_s else " until Ctrl-C"), file=out, flush=True)
         try:
-            summary = pipe.run(duration_s)
+            summary = pipe.run(duration_s, status)
         except BaseException:
             if save_path:
                 print(f"live: the unfinished recording is kept as {save_path}", file=out, flush=True)
@@ -362,15 +382,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 # --- demo ----------------------------------------------------------------------------------
+DEMO_SCENARIO = "session"  # acquire/sim/session.py: the seed's session, planes then walking
+
 def _register_demo(sub) -> None:
     p = sub.add_parser(
         "demo",
-        help="the main job on the synthetic device: live view of a simulated walk, session log, samples CSV",
-        description="Run the live pipeline on the synthetic device (a simulated walk, two sensors) for --duration "
-        "seconds while recording a session log; show the rerun viewer if there is a display, else write an .rrd "
-        "and say how to open it; then export the samples to CSV. Needs no hardware and no display.",
+        help="the main job on the synthetic device: calibration in the sensors' planes, then a walk; live view, session log, samples CSV",
+        description="Run the live pipeline on the synthetic device for --duration seconds (scenario 'session': "
+        "both sensors are first turned in their XY, YZ and ZX planes, about 21 s, so the online calibration "
+        "converges; then strapped on, standing, walking, and the knee angle appears) while recording a session "
+        "log; show the rerun viewer if there is a display, else write an .rrd and say how to open it; then "
+        "export the samples to CSV. Needs no hardware and no display.",
     )
-    p.add_argument("--duration", type=float, default=20.0, metavar="S", help="seconds of live data (default 20)")
+    p.add_argument("--duration", type=float, default=60.0, metavar="S", help="seconds of live data (default 60)")
     p.add_argument("--out", default="out/demo", metavar="DIR", help="output directory (default out/demo)")
     p.set_defaults(func=cmd_demo)
 
@@ -397,7 +421,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if os.path.exists(f):
             os.remove(f)
     choice = SinkChoice("spawn", defaulted=True) if has_display() else SinkChoice("save", rrd_path, defaulted=True)
-    run_live(None, "walk", log_path, choice, args.duration)
+    run_live(None, DEMO_SCENARIO, log_path, choice, args.duration)
     rec = load(log_path)
     try:
         with atomic_open(csv_path, "w", newline="") as f:

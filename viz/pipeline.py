@@ -61,9 +61,10 @@ class PipelineSettings:
 class Step:
     """One batch through the shared part of live and replay: Processor, then the sink, then health."""
 
-    def __init__(self, processor, sink) -> None:
+    def __init__(self, processor, sink, phases=None) -> None:
         self.processor = processor
         self.sink = sink
+        self.phases = phases  # a viz.phases.PhaseFollower (scripted sessions), or None
         self.samples_in = 0
         self.batches = 0
         self.converged: dict[int, float] = {}
@@ -74,6 +75,9 @@ class Step:
         """Called once per batch (a table of any sensors in arrival order, or {sensor id: table});
         returns the Processor's Output."""
         c0 = time.thread_time()
+        if self.phases is not None and isinstance(samples, dict):
+            for ev in self.phases.before_batch(samples, self.processor):
+                self.sink.log_event(ev)
         out = self.processor.update(samples)
         c1 = time.thread_time()
         self.samples_in += sum(len(v) for v in samples.values()) if isinstance(samples, dict) else len(samples)
@@ -305,17 +309,24 @@ class LivePipeline:
             raise self._error
         return s
 
-    def run(self, duration_s: float | None = None) -> LiveSummary:
-        """Start, wait ``duration_s`` (None: until Ctrl-C), stop. Ctrl-C stops cleanly too."""
+    def run(self, duration_s: float | None = None, status=None) -> LiveSummary:
+        """Start, wait ``duration_s`` (None: until Ctrl-C), stop. Ctrl-C stops cleanly too.
+        ``status``: an acquire.status.StatusLine redrawn twice a second meanwhile."""
         self.start()
         try:
             end = None if duration_s is None else time.monotonic() + duration_s
+            next_status = time.monotonic()
             while end is None or time.monotonic() < end:
                 if self._error is not None:
                     break
+                if status is not None and time.monotonic() >= next_status:
+                    status.update()
+                    next_status += 0.5
                 time.sleep(0.05 if end is None else max(0.0, min(0.05, end - time.monotonic())))
         except KeyboardInterrupt:
             pass
+        if status is not None:
+            status.clear()
         with _shutdown_signals_ignored():
             return self.stop()
 

@@ -16,11 +16,24 @@ import time
 RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
 
 
+def native_rerun() -> str:
+    """rerun's own binary itself (``.venv/bin/rerun`` is a Python wrapper that SIGKILLs it on Ctrl-C,
+    which would cut the received file short)."""
+    import rerun_cli
+
+    return os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
+
+
 def free_port() -> int:
     """A TCP port nothing listens on right now (the OS picks it)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def _default_sigint() -> None:
+    """In the server process before exec: Ctrl-C ends it (background jobs start with SIGINT ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _listening(port: int) -> bool:
@@ -29,6 +42,27 @@ def _listening(port: int) -> bool:
             return True
     except OSError:
         return False
+
+
+def stop_pid(pid: int, timeout_s: float = 30.0) -> None:
+    """Ctrl-C a server started elsewhere (by its pid) and wait until it has ended; SIGKILL after
+    ``timeout_s``."""
+    def alive() -> bool:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+
+    if not alive():
+        return
+    os.kill(pid, signal.SIGINT)
+    end = time.monotonic() + timeout_s
+    while alive():
+        if time.monotonic() > end:
+            os.kill(pid, signal.SIGKILL)
+            return
+        time.sleep(0.1)
 
 
 class RerunServer:
@@ -43,9 +77,9 @@ class RerunServer:
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> "RerunServer":
-        self.proc = subprocess.Popen([RERUN, "--port", str(self.port), "--save", self.save_path],
+        self.proc = subprocess.Popen([native_rerun(), "--port", str(self.port), "--save", self.save_path],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                     env={**os.environ, "RERUN_ANALYTICS": "0"})
+                                     env={**os.environ, "RERUN_ANALYTICS": "0"}, preexec_fn=_default_sigint)
         end = time.monotonic() + self.start_timeout_s
         while not _listening(self.port):
             if self.proc.poll() is not None or time.monotonic() > end:
@@ -55,7 +89,7 @@ class RerunServer:
             time.sleep(0.1)
         return self
 
-    def stop(self, timeout_s: float = 20.0) -> int | None:
+    def stop(self, timeout_s: float = 30.0) -> int | None:
         """Ctrl-C the server (it closes the file) and wait; killed if it does not end in time."""
         p = self.proc
         if p is None or p.poll() is not None:

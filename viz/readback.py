@@ -113,3 +113,22 @@ def logged_digest(path: str) -> dict[str, str]:
                     h.update(np.ascontiguousarray(vals[starts[i]:starts[i] + lengths[i]]).tobytes())
             out[f"{ent}:{comp}"] = h.hexdigest()
     return out
+
+
+def blueprint_view_names(path: str) -> list[str]:
+    """The names of the views in the first blueprint store of ``path`` (empty: no blueprint)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = RrdReader(path)
+    stores = reader.blueprints()
+    if not stores:
+        return []
+    names = []
+    for chunk in reader.stream(store=stores[0]):
+        if not chunk.entity_path.startswith("/view/"):
+            continue
+        rb = chunk.to_record_batch()
+        for f in rb.schema:
+            if (f.metadata or {}).get(b"rerun:component") == b"ViewBlueprint:display_name":
+                names += [v for v in rb.column(f.name).flatten().to_pylist() if v is not None]
+    return names

@@ -32,6 +32,19 @@ class SinkChoice:
         return f"rerun viewer: {self.target}"
 
 
+def viewer_port() -> int:
+    """The port --spawn starts the viewer on (rerun's 9876, or GYROMAG_VIEWER_PORT); a viewer
+    already listening there is reused."""
+    text = os.environ.get("GYROMAG_VIEWER_PORT", "9876")
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 < port < 65536:
+        raise UserError(f"GYROMAG_VIEWER_PORT={text}: give a TCP port number (1-65535)")
+    return port
+
+
 def has_display() -> bool:
     """True when a GUI viewer can be shown (X11 or Wayland)."""
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
@@ -95,7 +108,7 @@ def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = Non
             raise UserError(f"cannot write {choice.target}: {e.strerror or e}") from None
     elif choice.kind == "spawn":
         try:
-            rec.spawn(default_blueprint=blueprint)
+            rec.spawn(port=viewer_port(), default_blueprint=blueprint)
         except Exception as e:  # rerun raises RuntimeError/OSError variants when the viewer cannot start
             raise UserError(f"cannot spawn the rerun viewer ({e}); use --save out.rrd instead") from None
     else:

@@ -67,12 +67,15 @@ def port_event(kind: str, port_index: int | None, host_time_s: float, ports: lis
         text, level = f"port {p}: disconnected ({fields.get('error')})", WARN
     elif kind == "reconnected":
         text = f"port {p}: reconnected (down {fields.get('down_s')} s)"
+    elif kind == "phase":
+        text = f"phase: {fields.get('text', fields.get('phase'))}"
     elif kind == "decoder-error":
         text, level = f"port {p}: decoder error ({fields.get('error')}); the bytes are in the log", ERROR
     else:
         text = f"port {p}: {kind}"
     t = math.nan if host_time_s is None else float(host_time_s)
-    return Event(kind, text, level, None if sid is None else int(sid), t, math.nan, port_index, dict(fields))
+    t_dev = float(fields.get("device_time_s", math.nan))
+    return Event(kind, text, level, None if sid is None else int(sid), t, t_dev, port_index, dict(fields))
 
 
 def from_log(record: dict, ports: list[str] | None = None) -> Event:

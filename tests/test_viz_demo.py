@@ -13,7 +13,7 @@ import pytest
 from acquire.samples import by_sensor
 from acquire.sim import scenarios
 from viz import entities as E
-from viz.commands import DEMO_SCENARIO, _make_processor, run_live
+from viz.commands import DEMO_SCENARIO, _make_processor, run_live, run_replay
 from viz.phases import PhaseFollower
 from viz.readback import read_rrd
 from viz.recording import SinkChoice
@@ -27,7 +27,8 @@ def demo(tmp_path_factory):
     # played 6x faster: 6.5 s of wall time hold 39 s of the session (planes, strap-on, 12 s of walking)
     summary = run_live(None, DEMO_SCENARIO, log, SinkChoice("save", rrd), 6.5, out=out, sim_speed=6.0)
     sim = scenarios.generate(DEMO_SCENARIO, duration_s=60.0)
-    return {"summary": summary, "data": read_rrd(rrd), "phases": {p.name: p.start_s for p in sim.phases}}
+    return {"summary": summary, "data": read_rrd(rrd), "phases": {p.name: p.start_s for p in sim.phases},
+            "log": log, "dir": d}
 
 
 def _events(data):
@@ -55,6 +56,19 @@ def test_the_knee_appears_within_5_s_of_walking(demo):
     first = t[np.isfinite(v)].min()
     assert first - demo["phases"]["walking"] <= 5.0
     assert t.min() >= demo["phases"]["standing"]  # no knee before the sensors are on the leg
+
+
+def test_a_replay_of_the_demo_log_follows_its_recorded_phases(demo):
+    """The phases are in the session log: replay shows them and starts the knee where live did."""
+    saved = str(demo["dir"] / "replayed.rrd")
+    run_replay(demo["log"], SinkChoice("save", saved), None, out=io.StringIO(), progress=False)
+    data = read_rrd(saved)
+    assert [t for t in _events(data) if t.startswith("phase: ")] == \
+        [t for t in _events(demo["data"]) if t.startswith("phase: ")]
+    live, rep = demo["data"][E.KNEE]["Scalars:scalars"], data[E.KNEE]["Scalars:scalars"]
+    t_live, t_rep = live.time(E.device_time(1)), rep.time(E.device_time(1))
+    assert t_rep.min() == t_live.min() >= demo["phases"]["standing"]
+    assert t_rep[np.isfinite(rep.flat())].min() - demo["phases"]["walking"] <= 5.0
 
 
 def _knee_with_batches(sim, batch_n: int):

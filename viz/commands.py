@@ -206,6 +206,8 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         ss = _sink_settings(choice)
         if flush_period_s is not None:
             ss.flush_period_s = float(flush_period_s)
+        if phases is not None:
+            phases.log_writer = writer
         step = Step(processor, RerunSink(rec, ss, thigh_id=thigh, clock_s=lambda: time.monotonic() - t0), phases)
         pipe = LivePipeline(ports, step, writer, settings, t0_monotonic_s=t0, on_batch=on_batch)
         status = StatusLine(pipe.decoders, pipe.readers, stream=sys.stderr, t0_monotonic_s=t0,
@@ -347,7 +349,10 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
     ids = sorted(int(s) for s in np.unique(loaded.samples["sensor_id"])) if loaded.samples.shape[0] else [1]
     t = recording_timeline_s(loaded.samples)
     total = float(t.max() - t.min()) if t.shape[0] else 0.0
-    processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.device_info))
+    from .phases import knee_held
+
+    processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.device_info),
+                                       knee_held=knee_held(loaded.meta.events))
     with OutputSet() as outs:  # a saved .rrd appears under its name only when complete
         save_path = outs.add(choice.target) if choice.kind == "save" else None
         rec = open_recording(choice, build_blueprint(ids, knee=thigh is not None), recording_id=recording_id,

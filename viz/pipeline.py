@@ -29,6 +29,7 @@ from acquire.events import WARN, Event
 from fusion.clock import recording_timeline_s
 
 from .health import LatencyStats, LiveHealth, SampleHealth
+from .phases import apply_phase
 
 
 @dataclass
@@ -414,6 +415,7 @@ def replay(source, step: Step, speed: float | None = None, settings: PipelineSet
                 time.sleep(delay)
         while ev_i < len(events) and not events[ev_i].time_s >= end_s:
             sink.log_event(events[ev_i])
+            apply_phase(events[ev_i], step.processor)  # before the batch that holds its first sample
             ev_i += 1
         batch = samples[idx]
         step.run(batch)

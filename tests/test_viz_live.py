@@ -39,7 +39,8 @@ def test_expected_entities_and_archetypes(live):
         for p in E.PLANES:
             expected[E.raw(sid, p)] = "Points2D:positions"
             expected[E.corrected(sid, p)] = "Points2D:positions"
-            expected[E.fit(sid, p)] = "LineStrips2D:strips"
+            if sid in live["summary"].converged:  # the fitted ellipse is drawn once converged
+                expected[E.fit(sid, p)] = "LineStrips2D:strips"
         expected[f"{E.sphere(sid)}/field"] = "Points3D:positions"
         expected[f"{E.sphere(sid)}/vector"] = "Arrows3D:vectors"
         expected[f"{E.sphere(sid)}/world"] = "Transform3D:quaternion"
@@ -52,6 +53,9 @@ def test_expected_entities_and_archetypes(live):
         assert ent in data, f"missing entity {ent}"
         assert comp in data[ent], f"{ent}: missing {comp}, has {sorted(data[ent])}"
         assert data[ent][comp].rows() > 0, f"{ent}:{comp} has no rows"
+    assert set(live["summary"].converged) == {2}
+    fit = data.get(E.fit(1, "xy"), {}).get("LineStrips2D:strips")
+    assert fit is None or fit.rows() == 0  # sensor 1 has not converged: no fitted ellipse
     arch = data[E.raw(1, "xy")]["Points2D:positions"].archetype
     assert arch.endswith("Points2D")
     # every row carries both timelines; the norms are one row per sample

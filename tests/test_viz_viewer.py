@@ -52,7 +52,9 @@ def test_live_connect_sends_every_entity_and_the_blueprint(live_received, tmp_pa
         for p in E.PLANES:
             for ent in (E.raw(sid, p), E.corrected(sid, p)):
                 assert data[ent]["Points2D:positions"].rows() > 0, ent
-            assert data[E.fit(sid, p)]["LineStrips2D:strips"].rows() > 0
+            converged = data[f"{E.calib(sid)}/state"]["Scalars:scalars"].flat().reshape(-1, 2)[:, 0].max() == 1.0
+            fit = data.get(E.fit(sid, p), {}).get("LineStrips2D:strips")
+            assert (fit is not None and fit.rows() > 0) == converged  # the fitted ellipse once converged
         assert data[f"{E.sphere(sid)}/field"]["Points3D:positions"].rows() > 0
         assert data[f"{E.sphere(sid)}/world"]["Transform3D:quaternion"].rows() > 0
         assert data[f"{E.calib(sid)}/state"]["Scalars:scalars"].rows() > 0

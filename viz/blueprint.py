@@ -40,19 +40,26 @@ def _plane_view(sid: int, plane: str, ranges) -> rrb.Spatial2DView:
 def _sphere_view(sid: int, ranges) -> rrb.Spatial3DView:
     return rrb.Spatial3DView(
         origin="/",
-        contents=[E.UNIT_SPHERE, f"{E.sphere(sid)}/**"],
+        # not the field vector: its 5 Hz rows over the last window_s draw a fan of arrows
+        contents=[E.UNIT_SPHERE, f"+ {E.sphere(sid)}/**", f"- {E.sphere(sid)}/vector"],
         name=f"sensor {sid} field on the unit sphere (sensor frame)",
         time_ranges=ranges,
     )
 
 
-def _calib_tab(sid: int) -> rrb.Vertical:
+def _calib_tab(sid: int) -> rrb.Grid:
     c = E.calib(sid)
-    return rrb.Vertical(
-        rrb.TimeSeriesView(origin=E.norm(sid), name=f"sensor {sid}: |M| raw / scale vs |m| corrected"),
-        rrb.TimeSeriesView(origin=f"{c}/G", name=f"sensor {sid}: G +- 1 sigma (uT)"),
-        rrb.TimeSeriesView(origin=f"{c}/B", name=f"sensor {sid}: B +- 1 sigma (uT)"),
-        rrb.TimeSeriesView(origin=f"{c}/state", name=f"sensor {sid}: converged, coverage"),
+    no_legend = rrb.PlotLegend(visible=False)  # 9 series: the legend would hide the lines; the name says it
+    return rrb.Grid(
+        rrb.TimeSeriesView(origin=E.norm(sid), name=f"sensor {sid}: |M| raw / scale vs |m| corrected",
+                           plot_legend=rrb.PlotLegend("RightTop")),
+        rrb.TimeSeriesView(origin=f"{c}/state", name=f"sensor {sid}: converged, coverage",
+                           plot_legend=rrb.PlotLegend("LeftTop")),
+        rrb.TimeSeriesView(origin=f"{c}/G", name=f"sensor {sid}: G x, y, z (red, green, blue) +- 1 sigma (uT)",
+                           plot_legend=no_legend),
+        rrb.TimeSeriesView(origin=f"{c}/B", name=f"sensor {sid}: B x, y, z (red, green, blue) +- 1 sigma (uT)",
+                           plot_legend=no_legend),
+        grid_columns=2,
         name=f"sensor {sid} calibration",
     )
 
@@ -66,20 +73,24 @@ def build_blueprint(sensor_ids: Sequence[int], window_s: float = 10.0, knee: boo
         for s in sensor_ids
     ]
     right = [rrb.Tabs(*[_calib_tab(s) for s in sensor_ids], name="calibration")]
+    shares = [4.0]
     if knee:
-        right.append(rrb.TimeSeriesView(origin="/knee", name="knee flexion (deg)"))
-    right.append(
-        rrb.Tabs(
-            rrb.TimeSeriesView(origin=f"{E.HEALTH}/rate_hz", name="sample rate (Hz)"),
-            rrb.TimeSeriesView(origin=f"{E.HEALTH}/errors", name="errors (cumulative)"),
-            rrb.TimeSeriesView(origin=E.LATENCY, name="latency (ms)"),
-            name="stream health",
-        )
+        right.append(rrb.TimeSeriesView(origin="/knee", name="knee flexion (deg)", plot_legend=rrb.PlotLegend(visible=False)))
+        shares.append(2.0)
+    health = rrb.Tabs(
+        rrb.TimeSeriesView(origin=f"{E.HEALTH}/rate_hz", name="sample rate (Hz)"),
+        rrb.TimeSeriesView(origin=f"{E.HEALTH}/errors", name="errors (cumulative)"),
+        rrb.TimeSeriesView(origin=E.LATENCY, name="latency (ms)"),
+        name="stream health",
     )
-    right.append(rrb.TextLogView(origin=E.EVENTS, name="events"))
+    right.append(rrb.Horizontal(health, rrb.TextLogView(origin=E.EVENTS, name="events"), column_shares=[1, 2]))
+    shares.append(2.0)
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Vertical(*rows, name="spatial"), rrb.Vertical(*right, name="series"), column_shares=[3, 2]),
+        rrb.Horizontal(rrb.Vertical(*rows, name="spatial"), rrb.Vertical(*right, name="series", row_shares=shares),
+                       column_shares=[3, 2]),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(timeline=E.HOST_TIME),
+        # opened, a recording shows its end (the last window_s of points, every series whole);
+        # a live viewer follows the newest data anyway
+        rrb.TimePanel(timeline=E.HOST_TIME, state="collapsed", play_state="following"),
     )

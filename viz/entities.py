@@ -12,7 +12,7 @@ Entity tree::
     /unit_sphere                       LineStrips3D, static: unit-sphere wireframe
     /sensor/<id>/raw/{xy,yz,zx}        Points2D: raw field M / raw_scale_uT, projected on the plane
     /sensor/<id>/corrected/{xy,yz,zx}  Points2D: corrected field m = matrix (M - offset) (unit when calibrated)
-    /sensor/<id>/fit/{xy,yz,zx}        LineStrips2D: outline of the current fitted ellipsoid / raw_scale_uT
+    /sensor/<id>/fit/{xy,yz,zx}        LineStrips2D: outline of the current fitted ellipsoid / raw_scale_uT (once converged)
     /sensor/<id>/sphere/field          Points3D: corrected unit field direction (sensor frame)
     /sensor/<id>/sphere/vector         Arrows3D: latest corrected field vector (sensor frame)
     /sensor/<id>/sphere/world          Transform3D: world (ENU) -> sensor rotation (the orientation)
@@ -29,7 +29,7 @@ Entity tree::
     /health/errors/reconnects/p<k>     Scalars: reconnects so far on port k
     /health/errors/ring_overruns/<id>  Scalars: samples dropped by the ring buffer so far
     /health/latency_ms                 Scalars [p50, p99, max] chunk read -> sink (ms; live only)
-    /events                            TextLog: connected, disconnected, converged, disturbance rejected, ...
+    /events                            TextLog: connected, disconnected, converged, disturbance rejected, phases, ...
 """
 from __future__ import annotations
 

@@ -322,12 +322,13 @@ class RerunSink:
                 rows.append((f"{c}/G/{ax}", SCALARS, np.array([[g - sg[k], g, g + sg[k]]])))
                 rows.append((f"{c}/B/{ax}", SCALARS, np.array([[o - sb[k], o, o + sb[k]]])))
             rows.append((f"{c}/state", SCALARS, np.array([[1.0 if res.converged else 0.0, float(res.coverage)]])))
-            for p, outline in zip(E.PLANES, self._outlines(sid, res)):
-                rows.append((E.fit(sid, p), STRIPS2D, outline))
+            if res.converged:  # before, the prior's outline (the unit circle) would linger in the views' 10 s
+                for p, outline in zip(E.PLANES, self._outlines(sid, res)):
+                    rows.append((E.fit(sid, p), STRIPS2D, outline))
         if self.settings.flush_period_s > 0:
             # buffered (files, fast replay): these rows go out as columns with the next flush
             times = {E.HOST_TIME: np.array([t_host]), E.device_time(sid): np.array([t_dev])}
-            self._add(("slow", sid, res is not None), times, rows)
+            self._add(("slow", sid, res is not None, res is not None and bool(res.converged)), times, rows)
             return
         # live viewer: rows, which rerun's batcher merges into chunks in the background
         self._stamp(t_host, sid, t_dev)

@@ -49,7 +49,7 @@ class SessionSettings:
     yaw0_deg: dict = field(default_factory=lambda: {1: 20.0, 2: 110.0})  #: rest heading of each sensor's x axis, deg
     #: the hand holds the sensors tilted by this about east (deg): turning in the XY plane is then
     #: not a steady turn about the vertical, which the accelerometer cannot see
-    tilt_deg: float = 30.0
+    tilt_deg: float = -30.0
     strap_s: float = 3.0  #: strapping on: the turn from the rest pose to the walker's sensor pose, s
     walk: WalkSettings = field(default_factory=lambda: WalkSettings(standing_s=2.0, onset_s=1.0))
 

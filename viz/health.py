@@ -23,7 +23,8 @@ class LatencyStats:
     BIN_MS = 0.25
     N_BINS = 4000  # 0 .. 1000 ms; larger values go to the last bin
 
-    def __init__(self) -> None:
+    def __init__(self, periods: bool = True) -> None:
+        self.periods = periods  # False: only the session histogram (nobody takes the periods)
         self._period: list[np.ndarray] = []
         self.hist = np.zeros(self.N_BINS, dtype=np.int64)
         self.max_ms = 0.0
@@ -34,7 +35,8 @@ class LatencyStats:
         lat = lat[np.isfinite(lat)]
         if lat.size == 0:
             return
-        self._period.append(lat)
+        if self.periods:
+            self._period.append(lat)
         idx = np.minimum(np.maximum((lat / self.BIN_MS).astype(np.int64), 0), self.N_BINS - 1)
         np.add.at(self.hist, idx, 1)
         self.max_ms = max(self.max_ms, float(lat.max()))

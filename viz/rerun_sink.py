@@ -120,7 +120,7 @@ class RerunSink:
         #: live: the host-time clock (s since the session start); with it, ``points_latency`` holds
         #: each point's latency from its chunk's read to its rr.log (ms)
         self.clock_s = clock_s
-        self.points_latency = LatencyStats()
+        self.points_latency = LatencyStats(periods=False)
         self.settings = settings or SinkSettings()
         self.thigh_id = thigh_id
         self._sensors: dict[int, _SensorState] = {}

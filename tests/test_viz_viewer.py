@@ -97,7 +97,7 @@ def test_live_connect_knee_has_one_row_per_recorded_thigh_sample(live_received):
     want = read_rrd(saved)[E.KNEE]["Scalars:scalars"]
     w = want.flat()[np.argsort(want.time(E.device_time(1)), kind="stable")]
     both = known & np.isfinite(w)
-    # live and replay fit the axis at different samples (noted in the report), so not bit-equal
+    # live and a replay of its log fit the flexion axis at different samples (a known difference), so close, not equal
     assert both.sum() > 100 and np.median(np.abs(v[both] - w[both])) < 2.0
 
 

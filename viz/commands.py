@@ -37,7 +37,7 @@ def _register_live(sub) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--port", action="append", metavar="P", help="serial port (repeat for a second receiver)")
     src.add_argument("--simulate", metavar="SCENARIO",
-                     help="run the synthetic device on a pty: jig-park, jig-basement, jig-floor28, walk-park, walk-basement, walk-floor28, walk, static")
+                     help="run the synthetic device on a pty: jig-park, jig-basement, jig-floor28, walk-park, walk-basement, walk-floor28, walk, static, session")
     p.add_argument("--record", metavar="SESSION.log", help="also record the raw bytes to this session log")
     _add_sink_options(p)
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
@@ -61,14 +61,27 @@ def _load_calibration(path: str | None):
     return load_for_use(path, lambda line: print(f"gyromag: {line}", file=sys.stderr))
 
 
-def _make_processor(calibration, sensor_ids, fs_hz=None, knee: bool = True):
+KNEE_HELD_FIRST_FIT_S = 3.0
+"""A session whose knee starts when the sensors are strapped on: gait (s) before the first flexion-axis fit."""
+
+
+def _make_processor(calibration, sensor_ids, fs_hz=None, knee_held: bool = False, knee: bool = True):
     """The Processor for ``sensor_ids`` (two sensors: the lower id is the thigh), with their rates;
-    knee=False: no knee (thigh None)."""
+    ``knee_held``: no knee until ``Processor.start_knee`` (a session that calibrates first);
+    knee=False: no knee at all (thigh None)."""
     from fusion.processor import Processor
 
     ids = sorted(int(s) for s in sensor_ids)
     thigh, shank = (ids[0], ids[1]) if len(ids) >= 2 and knee else (None, None)
-    return Processor(calibration=calibration, thigh_id=thigh, shank_id=shank, fs_hz=fs_hz, knee=knee), thigh
+    if not knee_held:
+        return Processor(calibration=calibration, thigh_id=thigh, shank_id=shank, fs_hz=fs_hz, knee=knee), thigh
+    from fusion.processor import ProcessorSettings
+
+    # started once the sensors are on the leg, everything after is gait: the first axis fit after
+    # KNEE_HELD_FIRST_FIT_S of it (3-4 strides) instead of the default 10 s
+    ps = ProcessorSettings(axis_min_motion_s=KNEE_HELD_FIRST_FIT_S)
+    return Processor(calibration=calibration, thigh_id=thigh, shank_id=shank, fs_hz=fs_hz, settings=ps,
+                     knee_start_device_s=math.inf, knee=knee), thigh
 
 
 def _replay_clocks(loaded, ids):
@@ -147,6 +160,7 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
     out = out or sys.stdout  # looked up now: a default bound at import would outlive a replaced stdout
     from acquire.outputs import OutputSet
     from acquire.sessionlog import SessionLogWriter
+    from acquire.status import StatusLine
 
     from .blueprint import build_blueprint
     from .pipeline import LivePipeline, PipelineSettings, Step
@@ -165,6 +179,9 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         except (KeyError, ValueError) as e:
             raise UserError(f"--simulate {simulate}: {e}") from None
         device = SyntheticDevice(sim, settings=DeviceSettings(speed=sim_speed))
+        from .phases import PhaseFollower
+
+        phases = PhaseFollower.of_sim(sim)
         ports = [device.port_path]
         sensor_ids = list(sim.sensor_ids)
         source = f"synthetic device '{sim.name}' ({sim.fs_hz:g} Hz, sensors {', '.join(map(str, sensor_ids))}) on pty {device.port_path}"
@@ -177,13 +194,14 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
             open_port(url, baud).close()
         sensor_ids = [1, 2]
         source = "port(s) " + ", ".join(ports)
+        phases = None
     try:
         if record and os.path.exists(record) and not overwrite:
             raise UserError(f"--record {record} already exists: pass --overwrite to replace it, or choose another --record")
         rate = float(sim.fs_hz) if simulate else None
         warm_up(calibration, sensor_ids, rate)
         t0 = time.monotonic()  # session start: host_time 0
-        processor, thigh = _make_processor(calibration, sensor_ids, fs_hz=rate)
+        processor, thigh = _make_processor(calibration, sensor_ids, fs_hz=rate, knee_held=phases is not None)
         writer = None
         if device is not None:
             device.start()
@@ -206,15 +224,19 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         ss = _sink_settings(choice)
         if flush_period_s is not None:
             ss.flush_period_s = float(flush_period_s)
-        step = Step(processor, RerunSink(rec, ss, thigh_id=thigh))
+        if phases is not None:
+            phases.log_writer = writer
+        step = Step(processor, RerunSink(rec, ss, thigh_id=thigh, clock_s=lambda: time.monotonic() - t0), phases)
         pipe = LivePipeline(ports, step, writer, settings, t0_monotonic_s=t0, on_batch=on_batch)
+        status = StatusLine(pipe.decoders, pipe.readers, stream=sys.stderr, t0_monotonic_s=t0,
+                            extra=phases.status if phases is not None else None)
         print(f"live: {source}", file=out)
         if record:
             print(f"live: recording raw bytes to {record}", file=out)
         print(f"live: {choice.describe()}" + (" (no display, so saving a file)" if choice.defaulted and choice.kind == "save" else ""), file=out)
         print("live: running" + (f" for {duration_s:g} s" if duration_s else " until Ctrl-C"), file=out, flush=True)
         try:
-            summary = pipe.run(duration_s)
+            summary = pipe.run(duration_s, status)
         except BaseException:
             if save_path:
                 print(f"live: the unfinished recording is kept as {save_path}", file=out, flush=True)
@@ -242,6 +264,8 @@ def _print_live_summary(s, choice, out, latency_note: str = "") -> None:
     if s.latency_p99_ms == s.latency_p99_ms:
         print(f"live: latency chunk read -> sink: p50 {s.latency_p50_ms:.1f} ms, p99 {s.latency_p99_ms:.1f} ms, "
               f"max {s.latency_max_ms:.1f} ms" + (f" ({latency_note})" if latency_note else ""), file=out)
+    if s.points_latency_p99_ms == s.points_latency_p99_ms:
+        print(f"live: point clouds and pose (sent at 20 Hz): p99 {s.points_latency_p99_ms:.1f} ms from the read", file=out)
     for sid, t in sorted(s.converged.items()):
         print(f"live: sensor {sid}: calibration converged" + (f" at {t:.1f} s" if t == t else ""), file=out)
     if s.record_path:
@@ -351,7 +375,10 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
         print(f"gyromag: {'warning: ' if clock_event.level != 'INFO' else ''}{clock_event.text}", file=sys.stderr)
     t = recording_timeline_s(loaded.samples)
     total = float(t.max() - t.min()) if t.shape[0] else 0.0
-    processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.device_info), knee)
+    from .phases import knee_held
+
+    processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.device_info),
+                                       knee_held=knee_held(loaded.meta.events), knee=knee)
     with OutputSet() as outs:  # a saved .rrd appears under its name only when complete
         save_path = outs.add(choice.target) if choice.kind == "save" else None
         rec = open_recording(choice, build_blueprint(ids, knee=thigh is not None), recording_id=recording_id,
@@ -388,15 +415,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 # --- demo ----------------------------------------------------------------------------------
+DEMO_SCENARIO = "session"  # acquire/sim/session.py: the seed's session, planes then walking
+
 def _register_demo(sub) -> None:
     p = sub.add_parser(
         "demo",
-        help="the main job on the synthetic device: live view of a simulated walk, session log, samples CSV",
-        description="Run the live pipeline on the synthetic device (a simulated walk, two sensors) for --duration "
-        "seconds while recording a session log; show the rerun viewer if there is a display, else write an .rrd "
-        "and say how to open it; then export the samples to CSV. Needs no hardware and no display.",
+        help="the main job on the synthetic device: calibration in the sensors' planes, then a walk; live view, session log, samples CSV",
+        description="Run the live pipeline on the synthetic device for --duration seconds (scenario 'session': "
+        "both sensors are first turned in their XY, YZ and ZX planes, about 21 s, so the online calibration "
+        "converges; then strapped on, standing, walking, and the knee angle appears) while recording a session "
+        "log; show the rerun viewer if there is a display, else write an .rrd and say how to open it; then "
+        "export the samples to CSV. Needs no hardware and no display.",
     )
-    p.add_argument("--duration", type=float, default=20.0, metavar="S", help="seconds of live data (default 20)")
+    p.add_argument("--duration", type=float, default=60.0, metavar="S", help="seconds of live data (default 60)")
     p.add_argument("--out", default="out/demo", metavar="DIR", help="output directory (default out/demo)")
     p.set_defaults(func=cmd_demo)
 
@@ -423,7 +454,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if os.path.exists(f):
             os.remove(f)
     choice = SinkChoice("spawn", defaulted=True) if has_display() else SinkChoice("save", rrd_path, defaulted=True)
-    run_live(None, "walk", log_path, choice, args.duration)
+    run_live(None, DEMO_SCENARIO, log_path, choice, args.duration)
     rec = load(log_path)
     try:
         with atomic_open(csv_path, "w", newline="") as f:

@@ -29,6 +29,7 @@ from acquire.events import WARN, Event
 from fusion.clock import recording_timeline_s
 
 from .health import LatencyStats, LiveHealth, SampleHealth
+from .phases import apply_phase
 
 
 @dataclass
@@ -61,9 +62,10 @@ class PipelineSettings:
 class Step:
     """One batch through the shared part of live and replay: Processor, then the sink, then health."""
 
-    def __init__(self, processor, sink) -> None:
+    def __init__(self, processor, sink, phases=None) -> None:
         self.processor = processor
         self.sink = sink
+        self.phases = phases  # a viz.phases.PhaseFollower (scripted sessions), or None
         self.samples_in = 0
         self.batches = 0
         self.converged: dict[int, float] = {}
@@ -74,6 +76,9 @@ class Step:
         """Called once per batch (a table of any sensors in arrival order, or {sensor id: table});
         returns the Processor's Output."""
         c0 = time.thread_time()
+        if self.phases is not None and isinstance(samples, dict):
+            for ev in self.phases.before_batch(samples, self.processor):
+                self.sink.log_event(ev)
         out = self.processor.update(samples)
         c1 = time.thread_time()
         self.samples_in += sum(len(v) for v in samples.values()) if isinstance(samples, dict) else len(samples)
@@ -115,6 +120,7 @@ class LiveSummary:
     latency_p50_ms: float = math.nan
     latency_p99_ms: float = math.nan
     latency_max_ms: float = math.nan
+    points_latency_p99_ms: float = math.nan  # live viewer: chunk read -> the points' rr.log (20 Hz)
     converged: dict = field(default_factory=dict)
     per_sensor: dict = field(default_factory=dict)
     record_path: str | None = None
@@ -309,6 +315,9 @@ class LivePipeline:
         s.latency_p50_ms = self.latency.percentile(50)
         s.latency_p99_ms = self.latency.percentile(99)
         s.latency_max_ms = self.latency.max_ms
+        points = getattr(self.sink, "points_latency", None)
+        if points is not None:
+            s.points_latency_p99_ms = points.percentile(99)
         s.converged = dict(self.step.converged)
         for d in self.decoders:
             for sid, sc in d.sensor_counters.items():
@@ -318,17 +327,24 @@ class LivePipeline:
             raise self._error
         return s
 
-    def run(self, duration_s: float | None = None) -> LiveSummary:
-        """Start, wait ``duration_s`` (None: until Ctrl-C), stop. Ctrl-C stops cleanly too."""
+    def run(self, duration_s: float | None = None, status=None) -> LiveSummary:
+        """Start, wait ``duration_s`` (None: until Ctrl-C), stop. Ctrl-C stops cleanly too.
+        ``status``: an acquire.status.StatusLine redrawn twice a second meanwhile."""
         self.start()
         try:
             end = None if duration_s is None else time.monotonic() + duration_s
+            next_status = time.monotonic()
             while end is None or time.monotonic() < end:
                 if self._error is not None:
                     break
+                if status is not None and time.monotonic() >= next_status:
+                    status.update()
+                    next_status += 0.5
                 time.sleep(0.05 if end is None else max(0.0, min(0.05, end - time.monotonic())))
         except KeyboardInterrupt:
             pass
+        if status is not None:
+            status.clear()
         with _shutdown_signals_ignored():
             return self.stop()
 
@@ -416,6 +432,7 @@ def replay(source, step: Step, speed: float | None = None, settings: PipelineSet
                 time.sleep(delay)
         while ev_i < len(events) and not events[ev_i].time_s >= end_s:
             sink.log_event(events[ev_i])
+            apply_phase(events[ev_i], step.processor)  # before the batch that holds its first sample
             ev_i += 1
         batch = samples[idx]
         step.run(batch)

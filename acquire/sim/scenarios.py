@@ -4,7 +4,8 @@ Names: jig-park, jig-basement, jig-floor28 (sensor 1 on the rotation jig), walk-
 walk-basement, walk-floor28 (walk = walk-park; sensor 1 right thigh, sensor 2 right shank),
 walk3d-park, walk3d-basement, walk3d-floor28 (the same walk with a knee that is not a pure
 hinge, heel-strike transients and a longer stand: trajectory.WALK3D),
-static (sensor 1 at rest, park). Conventions and every default: docs/scenarios.md.
+static (sensor 1 at rest, park), session (the demo's: both sensors turned in their planes, then
+strapped on and walking, park; acquire/sim/session.py). Conventions and every default: docs/scenarios.md.
 
 Quaternions are scalar-first (w, x, y, z), sensor-to-ENU. Deterministic for a given seed.
 """
@@ -20,6 +21,7 @@ from ..errors import UserError
 from ..samples import SAMPLE_DTYPE
 from . import imu, sites, trajectory
 from .rotations import axis_angle, qrot_inv
+from .session import SessionTrajectory
 
 from .names import ALIASES, SCENARIOS  # noqa: E402  (re-exported)
 DEFAULT_FS_HZ = 100.0
@@ -27,7 +29,7 @@ DEFAULT_MOUNTING_ERROR_DEG = 8.0
 #: per-sensor overrides: a value for every sensor, or a dict {sensor_id: value}
 PER_SENSOR_KEYS = ("gain", "offset_uT", "soft_iron", "offset_drift_uT", "gyro_bias_dps", "clock_offset_s",
                    "clock_drift_ppm", "mounting_error_deg", "seq_start")
-OTHER_KEYS = ("noise", "site", "jig", "walk", "static_pose")
+OTHER_KEYS = ("noise", "site", "jig", "walk", "static_pose", "session")
 
 
 @dataclass
@@ -66,6 +68,7 @@ class SimResult:
     site: str = "park"
     duration_s: float = 0.0
     seed: int = 0
+    phases: tuple = ()  #: session: its parts (session.Phase: start_s on true time, name, text)
 
 
 def canonical_name(name: str) -> str:
@@ -140,6 +143,9 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
         mount = {sid: _mount_error(sid, overrides, seed) for sid in trajectory.WalkTrajectory.sensor_ids}
         walk = overrides.get("walk") or (trajectory.WALK3D if kind == "walk3d" else None)
         traj = trajectory.WalkTrajectory(walk, duration_s or 60.0, mount)
+    elif kind == "session":
+        mount = {sid: _mount_error(sid, overrides, seed) for sid in SessionTrajectory.sensor_ids}
+        traj = SessionTrajectory(overrides.get("session"), duration_s or 60.0, mount)
     else:
         traj = trajectory.StaticTrajectory(overrides.get("static_pose"), duration_s or 30.0)
     duration_s = float(traj.duration_s)
@@ -174,7 +180,7 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
             offset_uT=offset, field_norm_uT=F_norm, gyro_bias_dps=np.asarray(spec.gyro_bias_dps, float).copy(),
             clock_offset_s=float(spec.clock_offset_s), clock_drift_ppm=float(spec.clock_drift_ppm),
             omega_dps=np.degrees(motion.omega_body_rps), position_m=motion.pos_m)
-        if kind in ("walk", "walk3d"):
+        if kind in ("walk", "walk3d", "session"):
             seg = traj.segment_of[sid]
             tr.segment, tr.q_segment_sensor, tr.q_world_segment = seg, traj.mount[sid].copy(), motion.q_segment
         truths[sid] = tr
@@ -184,14 +190,16 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
     samples = samples[np.argsort(t_all, kind="stable")]  # device emission order: by true time
 
     knee = None
-    if kind in ("walk", "walk3d"):
+    if kind in ("walk", "walk3d", "session"):
         th = truths[1]
         hip = traj.hip_flexion_rad(th.t_s)[0]
         knee = dict(t_s=th.device_time_s.copy(), t_true_s=th.t_s.copy(), knee_deg=traj.knee_truth_deg(th.t_s),
                     hip_flexion_deg=np.degrees(hip))
         if traj.s.knee_adduction_deg or traj.s.knee_rotation_deg:
             _, knee["knee_adduction_deg"], knee["knee_rotation_deg"] = traj.knee_jcs_truth_deg(th.t_s)
-    return SimResult(cname, fs_hz, tuple(traj.sensor_ids), samples, truths, knee, site.name, duration_s, int(seed))
+    phases = traj.phases() if kind == "session" else ()
+    return SimResult(cname, fs_hz, tuple(traj.sensor_ids), samples, truths, knee, site.name, duration_s, int(seed),
+                     phases)
 
 
 # --------------------------------------------------------------------------- truth file

@@ -38,17 +38,19 @@ def relative(q_thigh: np.ndarray, q_shank: np.ndarray) -> np.ndarray:
     return quat.mul(quat.conj(q_thigh), q_shank)
 
 
-def unpaired(shank_t_s: np.ndarray, t_s: np.ndarray, max_gap_s: float) -> np.ndarray:
-    """Which times ``t_s`` the shank's sample times ``shank_t_s`` (sorted, one clock) do not
-    cover: before its first or after its last sample, or inside a gap longer than ``max_gap_s``
-    between two of its samples. No knee is given there: the shank's orientation would be
-    made up by interpolation or by holding its last value."""
-    sc = np.asarray(shank_t_s, dtype=np.float64)
+def unpaired(shank_common_s: np.ndarray, shank_device_s: np.ndarray, t_s: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """Which common times ``t_s`` the shank's samples do not cover: before its first or after its
+    last sample (common times, sorted), or between two of its samples further apart than
+    ``max_gap_s`` on its own device clock (where a gap is a gap, whatever the host's timing). No
+    knee is given there: the shank's orientation would be made up by interpolation or by holding
+    its last value."""
+    sc = np.asarray(shank_common_s, dtype=np.float64)
+    sd = np.asarray(shank_device_s, dtype=np.float64)
     t = np.asarray(t_s, dtype=np.float64)
     if len(sc) == 0:
         return np.ones(len(t), bool)
     i = np.clip(np.searchsorted(sc, t, side="right"), 1, max(1, len(sc) - 1))
-    gap = sc[i] - sc[i - 1] if len(sc) > 1 else np.zeros(len(t))
+    gap = sd[i] - sd[i - 1] if len(sc) > 1 else np.zeros(len(t))
     return (t < sc[0]) | (t > sc[-1]) | (gap > max_gap_s)
 
 

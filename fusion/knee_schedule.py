@@ -85,7 +85,7 @@ class KneeSchedule:
         self.start_device_s = float(start_device_s)
         self.fs = fs_hz
         self.th = {k: [] for k in ("t", "h", "c", "q", "g")}
-        self.sh = {k: [] for k in ("c", "q", "g")}
+        self.sh = {k: [] for k in ("t", "c", "q", "g")}
         self.zero = None  # (q_thigh, q_shank) at the standing pose
         self.zero_final = False
         self.still_q1 = self.still_q2 = np.zeros((0, 4))  # still samples carried over batches
@@ -119,7 +119,8 @@ class KneeSchedule:
             self.th["c"].append(th.common_time_s)
             self.th["q"].append(th.q_world_sensor); self.th["g"].append(th.gyro_dps)
         if sh is not None and len(sh.device_time_s):
-            self.sh["c"].append(sh.common_time_s); self.sh["q"].append(sh.q_world_sensor); self.sh["g"].append(sh.gyro_dps)
+            self.sh["t"].append(sh.device_time_s); self.sh["c"].append(sh.common_time_s)
+            self.sh["q"].append(sh.q_world_sensor); self.sh["g"].append(sh.gyro_dps)
 
     @staticmethod
     def _cat(lst, shape):
@@ -217,7 +218,7 @@ class KneeSchedule:
         What no later knee sample needs is dropped from the buffers."""
         tt, th, tc, tq, tg = (self._cat(self.th[k], s) for k, s in
                               (("t", ()), ("h", ()), ("c", ()), ("q", (4,)), ("g", (3,))))
-        sc, sq, sg = (self._cat(self.sh[k], s) for k, s in (("c", ()), ("q", (4,)), ("g", (3,))))
+        st_, sc, sq, sg = (self._cat(self.sh[k], s) for k, s in (("t", ()), ("c", ()), ("q", (4,)), ("g", (3,))))
         if len(sc) == 0 or len(tt) == 0:
             return None
         i1 = len(tt) if final else int(np.searchsorted(tc, sc[-1], side="right"))
@@ -226,13 +227,13 @@ class KneeSchedule:
         c = tc[:i1]
         q2 = knee.interp_compiled(sc, sq, c)  # quat.interp
         j = np.minimum(np.searchsorted(sc, c), len(sc) - 1)  # searchsorted is >= 0 (np.clip's Python layer costs more)
-        self.no_shank = knee.unpaired(sc, c, self.ps.knee_max_shank_gap_s)
+        self.no_shank = knee.unpaired(sc, st_, c, self.ps.knee_max_shank_gap_s)
         out = (tt[:i1], th[:i1], c, tq[:i1], q2, tg[:i1], sg[j])
         # drop what no later knee sample needs: done thigh samples, shank samples before them
         keep_s = max(0, int(np.searchsorted(sc, tc[i1 - 1], side="right")) - 2)
         for key, v in zip(("t", "h", "c", "q", "g"), (tt, th, tc, tq, tg)):
             self.th[key] = [v[i1:]]
-        for key, v in zip(("c", "q", "g"), (sc, sq, sg)):
+        for key, v in zip(("t", "c", "q", "g"), (st_, sc, sq, sg)):
             self.sh[key] = [v[keep_s:]]
         return out
 

@@ -158,7 +158,7 @@ def _knee(samples, orient, th, sh, side, knee_settings, settings=None) -> Offlin
     fs = 1.0 / float(np.median(np.diff(t1))) if len(t1) > 1 else 100.0
     k = whole_recording_knee(t1, q1, q2, per[th]["gyro_dps"].astype(np.float64), g2,
                              per[th]["acc_g"].astype(np.float64), a2, fs, knee_settings, side)
-    gap = knee.unpaired(common[sh], common[th], (settings or ProcessorSettings()).knee_max_shank_gap_s)
+    gap = knee.unpaired(common[sh], per[sh]["device_time_s"], common[th], (settings or ProcessorSettings()).knee_max_shank_gap_s)
     if len(k.time_s) and gap.any():  # no shank there: no knee (never an interpolated or held shank)
         for a in (k.flexion_deg, k.adduction_deg, k.rotation_deg):
             a[gap] = np.nan

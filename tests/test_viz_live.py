@@ -189,3 +189,88 @@ def test_one_sensor_id_on_two_ports_is_never_merged(tmp_path):
     s = read_session_log(log)
     assert {p for p, _, _ in s.chunks} == {0, 1} and sum(len(c) for p, _, c in s.chunks if p == 1) == fb.size
     a.close(), b.close()
+
+
+def test_sensor_ids_other_than_1_and_2_on_two_ports(tmp_path):
+    """Real sensors have user-set ids: 9 (thigh) on one receiver, 5 (shank) on another. Their
+    views appear when they do, and the knee comes from --thigh 9 --shank 5."""
+    import threading
+
+    from acquire.sim import scenarios
+    from acquire.wire import encode_samples
+    from test_acquire_live import Pty
+    from viz.readback import blueprint_view_names
+
+    sim = scenarios.generate("walk", seed=2, duration_s=20.0)
+    s = sim.samples
+    ports, frames, times = [Pty(), Pty()], [], []
+    for sid, new in ((1, 9), (2, 5)):
+        m = s["sensor_id"] == sid
+        frames.append(encode_samples(new, s["seq"][m], s["device_time_us"][m], s["acc_g"][m], s["gyro_dps"][m],
+                                     s["mag_uT"][m]))
+        times.append(sim.truth[sid].t_s)
+    speed = 1.0  # real time: two receivers' host clocks then pace their device clocks as in use
+
+    def feed():  # both receivers in real time, in 10 ms steps of wall time
+        t0 = time.monotonic()
+        done = [0, 0]
+        while min(d < len(f) for d, f in zip(done, frames)):
+            now = (time.monotonic() - t0) * speed
+            for k in (0, 1):
+                n = int(np.searchsorted(times[k], now))
+                if n > done[k]:
+                    ports[k].write(frames[k][done[k]:n].tobytes())
+                    done[k] = n
+            time.sleep(0.01)
+
+    th = threading.Thread(target=feed, daemon=True)
+    rrd = str(tmp_path / "ids.rrd")
+    th.start()
+    run_live([ports[0].path, ports[1].path], None, None, SinkChoice("save", rrd), 20.0 / speed + 0.5, out=io.StringIO(),
+             thigh_id=9, shank_id=5)
+    th.join()
+    names = blueprint_view_names(rrd)
+    assert any("sensor 9" in n for n in names) and any("sensor 5" in n for n in names)
+    assert not any("sensor 1" in n or "sensor 2" in n for n in names)
+    data = read_rrd(rrd)
+    assert E.norm(9) in data and E.norm(5) in data and E.norm(1) not in data
+    knee = data[E.KNEE]["Scalars:scalars"]
+    v = knee.flat()
+    texts = list(data[E.EVENTS]["TextLog:text"].flat())
+    assert np.isfinite(v).sum() > 200 and E.device_time(9) in knee.times, [t for t in texts if 'knee' in t]
+    for p in ports:
+        p.close()
+
+
+def test_sensor_ids_are_found_in_the_stream(tmp_path):
+    """Without --thigh/--shank the layout starts with no sensor views, and each sensor's views are
+    added when its first samples arrive (a new blueprint; an event says so)."""
+    import threading
+
+    from test_acquire_live import Pty, _frames
+    from viz.readback import blueprint_view_names
+
+    a, b = Pty(), Pty()
+    fa, _ = _frames(9, 0, 400, 1)
+    fb, _ = _frames(5, 0, 400, 2)
+
+    def feed():
+        time.sleep(0.8)
+        for i in range(0, 400, 20):
+            a.write(fa[i:i + 20].tobytes())
+            b.write(fb[i:i + 20].tobytes())
+            time.sleep(0.02)
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    rrd = str(tmp_path / "found.rrd")
+    run_live([a.path, b.path], None, None, SinkChoice("save", rrd), 2.5, out=io.StringIO())
+    th.join()
+    from viz.readback import blueprint_stores
+
+    layouts = [blueprint_view_names(rrd, i) for i in range(blueprint_stores(rrd))]
+    assert any(not any(n.startswith("sensor") for n in v) for v in layouts)  # at first: no empty "sensor 1" panes
+    assert any("sensor 9 XY" in v and "sensor 5 XY" in v for v in layouts)  # then both sensors' views
+    texts = list(read_rrd(rrd)[E.EVENTS]["TextLog:text"].flat())
+    assert any("found in the stream" in t and "knee from thigh 5 and shank 9" in t for t in texts), texts
+    a.close(), b.close()

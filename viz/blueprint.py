@@ -65,15 +65,17 @@ def _calib_tab(sid: int) -> rrb.Grid:
 
 
 def build_blueprint(sensor_ids: Sequence[int], window_s: float = 10.0, knee: bool = True) -> rrb.Blueprint:
-    """The gyromag layout for ``sensor_ids``; ``window_s``: seconds of points the spatial views keep."""
-    sensor_ids = [int(s) for s in sensor_ids] or [1]
+    """The gyromag layout for ``sensor_ids``; ``window_s``: seconds of points the spatial views keep.
+    No sensor ids yet (live, before the first samples): the series and events only; the sensors'
+    views are added when they appear (a new blueprint is sent)."""
+    sensor_ids = [int(s) for s in sensor_ids]
     ranges = recent([E.HOST_TIME] + [E.device_time(s) for s in sensor_ids], window_s)
     rows = [
         rrb.Horizontal(*[_plane_view(s, p, ranges) for p in E.PLANES], _sphere_view(s, ranges), name=f"sensor {s}")
         for s in sensor_ids
     ]
-    right = [rrb.Tabs(*[_calib_tab(s) for s in sensor_ids], name="calibration")]
-    shares = [4.0]
+    right = [rrb.Tabs(*[_calib_tab(s) for s in sensor_ids], name="calibration")] if sensor_ids else []
+    shares = [4.0] if sensor_ids else []
     if knee:
         right.append(rrb.TimeSeriesView(origin="/knee", name="knee flexion (deg)", plot_legend=rrb.PlotLegend(visible=False)))
         shares.append(2.0)
@@ -85,9 +87,9 @@ def build_blueprint(sensor_ids: Sequence[int], window_s: float = 10.0, knee: boo
     )
     right.append(rrb.Horizontal(health, rrb.TextLogView(origin=E.EVENTS, name="events"), column_shares=[1, 2]))
     shares.append(2.0)
+    series = rrb.Vertical(*right, name="series", row_shares=shares)
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Vertical(*rows, name="spatial"), rrb.Vertical(*right, name="series", row_shares=shares),
-                       column_shares=[3, 2]),
+        rrb.Horizontal(rrb.Vertical(*rows, name="spatial"), series, column_shares=[3, 2]) if rows else series,
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         # opened, a recording shows its end (the last window_s of points, every series whole);

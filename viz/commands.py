@@ -17,6 +17,22 @@ def register(sub) -> None:
     _register_demo(sub)
 
 
+def _add_knee_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--thigh", type=int, default=None, metavar="ID",
+                   help="thigh sensor id (default: the lowest id seen)")
+    p.add_argument("--shank", type=int, default=None, metavar="ID",
+                   help="shank sensor id (default: the second-lowest id seen)")
+
+
+def _check_knee_ids(args) -> None:
+    for name in ("thigh", "shank"):
+        v = getattr(args, name)
+        if v is not None and not 0 <= v <= 255:
+            raise UserError(f"--{name} must be a sensor id 0..255")
+    if args.thigh is not None and args.thigh == args.shank:
+        raise UserError("--thigh and --shank must be two different sensors")
+
+
 def _add_sink_options(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--save", metavar="OUT.rrd", help="write the rerun recording to this .rrd file (open it with: rerun OUT.rrd)")
@@ -48,6 +64,7 @@ def _register_live(sub) -> None:
                    help="--simulate only: the device plays the scenario X times faster than real time (default 1)")
     p.add_argument("--baud", type=int, default=921600, help="baud rate (default 921600)")
     p.add_argument("--overwrite", action="store_true", help="replace --save / --record if they exist")
+    _add_knee_options(p)
     p.set_defaults(func=cmd_live)
 
 
@@ -65,39 +82,44 @@ KNEE_HELD_FIRST_FIT_S = 3.0
 """A session whose knee starts when the sensors are strapped on: gait (s) before the first flexion-axis fit."""
 
 
-def _make_processor(calibration, sensor_ids, fs_hz=None, knee_held: bool = False, knee: bool = True):
-    """The Processor for ``sensor_ids`` (two sensors: the lower id is the thigh), with their rates;
-    ``knee_held``: no knee until ``Processor.start_knee`` (a session that calibrates first);
-    knee=False: no knee at all (thigh None)."""
+def _make_processor(calibration, sensor_ids, fs_hz=None, knee_held: bool = False, knee: bool = True,
+                    thigh_id: int | None = None, shank_id: int | None = None):
+    """The Processor for ``sensor_ids`` with their rates: thigh and shank as given, else the two
+    lowest ids (the lower is the thigh; with ids still unknown, live, the Processor picks them as
+    they appear); ``knee_held``: no knee until ``Processor.start_knee`` (a session that
+    calibrates first); knee=False: no knee at all (thigh None)."""
+    from fusion.offline import knee_ids
     from fusion.processor import Processor
 
     ids = sorted(int(s) for s in sensor_ids)
-    thigh, shank = (ids[0], ids[1]) if len(ids) >= 2 and knee else (None, None)
+    thigh, shank = knee_ids(ids, thigh_id, shank_id) if knee else (None, None)
     if not knee_held:
         return Processor(calibration=calibration, thigh_id=thigh, shank_id=shank, fs_hz=fs_hz, knee=knee), thigh
     from fusion.processor import ProcessorSettings
 
     # started once the sensors are on the leg, everything after is gait: the first axis fit after
     # KNEE_HELD_FIRST_FIT_S of it (3-4 strides) instead of the default 10 s
-    ps = ProcessorSettings(axis_min_motion_s=KNEE_HELD_FIRST_FIT_S)
+    # (3 strides pass its quality test; a failed fit is tried again after 1 s more of gait)
+    ps = ProcessorSettings(axis_min_motion_s=KNEE_HELD_FIRST_FIT_S, knee_min_strides=3, axis_retry_s=1.0)
     return Processor(calibration=calibration, thigh_id=thigh, shank_id=shank, fs_hz=fs_hz, settings=ps,
                      knee_start_device_s=math.inf, knee=knee), thigh
 
 
-def _replay_clocks(loaded, ids):
+def _replay_clocks(loaded, ids, thigh_id=None, shank_id=None):
     """Inputs without host times: the two sensors' clocks aligned from the motion, as process
     does (fusion.offline.align_clocks), so the knee is not computed from misaligned clocks.
     Returns (whether a knee can be computed, the alignment Event or None); the samples are
     replaced by the aligned table."""
-    from fusion.offline import align_clocks, alignment_event
+    from fusion.offline import align_clocks, alignment_event, knee_ids
 
     if len(ids) < 2:
         return True, None
-    aligned, a = align_clocks(loaded.samples, ids[0], ids[1])
+    th, sh = knee_ids(ids, thigh_id, shank_id)
+    aligned, a = align_clocks(loaded.samples, th, sh)
     if a is None:
         return True, None
     loaded.samples = aligned
-    return a.found, alignment_event(a, ids[0], ids[1])
+    return a.found, alignment_event(a, th, sh)
 
 
 def warm_up(calibration, sensor_ids, fs_hz=None) -> None:
@@ -153,7 +175,7 @@ def _sink_settings(choice):
 def run_live(ports: list[str] | None, simulate: str | None, record: str | None, choice, duration_s: float | None,
              calibration=None, fs_hz: float | None = None, seed: int = 0, baud: int = 921600,
              out=None, settings=None, sim_speed: float = 1.0, on_batch=None, flush_period_s: float | None = None,
-             overwrite: bool = False):
+             overwrite: bool = False, thigh_id: int | None = None, shank_id: int | None = None):
     """The live session behind ``gyromag live`` and ``gyromag demo``; returns the LiveSummary.
     A saved .rrd is written under a temporary name and renamed to ``choice.target`` at the end
     (Ctrl-C included); if the session fails, it stays under that name and ``out`` says where."""
@@ -192,16 +214,17 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
 
         for url in ports:  # fail with one line before creating any file (PortError is a UserError)
             open_port(url, baud).close()
-        sensor_ids = [1, 2]
+        sensor_ids = [s for s in (thigh_id, shank_id) if s is not None]  # the rest: found in the stream
         source = "port(s) " + ", ".join(ports)
         phases = None
     try:
         if record and os.path.exists(record) and not overwrite:
             raise UserError(f"--record {record} already exists: pass --overwrite to replace it, or choose another --record")
         rate = float(sim.fs_hz) if simulate else None
-        warm_up(calibration, sensor_ids, rate)
+        warm_up(calibration, sensor_ids or [1, 2], rate)
         t0 = time.monotonic()  # session start: host_time 0
-        processor, thigh = _make_processor(calibration, sensor_ids, fs_hz=rate, knee_held=phases is not None)
+        processor, thigh = _make_processor(calibration, sensor_ids, fs_hz=rate, knee_held=phases is not None,
+                                           thigh_id=thigh_id, shank_id=shank_id)
         writer = None
         if device is not None:
             device.start()
@@ -215,7 +238,7 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         outs = OutputSet()
         save_path = outs.add(choice.target) if choice.kind == "save" else None
         try:
-            rec = open_recording(choice, build_blueprint(sensor_ids, knee=thigh is not None), stream_file=True,
+            rec = open_recording(choice, build_blueprint(sensor_ids, knee=len(sensor_ids) >= 2), stream_file=True,
                                  save_path=save_path)
         except BaseException:
             if writer is not None:
@@ -227,7 +250,8 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         if phases is not None:
             phases.log_writer = writer
         step = Step(processor, RerunSink(rec, ss, thigh_id=thigh, clock_s=lambda: time.monotonic() - t0), phases)
-        pipe = LivePipeline(ports, step, writer, settings, t0_monotonic_s=t0, on_batch=on_batch)
+        pipe = LivePipeline(ports, step, writer, settings, t0_monotonic_s=t0, on_batch=on_batch,
+                            on_sensors=_sensor_views(rec, step, sensor_ids, thigh_id, shank_id))
         status = StatusLine(pipe.decoders, pipe.readers, stream=sys.stderr, t0_monotonic_s=t0,
                             extra=phases.status if phases is not None else None)
         print(f"live: {source}", file=out)
@@ -256,6 +280,35 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         note += f"; the file sink hands rows to rerun every {ss.flush_period_s:g} s"
     _print_live_summary(summary, choice, out, note)
     return summary
+
+
+def _sensor_views(rec, step, sensor_ids, thigh_id, shank_id):
+    """The pipeline's on_sensors: when sensor ids appear in the stream that the layout does not
+    have, a new blueprint with their views (and the knee's, once there are two) is sent, the sink
+    learns the thigh, and an event names them."""
+    from acquire.events import Event
+    from fusion.offline import knee_ids
+
+    from .blueprint import build_blueprint
+
+    shown = set(sensor_ids)
+
+    def on_sensors(ids):
+        new = [i for i in ids if i not in shown]
+        if not new:
+            return
+        shown.update(new)
+        every = sorted(shown)
+        th, sh = knee_ids(every, thigh_id, shank_id)
+        knee = th is not None and sh is not None and th in shown and sh in shown
+        rec.send_blueprint(build_blueprint(every, knee=knee), make_active=True, make_default=True)
+        if knee and step.sink.thigh_id is None:
+            step.sink.thigh_id = th
+        names = ", ".join(map(str, new))
+        step.sink.log_event(Event("sensors-found", f"sensor(s) {names} found in the stream: their views added"
+                                  + (f"; knee from thigh {th} and shank {sh}" if knee else ""), sensor_id=new[0]))
+
+    return on_sensors
 
 
 def _print_live_summary(s, choice, out, latency_note: str = "") -> None:
@@ -307,8 +360,9 @@ def cmd_live(args: argparse.Namespace) -> int:
     check_outputs({"--save": choice.target if choice.kind == "save" else None, "--record": args.record},
                   [("--calibration", args.calibration)] + [("--port", p) for p in args.port or []], args.overwrite)
     calibration = _load_calibration(args.calibration)
+    _check_knee_ids(args)
     run_live(args.port, args.simulate, args.record, choice, args.duration, calibration, args.fs, args.seed, args.baud,
-             sim_speed=args.sim_speed, overwrite=args.overwrite)
+             sim_speed=args.sim_speed, overwrite=args.overwrite, thigh_id=args.thigh, shank_id=args.shank)
     return 0
 
 
@@ -327,6 +381,7 @@ def _register_replay(sub) -> None:
     _add_sink_options(p)
     p.add_argument("--calibration", metavar="FILE", help="start from this calibration file")
     p.add_argument("--overwrite", action="store_true", help="replace the --save file if it exists")
+    _add_knee_options(p)
     p.set_defaults(func=cmd_replay)
 
 
@@ -344,7 +399,8 @@ def parse_speed(text: str) -> float | None:
 
 
 def run_replay(path, choice, speed: float | None, calibration=None, out=None, settings=None,
-               progress: bool = True, recording_id: str | None = None):
+               progress: bool = True, recording_id: str | None = None, thigh_id: int | None = None,
+               shank_id: int | None = None):
     """The replay behind ``gyromag replay``; returns the ReplaySummary (its lines go to ``out``,
     default the current sys.stdout)."""
     import numpy as np
@@ -370,15 +426,19 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
     loaded = load(path)
     loaded.print_notes(path)
     ids = sorted(int(s) for s in np.unique(loaded.samples["sensor_id"])) if loaded.samples.shape[0] else [1]
-    knee, clock_event = _replay_clocks(loaded, ids)
+    knee, clock_event = _replay_clocks(loaded, ids, thigh_id, shank_id)
     if clock_event is not None:
         print(f"gyromag: {'warning: ' if clock_event.level != 'INFO' else ''}{clock_event.text}", file=sys.stderr)
     t = recording_timeline_s(loaded.samples)
     total = float(t.max() - t.min()) if t.shape[0] else 0.0
     from .phases import knee_held
 
+    for sid in (thigh_id, shank_id):
+        if sid is not None and sid not in ids:
+            raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, ids))})")
     processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.device_info),
-                                       knee_held=knee_held(loaded.meta.events), knee=knee)
+                                       knee_held=knee_held(loaded.meta.events), knee=knee,
+                                       thigh_id=thigh_id, shank_id=shank_id)
     with OutputSet() as outs:  # a saved .rrd appears under its name only when complete
         save_path = outs.add(choice.target) if choice.kind == "save" else None
         rec = open_recording(choice, build_blueprint(ids, knee=thigh is not None), recording_id=recording_id,
@@ -410,7 +470,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     choice = choose_sink(args.save, args.spawn, args.connect, f"{stem}.rrd")
     check_outputs({"--save": choice.target if choice.kind == "save" else None},
                   [("LOG", p) for p in args.input] + [("--calibration", args.calibration)], args.overwrite)
-    run_replay(args.input, choice, speed, _load_calibration(args.calibration))
+    _check_knee_ids(args)
+    run_replay(args.input, choice, speed, _load_calibration(args.calibration), thigh_id=args.thigh, shank_id=args.shank)
     return 0
 
 

@@ -137,7 +137,9 @@ class LivePipeline:
     """
 
     def __init__(self, ports: list[str], step: Step, log_writer=None, settings: PipelineSettings | None = None,
-                 t0_monotonic_s: float | None = None, on_batch=None) -> None:
+                 t0_monotonic_s: float | None = None, on_batch=None, on_sensors=None) -> None:
+        """on_sensors(ids): called in the processing thread when sensor ids appear in the stream
+        (sorted, all seen so far), before their first batch is processed."""
         from acquire.decoder import FrameDecoder
         from acquire.reader import DecodingProtocol, ReaderSettings, ReaderThread
         from acquire.ring import SensorRings
@@ -149,7 +151,9 @@ class LivePipeline:
         self.t0 = time.monotonic() if t0_monotonic_s is None else float(t0_monotonic_s)
         self.ports = list(ports)
         self._sensor_port: dict[int, int] = {}  # sensor id -> the port its samples are processed from
+        self.on_sensors = on_sensors
         self._clashes: set = set()
+        self._seen: list[int] = []  # sensor ids whose samples have been processed
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         # a reader puts a token after it pushed samples; a SimpleQueue's timed get costs about half
         # an Event's wait in CPU per wake-up (docs/viewer.md has the figures)
@@ -256,6 +260,9 @@ class LivePipeline:
         self._log_events()
         if samples:
             self._rates_from_device_info()
+            if self.on_sensors is not None and not set(samples) <= set(self._seen):
+                self._seen = sorted(set(self._seen) | set(samples))
+                self.on_sensors(list(self._seen))
             self.step.run(samples)
             host = [a["host_time_s"] for a in samples.values()]
             self.latency.add((self.now_s() - (host[0] if len(host) == 1 else np.concatenate(host))) * 1e3)

@@ -115,8 +115,15 @@ def logged_digest(path: str) -> dict[str, str]:
     return out
 
 
-def blueprint_view_names(path: str) -> list[str]:
-    """The names of the views in the first blueprint store of ``path`` (empty: no blueprint)."""
+def blueprint_stores(path: str) -> int:
+    """How many blueprint stores ``path`` holds (a live session sends a new one when a sensor appears)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return len(RrdReader(path).blueprints())
+
+
+def blueprint_view_names(path: str, store: int = 0) -> list[str]:
+    """The names of the views in blueprint store ``store`` of ``path`` (empty: no blueprint)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         reader = RrdReader(path)
@@ -124,7 +131,7 @@ def blueprint_view_names(path: str) -> list[str]:
     if not stores:
         return []
     names = []
-    for chunk in reader.stream(store=stores[0]):
+    for chunk in reader.stream(store=stores[store]):
         if not chunk.entity_path.startswith("/view/"):
             continue
         rb = chunk.to_record_batch()

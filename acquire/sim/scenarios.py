@@ -195,7 +195,7 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
         hip = traj.hip_flexion_rad(th.t_s)[0]
         knee = dict(t_s=th.device_time_s.copy(), t_true_s=th.t_s.copy(), knee_deg=traj.knee_truth_deg(th.t_s),
                     hip_flexion_deg=np.degrees(hip))
-        if traj.s.knee_adduction_deg or traj.s.knee_rotation_deg:
+        if getattr(traj.s, "knee_adduction_deg", 0.0) or getattr(traj.s, "knee_rotation_deg", 0.0):
             _, knee["knee_adduction_deg"], knee["knee_rotation_deg"] = traj.knee_jcs_truth_deg(th.t_s)
     phases = traj.phases() if kind == "session" else ()
     return SimResult(cname, fs_hz, tuple(traj.sensor_ids), samples, truths, knee, site.name, duration_s, int(seed),

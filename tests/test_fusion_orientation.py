@@ -129,3 +129,15 @@ def test_magnetometer_latency_compensation():
     qc, _, _ = o.run(acc, gyro, late, 1 / FS, o.Settings(mag_delay_s=0.03, **trust))
     rms = lambda qe: np.sqrt(np.mean(err_deg(qe, q)[500:] ** 2))
     assert rms(qc) < 0.6 * rms(qd)
+
+
+def test_from_matrix_inverts_to_matrix_with_w_nonnegative():
+    rng = np.random.default_rng(4)
+    q = quat.normalise(rng.normal(size=(500, 4)))
+    q[:3] = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, -1]]  # identity and 180-degree turns (w = 0)
+    back = quat.from_matrix(quat.to_matrix(q))
+    assert (back[:, 0] >= 0).all()
+    sign = np.where(q[:, :1] < 0, -1.0, 1.0)
+    np.testing.assert_allclose(np.abs(back), np.abs(q * sign), atol=1e-12)
+    np.testing.assert_allclose(quat.to_matrix(back), quat.to_matrix(q), atol=1e-12)
+    assert quat.from_matrix(np.eye(3)).shape == (4,)

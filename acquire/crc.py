@@ -1,9 +1,9 @@
-"""CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no xor-out): scalar, vectorised, compiled.
+"""CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no xor-out).
 
-Written by hand because neither the stdlib (binascii.crc_hqx has no vectorised form and cannot be
-called from compiled code) nor numpy offers a CRC over many equal-length rows at once. Both the
-vectorised form (the encoder's) and the compiled one (the decoder's) process 16 bits per step
-with a 65536-entry table.
+``crc16`` is the standard library's ``binascii.crc_hqx(data, 0xFFFF)``: the reference, and what
+the tests check the compiled form against. The compiled form (``crc16_one``, 16 bits per step
+with a 65536-entry table) exists because binascii cannot be called from the decoder's compiled
+frame scan; ``crc16_rows`` runs it over many frames at once for the encoder.
 """
 from __future__ import annotations
 
@@ -48,19 +48,6 @@ def crc16(data: bytes) -> int:
     return binascii.crc_hqx(data, INIT)
 
 
-def crc16_rows(rows: np.ndarray) -> np.ndarray:
-    """CRC of each row of a (n, k) uint8 array, as uint16 (16 bits per step, columns made contiguous)."""
-    rows = np.ascontiguousarray(rows, dtype=np.uint8)
-    n, k = rows.shape
-    words = np.ascontiguousarray(np.ascontiguousarray(rows[:, : k - k % 2]).view(">u2").T)
-    c = np.full(n, INIT, dtype=np.uint16)
-    for w in words:
-        c = np.take(TABLE16_U16, c ^ w)
-    if k % 2:
-        c = (c << 8) ^ np.take(TABLE8_U16, (c >> 8) ^ rows[:, k - 1])
-    return c
-
-
 @numba.njit(cache=True, nogil=True)
 def crc16_one(buf, p, nbytes, table16, table8):  # pragma: no cover - compiled
     """CRC of buf[p:p+nbytes] (compiled; called from other compiled loops with TABLE16_U16, TABLE8_U16)."""
@@ -70,3 +57,18 @@ def crc16_one(buf, p, nbytes, table16, table8):  # pragma: no cover - compiled
     if nbytes % 2:
         c = ((c << 8) & 0xFFFF) ^ np.int64(table8[((c >> 8) ^ buf[p + nbytes - 1]) & 0xFF])
     return c
+
+
+@numba.njit(cache=True, nogil=True)
+def _crc_rows(flat, n, k, table16, table8):  # pragma: no cover - compiled
+    out = np.empty(n, np.uint16)
+    for i in range(n):
+        out[i] = crc16_one(flat, i * k, k, table16, table8)
+    return out
+
+
+def crc16_rows(rows: np.ndarray) -> np.ndarray:
+    """CRC of each row of a (n, k) uint8 array, as uint16 (the compiled ``crc16_one`` per row)."""
+    rows = np.ascontiguousarray(rows, dtype=np.uint8)
+    n, k = rows.shape
+    return _crc_rows(rows.reshape(-1), n, k, TABLE16_U16, TABLE8_U16)

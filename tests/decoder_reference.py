@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from acquire.crc import crc16_rows
+from acquire.crc import crc16
 from acquire.decoder import _INFO_FRAME, _SAMPLE_FRAME, PortCounters, SensorCounters, _info_of, _rows
 from acquire.samples import SAMPLE_DTYPE
 from acquire.wire import (
@@ -88,7 +88,8 @@ def _crc_ok(buf: np.ndarray, cand: np.ndarray, nlen: np.ndarray) -> np.ndarray:
         groups += list(zip(vals.tolist(), np.split(order, first[1:])))
     for n, sel in groups:
         if sel.size:
-            ok[sel] = crc16_rows(sliding_window_view(buf, n + 1)[cand[sel] + 2]) == _u_le(buf, cand[sel] + n + 3, 2)
+            crcs = np.array([crc16(r.tobytes()) for r in sliding_window_view(buf, n + 1)[cand[sel] + 2]], dtype=np.int64)
+            ok[sel] = crcs == _u_le(buf, cand[sel] + n + 3, 2)
     return ok
 
 

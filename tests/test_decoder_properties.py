@@ -194,7 +194,8 @@ def test_truncated_tail_is_kept_until_finish():
 
 @settings(max_examples=50, deadline=None)
 @given(rows=st.lists(st.binary(min_size=1, max_size=70), min_size=1, max_size=20))
-def test_compiled_and_vectorised_crc_match_binascii(rows):
+def test_compiled_crc_matches_binascii(rows):
+    """The stdlib's binascii.crc_hqx(data, 0xFFFF) is the oracle of both compiled forms."""
     from acquire.crc import TABLE8_U16, TABLE16_U16, crc16_one, crc16_rows
 
     want = [crc16(r) for r in rows]

@@ -22,7 +22,7 @@ def register(sub) -> None:
                         "ekf-seed: paper EKF from arbitrary init; ellipsoid / circle: batch fits")
     p.add_argument("--prior", metavar="calibration.json", help="prior calibration (needed by ekf-prior; optional for ekf)")
     p.add_argument("--model", choices=("diag", "full"), default="diag", help="soft-iron model of --method ekf (default diag)")
-    p.add_argument("--json", action="store_true", help="print only the JSON result on stdout")
+    p.add_argument("--json", action="store_true", help="print only the calibration file on stdout (the document --out writes; --calibration and --prior take it)")
     p.add_argument("--out", metavar="calibration.json", help="write the calibration file here")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(func=run_calibrate)

@@ -1,13 +1,14 @@
-"""Calibration files: versioned JSON, one entry per sensor id, and the ``calibrate --json`` schema.
+"""Calibration files: versioned JSON, one entry per sensor id (``calibrate --out`` writes it, ``calibrate --json`` prints it).
 
 File layout (``FORMAT``, ``VERSION`` = 1)::
 
     {"format": "gyromag-calibration", "version": 1,
-     "sensors": {"<id>": {<the --json fields>, "model": "diag"|"full", "method": str, "t_s": float,
+     "sensors": {"<id>": {<the summary fields>, "model": "diag"|"full", "method": str, "t_s": float,
                           "field_norm_uT": float, "cov": [[...]] | null, "n_samples": int,
                           "n_rejected": int, "gyro_bias_dps": [3] | null}}}
 
-The ``--json`` output is the same ``sensors`` mapping restricted to the issue's fields.
+The summary fields are ``_JSON_FIELDS``. ``calibrate --json`` prints this same document, so its
+output is accepted wherever a calibration file is (``--calibration``, ``--prior``).
 
 A file is always safe to apply: an unconverged sensor holds the prior or no correction, with
 "converged": false and the reason (``calib.result.safe_to_apply``); the estimate it did not trust
@@ -48,7 +49,7 @@ def _json_safe(v):
 
 
 def to_json_dict(res: CalibrationResult, full: bool = False) -> dict:
-    """The issue's ``--json`` fields of one sensor; ``full`` adds the calibration-file fields."""
+    """One sensor's fields: the calibration summary; ``full`` adds the rest of the calibration file's fields."""
     d = {
         "gain": [float(v) for v in res.gain],
         "offset": [float(v) for v in res.offset],
@@ -76,10 +77,24 @@ def to_json_dict(res: CalibrationResult, full: bool = False) -> dict:
     return d
 
 
+def calibration_document(results: dict[int, CalibrationResult], path="the calibration") -> dict:
+    """The calibration file's document (``format``, ``version``, the full fields per sensor). A
+    result that cannot be applied (NaN, singular, zero variance: ``calib.result.problem``) is a
+    UserError naming ``path``."""
+    from .result import problem
+
+    for sid, r in sorted(results.items()):
+        why = problem(r)
+        if why:
+            raise UserError(f"refusing to write {path}: sensor {sid}: {why}")
+    return {"format": FORMAT, "version": VERSION,
+            "sensors": {str(int(k)): to_json_dict(v, full=True) for k, v in sorted(results.items())}}
+
+
 def json_output(results: dict[int, CalibrationResult]) -> str:
-    """The exact ``gyromag calibrate --json`` document."""
-    return json.dumps({"sensors": {str(k): to_json_dict(v) for k, v in sorted(results.items())}}, indent=2,
-                      allow_nan=False)
+    """The exact ``gyromag calibrate --json`` document: the calibration file itself, so
+    ``calibrate --json > cal.json`` is accepted by ``--calibration cal.json``."""
+    return json.dumps(calibration_document(results, "--json output"), indent=2, allow_nan=False)
 
 
 def from_json_dict(d: dict) -> CalibrationResult:
@@ -112,14 +127,7 @@ def save_calibration(path, results: dict[int, CalibrationResult]) -> None:
     singular, zero variance: ``calib.result.problem``) is a UserError and nothing is written."""
     from acquire.outputs import atomic_open
 
-    from .result import problem
-
-    for sid, r in sorted(results.items()):
-        why = problem(r)
-        if why:
-            raise UserError(f"refusing to write {path}: sensor {sid}: {why}")
-    doc = {"format": FORMAT, "version": VERSION,
-           "sensors": {str(int(k)): to_json_dict(v, full=True) for k, v in sorted(results.items())}}
+    doc = calibration_document(results, path)
     text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
     with atomic_open(path, "w") as f:
         f.write(text)

@@ -41,6 +41,22 @@ def test_calibrate_json_and_file(tmp_path):
     assert json.loads(r2.stdout)["sensors"]["1"]["converged"]
 
 
+def test_calibrate_json_is_accepted_as_a_calibration_file(tmp_path):
+    """`calibrate --json > cal.json` then `--prior cal.json` / `--calibration cal.json`."""
+    p = _bin(tmp_path, jigsim.jig_site("jig-park"))
+    r = _run("calibrate", str(p), "--json")
+    assert r.returncode == 0, r.stderr
+    printed = tmp_path / "printed.json"
+    printed.write_text(r.stdout)
+    assert load_calibration(printed)[1].converged
+    r2 = _run("calibrate", str(p), "--method", "ekf-prior", "--prior", str(printed), "--json")
+    assert r2.returncode == 0 and "Traceback" not in r2.stderr, r2.stderr
+    out = tmp_path / "cal.json"
+    r3 = _run("calibrate", str(p), "--out", str(out))
+    assert r3.returncode == 0, r3.stderr
+    assert json.loads(out.read_text()) == json.loads(r.stdout)  # one document, printed or written
+
+
 def test_calibrate_errors_are_one_line(tmp_path):
     p = _bin(tmp_path, jigsim.jig_site("jig-park", seg_s=2.0))
     for args in (["calibrate", str(p), "--method", "ekf-prior"],

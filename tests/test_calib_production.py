@@ -141,8 +141,9 @@ def test_json_round_trip(tmp_path, jig):
         assert np.array_equal(getattr(b, f), getattr(res, f))
     assert (b.converged, b.converged_at_s, b.method, b.model, b.reason) == (res.converged, res.converged_at_s, res.method, res.model, res.reason)
     assert b.field_norm_uT == res.field_norm_uT and b.t_s == res.t_s
-    doc = json.loads(json_output(back))
-    assert set(doc["sensors"]["1"]) == {"gain", "offset", "matrix", "converged", "converged_at_s", "residual_norm_rms", "coverage", "reason"}
+    doc = json.loads(json_output(back))  # --json prints the calibration file itself
+    assert doc == json.loads(p.read_text())
+    assert {"gain", "offset", "matrix", "converged", "converged_at_s", "residual_norm_rms", "coverage", "reason"} <= set(doc["sensors"]["1"])
     assert json.loads(p.read_text())["version"] == 1
 
 

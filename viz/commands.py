@@ -42,7 +42,9 @@ def _register_live(sub) -> None:
     _add_sink_options(p)
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--calibration", metavar="FILE", help="start from this calibration file (gyromag calibrate output)")
-    p.add_argument("--fs", type=float, default=None, metavar="HZ", help="--simulate only: sample rate (default: the scenario's)")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+                   help="--simulate only: sample rate per sensor, Hz, as in `simulate --rate` (default: the scenario's)")
+    p.add_argument("--fs", type=float, dest="rate", help=argparse.SUPPRESS)  # the old name, kept for scripts
     p.add_argument("--seed", type=int, default=0, help="--simulate only: random seed (default 0)")
     p.add_argument("--sim-speed", type=float, default=1.0, metavar="X",
                    help="--simulate only: the device plays the scenario X times faster than real time (default 1)")
@@ -253,10 +255,10 @@ def cmd_live(args: argparse.Namespace) -> int:
         raise UserError("--duration must be > 0 seconds")
     if args.port and len(set(args.port)) != len(args.port):
         raise UserError("the same --port was given twice")
-    if args.fs is not None and not args.simulate:
-        raise UserError("--fs only applies to --simulate")
-    if args.fs is not None and not 1 <= args.fs <= 4000:
-        raise UserError("--fs must be between 1 and 4000 Hz")
+    if args.rate is not None and not args.simulate:
+        raise UserError("--rate only applies to --simulate")
+    if args.rate is not None and not 1 <= args.rate <= 4000:
+        raise UserError("--rate must be between 1 and 4000 Hz")
     if args.sim_speed != 1.0 and not args.simulate:
         raise UserError("--sim-speed only applies to --simulate")
     if not 0.1 <= args.sim_speed <= 50:
@@ -265,7 +267,7 @@ def cmd_live(args: argparse.Namespace) -> int:
     check_outputs({"--save": choice.target if choice.kind == "save" else None, "--record": args.record},
                   [("--calibration", args.calibration)] + [("--port", p) for p in args.port or []], args.overwrite)
     calibration = _load_calibration(args.calibration)
-    run_live(args.port, args.simulate, args.record, choice, args.duration, calibration, args.fs, args.seed, args.baud,
+    run_live(args.port, args.simulate, args.record, choice, args.duration, calibration, args.rate, args.seed, args.baud,
              sim_speed=args.sim_speed, overwrite=args.overwrite)
     return 0
 

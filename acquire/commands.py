@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from .errors import UserError
+from .samples_csv import read_samples_csv, write_samples_csv  # noqa: F401  (export's format; also imported from here)
 
 
 def register(sub) -> None:
@@ -182,11 +183,11 @@ def _register_export(sub) -> None:
     p = sub.add_parser(
         "export",
         help="export a session log, .bin or vendor CSV to the sample CSV",
-        description="Write the sample table of INPUT (session log, raw .bin frame dump or vendor CSV) as CSV with "
+        description="Write the sample table of INPUT (session log, raw .bin frame dump, vendor CSV or gyromag samples CSV) as CSV with "
         "columns sensor_id,seq,device_time_s,host_time_s,ax_g,...,mz_uT. Values round-trip exactly; "
         "host_time_s is seconds since the session start, empty where the input has none.",
     )
-    p.add_argument("input", metavar="INPUT", help="session log, .bin or vendor CSV")
+    p.add_argument("input", metavar="INPUT", help="session log, .bin, vendor CSV or gyromag samples CSV")
     p.add_argument("--out", required=True, help="CSV file to write ('-' for stdout)")
     p.add_argument("--column-map", default=None, metavar="FILE",
                    help="vendor CSV only: JSON or TOML column map (see docs/vendor-csv-import.md)")
@@ -223,46 +224,6 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.out != "-":
         print(f"wrote {rec.samples.shape[0]} samples ({rec.kind}) to {args.out}")
     return 0
-
-
-def write_samples_csv(f, samples: np.ndarray, block_rows: int = 200_000) -> None:
-    """Write samples with exactly samples.CSV_COLUMNS; floats as repr() so they round-trip exactly
-    (acquire/csvtext.py makes the same strings without a Python call per value)."""
-    from .csvtext import float_column, int_column, join_rows
-    from .samples import CSV_COLUMNS
-
-    f.write(",".join(CSV_COLUMNS) + "\n")
-    for b in range(0, samples.shape[0], block_rows):
-        s = samples[b:b + block_rows]
-        cols = [int_column(s["sensor_id"]), int_column(s["seq"]), float_column(s["device_time_s"]),
-                float_column(s["host_time_s"], empty_nan=True)]
-        for field in ("acc_g", "gyro_dps", "mag_uT"):
-            for a in range(3):
-                cols.append(float_column(s[field][:, a]))
-        f.write(join_rows(cols).decode("ascii"))
-
-
-def read_samples_csv(path: str) -> np.ndarray:
-    """Read a CSV written by ``write_samples_csv`` back into a sample table (tests, round-trip checks)."""
-    from .samples import CSV_COLUMNS, empty
-
-    with open(path) as f:
-        header = f.readline().strip().split(",")
-        if header != CSV_COLUMNS:
-            raise UserError(f"{path}: not a gyromag samples CSV (columns differ)")
-        rows = [line.rstrip("\n").split(",") for line in f if line.strip()]
-    s = empty(len(rows))
-    if not rows:
-        return s
-    cols = list(zip(*rows))
-    s["sensor_id"] = np.array(cols[0], dtype=np.int64)
-    s["seq"] = np.array(cols[1], dtype=np.int64)
-    s["device_time_s"] = np.array(cols[2], dtype=np.float64)
-    s["device_time_us"] = np.rint(s["device_time_s"] * 1e6).astype(np.int64)
-    s["host_time_s"] = np.array([float(v) if v else np.nan for v in cols[3]])
-    for k, field in enumerate(("acc_g", "gyro_dps", "mag_uT")):
-        s[field] = np.array(cols[4 + 3 * k: 7 + 3 * k], dtype=np.float64).T
-    return s
 
 
 # --- ports --------------------------------------------------------------------------------

@@ -30,13 +30,13 @@ def register(sub) -> None:
     p = sub.add_parser(
         "process",
         help="calibrate, orient and compute the knee angle of a recording",
-        description="Run the pipeline over the whole of INPUT (session log, .bin frame dump or vendor CSV) as an "
+        description="Run the pipeline over the whole of INPUT (session log, .bin frame dump, vendor CSV or gyromag samples CSV) as an "
         "offline job: clocks aligned (from the motion when there are no host times), the calibration learnt over "
         "the whole recording and then applied from the first sample, the knee's zero, axes and relative heading "
         "found from all of it. Writes samples.csv, calibration.json, orientation_<id>.csv and knee.csv (flexion, "
         "ab/adduction, rotation) to --out.",
     )
-    p.add_argument("input", metavar="INPUT", help="session log, .bin or vendor CSV")
+    p.add_argument("input", metavar="INPUT", help="session log, .bin, vendor CSV or gyromag samples CSV")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument("--calibration", default=None, help="calibration.json to apply (default: calibrate online)")
     p.add_argument("--thigh", type=int, default=None, help="thigh sensor id (default: lowest id)")
@@ -90,13 +90,11 @@ class _Progress:
 
 
 def _write_rows(path: str, header: str, cols: list[np.ndarray]) -> None:
-    """CSV with repr() floats (acquire/csvtext.py), NaN as empty; time columns match samples.csv."""
-    from acquire.csvtext import float_column, join_rows
+    """CSV through acquire/csvfile.py (shortest exact floats, NaN as empty); time columns match samples.csv."""
+    from acquire.csvfile import write_csv
 
     with open(path, "wb") as f:
-        f.write((header + "\n").encode("ascii"))
-        if len(cols[0]):
-            f.write(join_rows([float_column(c, empty_nan=True) for c in cols]))
+        write_csv(f, header.split(","), cols)
 
 
 def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shank_id=None, progress=None,

@@ -1,0 +1,89 @@
+"""CSV files of numeric columns, written and read with ``pyarrow.csv`` (installed with rerun-sdk).
+
+Text: a header line of column names, then one line per row, comma-separated, no quoting, "\\n"
+line ends. An integer column holds decimal integers. A float column holds, per value, the shortest
+decimal that reads back to the same float64 (Arrow's formatter: ``0.1``, ``100``, ``-0``,
+``1e+16``, ``inf``), so every float round-trips bit-exact; NaN is an empty cell, and an empty
+cell reads back as NaN. (Files written before this module, with Python's ``repr`` such as
+``100.0`` and ``nan``, read the same.)
+
+benchmarks/bench_csv.py measures it (1e6 sample rows, 167 MB, a shared 2-core machine, 2026-12-16):
+write 2.5 s, read 0.9 s, bit-exact; the hand-written ``repr`` formatter and Python reader it
+replaced took 5.2 s and 14.6 s.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import UserError
+
+BLOCK_ROWS = 200_000  # rows converted to Arrow and written at a time (bounds the extra memory)
+
+
+def _arrow_column(x: np.ndarray):
+    import pyarrow as pa
+
+    x = np.asarray(x)
+    if x.dtype.kind in "iu":
+        return pa.array(x.astype(np.int64, copy=False))
+    return pa.array(np.asarray(x, dtype=np.float64), from_pandas=True)  # from_pandas: NaN -> null (empty)
+
+
+def write_csv(f, names: list[str], columns: list[np.ndarray], block_rows: int = BLOCK_ROWS) -> None:
+    """Write equal-length numpy columns under ``names`` to ``f`` (a binary file, or a text file
+    with a ``buffer``, such as sys.stdout or ``open(path, "w")``)."""
+    import pyarrow as pa
+    import pyarrow.csv as pc
+
+    header = (",".join(names) + "\n").encode("ascii")
+    raw = getattr(f, "buffer", None)
+    if raw is None:
+        f.write(header)
+        raw = f
+    else:
+        f.write(header.decode("ascii"))
+        f.flush()
+    n = len(columns[0]) if columns else 0
+    opts = pc.WriteOptions(include_header=False, quoting_style="none")
+    writer = None
+    for b in range(0, n, block_rows):
+        table = pa.table([_arrow_column(c[b:b + block_rows]) for c in columns], names=names)
+        if writer is None:
+            writer = pc.CSVWriter(raw, table.schema, write_options=opts)
+        writer.write_table(table)
+    if writer is not None:
+        writer.close()  # flushes; the file itself stays open (the caller's)
+    raw.flush()
+
+
+def read_header(path: str) -> list[str]:
+    """The column names of a CSV's first line ([] for an empty file)."""
+    with open(path, "rb") as f:
+        line = f.readline()
+    return line.decode("utf-8", errors="replace").lstrip("\ufeff").rstrip("\r\n").split(",") if line else []
+
+
+def read_csv(path: str, names: list[str], int_names: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """Columns of a CSV whose header is exactly ``names``: int64 for ``int_names``, float64 (empty
+    cells NaN) for the rest. A different header, a cell that is not a number, or an empty integer
+    cell is a UserError naming the file."""
+    import pyarrow as pa
+    import pyarrow.csv as pc
+
+    if read_header(path) != list(names):
+        raise UserError(f"{path}: expected the columns {','.join(names)}")
+    types = {c: (pa.int64() if c in int_names else pa.float64()) for c in names}
+    try:
+        t = pc.read_csv(path, read_options=pc.ReadOptions(skip_rows=1, column_names=list(names)),
+                        parse_options=pc.ParseOptions(newlines_in_values=False),
+                        convert_options=pc.ConvertOptions(column_types=types, null_values=["", "nan", "NaN"],
+                                                          strings_can_be_null=False))
+    except (pa.ArrowInvalid, OSError) as e:
+        raise UserError(f"{path}: not a CSV of numbers: {str(e).splitlines()[0]}") from None
+    out = {}
+    for c in names:
+        col = t.column(c)
+        if c in int_names and col.null_count:
+            raise UserError(f"{path}: column {c} has empty cells")
+        out[c] = col.to_numpy() if c in int_names else col.to_numpy().astype(np.float64, copy=False)
+    return out

@@ -1,7 +1,8 @@
-"""Every input file becomes the same sample table: session log, raw .bin frame dump, vendor CSV.
+"""Every input file becomes the same sample table: session log, raw .bin frame dump, vendor CSV,
+or gyromag's own samples CSV (``export``'s output, ``process``'s samples.csv).
 
-Detection is by content first (session-log magic, vendor CSV header, frame sync) and then by the
-file extension. ``load`` is what export, replay and process call.
+Detection is by content first (session-log magic, the samples CSV's header line, vendor CSV
+header, frame sync) and then by the file extension. ``load`` is what export, replay and process call.
 """
 from __future__ import annotations
 
@@ -14,10 +15,11 @@ import numpy as np
 from .decoder import decode_bytes
 from .errors import UserError, read_input
 from .samples import SAMPLE_DTYPE
+from .samples_csv import is_samples_csv, read_samples_csv
 from .sessionlog import MAGIC, is_session_log, read_session_log
 from .vendor_csv import looks_like_vendor_csv, read_vendor_csv
 
-KINDS = ("session-log", "bin", "vendor-csv")
+KINDS = ("session-log", "bin", "vendor-csv", "samples-csv")
 
 
 @dataclass
@@ -48,7 +50,7 @@ class Recording:
     """An imported input.
 
     samples: SAMPLE_DTYPE table in arrival order (ports merged by host receive time).
-    kind: "session-log", "bin" or "vendor-csv".
+    kind: "session-log", "bin", "vendor-csv" or "samples-csv".
     counters: decoder counters summed over ports (dict), or CSV row counts.
     meta: RecordingMeta.
     chunks: session logs only: the (port, host_time_s, bytes) chunks as received, for replay.
@@ -72,12 +74,14 @@ class Recording:
 
 
 def detect_kind(path: str) -> str:
-    """"session-log", "bin" or "vendor-csv" from the content, then the extension; UserError if neither."""
+    """"session-log", "bin", "vendor-csv" or "samples-csv" from the content, then the extension; UserError if neither."""
     head = read_input(path, 1 << 16)
     if not head:
         raise UserError(f"{path} is empty: nothing to import")
     if is_session_log(head[: len(MAGIC)]):
         return "session-log"
+    if is_samples_csv(head):
+        return "samples-csv"
     if looks_like_vendor_csv(head):
         return "vendor-csv"
     if head[:2] == b"\xaa\x55":
@@ -157,6 +161,14 @@ def load_bin(path: str) -> Recording:
     return Recording(samples, "bin", counters, meta, None)
 
 
+def load_samples_csv(path: str) -> Recording:
+    """gyromag's own samples CSV: the table as written (host times where it has them)."""
+    samples = read_samples_csv(path)
+    if samples.shape[0] == 0:
+        raise UserError(f"{path}: the samples CSV has a header but no data rows")
+    return Recording(samples, "samples-csv", {"rows": int(samples.shape[0])}, RecordingMeta(file=path, ports=[path]), None)
+
+
 def load(path: str | os.PathLike, column_map: dict | str | None = None) -> Recording:
     """Import any supported input file; UserError (one line) if it is not importable."""
     path = os.fspath(path)
@@ -165,6 +177,8 @@ def load(path: str | os.PathLike, column_map: dict | str | None = None) -> Recor
         return load_session_log(path)
     if kind == "bin":
         return load_bin(path)
+    if kind == "samples-csv":
+        return load_samples_csv(path)
     samples, counters, meta = read_vendor_csv(path, column_map)
     if samples.shape[0] == 0:
         raise UserError(f"{path}: the vendor CSV has a header but no data rows")

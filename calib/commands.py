@@ -15,7 +15,7 @@ def register(sub) -> None:
     """Called once by viz.cli.build_parser to add this package's subcommands."""
     p = sub.add_parser("calibrate", help="estimate magnetometer calibration from a recording",
                        description="Estimate hard/soft-iron calibration of every sensor in INPUT "
-                                   "(session log, .bin frame dump or vendor CSV).")
+                                   "(session log, .bin frame dump, vendor CSV or gyromag samples CSV).")
     p.add_argument("input", metavar="INPUT", help="recording to calibrate from")
     p.add_argument("--method", choices=METHODS, default="ekf",
                    help="ekf: production filter (default); ekf-prior: paper EKF from --prior; "

@@ -30,3 +30,43 @@ def test_rate_errors_name_the_option_in_one_line(tmp_path):
         r = _run(*args)
         assert r.returncode == 2, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1 and msg in r.stderr, r.stderr
+
+
+def test_own_samples_csv_is_an_input_of_every_command(tmp_path):
+    """export's samples.csv goes back into export, calibrate, process and replay, with the same
+    results as the recording it came from."""
+    from acquire.importers import detect_kind
+    from acquire.sim import scenarios
+    from acquire.wire import encode_samples
+
+    s = scenarios.generate("walk-park", seed=0, duration_s=20.0).samples
+    walk = tmp_path / "walk.bin"
+    walk.write_bytes(encode_samples(s["sensor_id"], s["seq"], s["device_time_us"], s["acc_g"], s["gyro_dps"],
+                                    s["mag_uT"]).tobytes())
+    csv1, csv2 = tmp_path / "samples.csv", tmp_path / "again.csv"
+    assert _run("export", walk, "--out", csv1).returncode == 0
+    assert detect_kind(str(csv1)) == "samples-csv"
+    r = _run("export", csv1, "--out", csv2)
+    assert r.returncode == 0 and "(samples-csv)" in r.stdout, r.stderr
+    assert csv2.read_bytes() == csv1.read_bytes()
+    cal_bin, cal_csv = _run("calibrate", walk, "--json"), _run("calibrate", csv1, "--json")
+    assert cal_csv.returncode == 0 and cal_csv.stdout == cal_bin.stdout, cal_csv.stderr
+    for src, d in ((walk, "p_bin"), (csv1, "p_csv")):
+        r = _run("process", src, "--out", tmp_path / d)
+        assert r.returncode == 0, r.stderr
+    for name in ("orientation_1.csv", "orientation_2.csv", "knee.csv", "samples.csv"):
+        assert (tmp_path / "p_csv" / name).read_bytes() == (tmp_path / "p_bin" / name).read_bytes(), name
+    r = _run("replay", csv1, "--speed", "max", "--save", tmp_path / "r.rrd")
+    assert r.returncode == 0 and (tmp_path / "r.rrd").stat().st_size > 1000, r.stderr
+
+
+def test_a_damaged_samples_csv_is_one_line(tmp_path):
+    from acquire.samples import CSV_COLUMNS
+
+    p = tmp_path / "bad.csv"
+    p.write_text(",".join(CSV_COLUMNS) + "\n1,0,0.0,,1,2,3,4,5,6,7,8,oops\n")
+    r = _run("process", p, "--out", tmp_path / "o")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "not a CSV of numbers" in r.stderr, r.stderr
+    p.write_text(",".join(CSV_COLUMNS) + "\n")
+    r = _run("export", p, "--out", tmp_path / "o.csv")
+    assert r.returncode == 2 and "no data rows" in r.stderr, r.stderr

@@ -4,7 +4,8 @@ Output files (quaternions scalar-first w, x, y, z, sensor-to-ENU; see fusion/ori
 - DIR/samples.csv: the input's sample table, the columns of ``gyromag export``;
 - DIR/calibration.json: the calibration used per sensor (given, or the online one at the end);
 - DIR/orientation_<id>.csv: device_time_s,qw,qx,qy,qz, one row per sample of that sensor
-  (components rounded to QUAT_DECIMALS);
+  (components rounded to QUAT_DECIMALS), then mag_calibrated,mag_used,heading_settled (0/1,
+  fusion/quality.py);
 - DIR/knee.csv: time_s,knee_deg on the thigh's device_time_s (only with two sensors; knee_deg
   rounded to KNEE_DECIMALS); knee_deg is
   empty until the flexion axis has been estimated (fusion/processor.py).
@@ -97,13 +98,25 @@ def _write_rows(path: str, header: str, cols: list[np.ndarray]) -> None:
         write_csv(f, header.split(","), cols)
 
 
+def _write_orientation(path: str, t, q, flags, calibrated: bool, ps) -> None:
+    """orientation_<id>.csv: device_time_s,qw,qx,qy,qz (components rounded to QUAT_DECIMALS), then
+    the quality columns of fusion/quality.py."""
+    from .quality import COLUMNS, orientation_quality
+
+    qr = np.round(q, QUAT_DECIMALS)
+    qual = orientation_quality(t, flags, calibrated, ps.heading_settle_s, ps.orientation.mag_recovery_s)
+    _write_rows(path, ",".join(("device_time_s", "qw", "qx", "qy", "qz") + COLUMNS),
+                [t, qr[:, 0], qr[:, 1], qr[:, 2], qr[:, 3]] + [qual[c] for c in COLUMNS])
+
+
 def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shank_id=None, progress=None,
                       settings=None, threads: int | None = None, knee: bool = True):
     """Run the Processor over a whole sample table in arrival order (batches of ~10 s), as live
     does (causal). threads: sensors processed in parallel (default: up to 2, one per core); the
     output is the same. knee: False skips the online knee (the offline job has its own).
 
-    Returns (per-sensor dict of (device_time_s, q), knee (time_s, knee_deg) or None, calibrations, events).
+    Returns (per-sensor dict of (device_time_s, q, flags), knee (time_s, knee_deg) or None,
+    calibrations, events); flags: the orientation filter's per-sample orientation.FLAG_* bits.
     """
     from acquire.samples import by_sensor
 
@@ -120,6 +133,7 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
                      threads=threads, knee=knee)
     batch = max(256, int(30 * sum(fs.values())))  # ~30 s per batch (fewer per-batch costs); the output does not depend on it
     qs = {sid: [] for sid in per}
+    fl = {sid: [] for sid in per}
     kt, kd, events = [], [], []
     n = len(samples)
     try:
@@ -127,6 +141,7 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
             o = proc.update(samples[i:i + batch])
             for sid, so in o.sensors.items():
                 qs[sid].append(so.q_world_sensor)
+                fl[sid].append(so.flags)
             if o.knee is not None:
                 kt.append(o.knee.time_s)
                 kd.append(o.knee.knee_deg)
@@ -140,7 +155,8 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
         kt.append(fin.knee.time_s)
         kd.append(fin.knee.knee_deg)
     events += fin.events
-    orient = {sid: (per[sid]["device_time_s"], np.concatenate(qs[sid])) for sid in per}
+    orient = {sid: (per[sid]["device_time_s"], np.concatenate(qs[sid]), np.concatenate(fl[sid]).astype(np.uint8))
+              for sid in per}
     kn = (np.concatenate(kt), np.concatenate(kd)) if len(per) >= 2 and kt else None
     return orient, kn, proc.calibrations(), events
 
@@ -246,8 +262,8 @@ def _process_into(args: argparse.Namespace, rec, cal, outs):
     # both is numpy or compiled code, which releases the GIL)
     csv_job = _Background(_write_samples, out("samples.csv"), s)
     try:
-        res = process_offline(s, cal, args.thigh, args.shank, bar, settings=settings_for(args.sensor_profile),
-                              side=args.side)
+        ps = settings_for(args.sensor_profile)
+        res = process_offline(s, cal, args.thigh, args.shank, bar, settings=ps, side=args.side)
     finally:
         csv_job.join()
     bar.close()
@@ -259,10 +275,8 @@ def _process_into(args: argparse.Namespace, rec, cal, outs):
         save_calibration(out("calibration.json"),  # the raw field's norm only where needed
                          {sid: r if r.converged and problem(r) is None else safe_to_apply(r, s["mag_uT"][s["sensor_id"] == sid])
                           for sid, r in cals.items()})
-        for sid, (t, q) in orient.items():
-            qr = np.round(q, QUAT_DECIMALS)
-            _write_rows(out(f"orientation_{sid}.csv"), "device_time_s,qw,qx,qy,qz",
-                        [t, qr[:, 0], qr[:, 1], qr[:, 2], qr[:, 3]])
+        for sid, (t, q, flags) in orient.items():
+            _write_orientation(out(f"orientation_{sid}.csv"), t, q, flags, res.heading_calibrated.get(sid, False), ps)
         stale = os.path.join(args.out, "knee.csv")
         if kn is None and os.path.exists(stale):  # --overwrite (checked): no knee now, so none from before
             os.remove(stale)

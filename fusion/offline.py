@@ -27,7 +27,7 @@ from .motion_align import MotionAlignment, align_from_motion
 
 @dataclass
 class OfflineResult:
-    orient: dict  # sid -> (device_time_s, q) from pass 2
+    orient: dict  # sid -> (device_time_s, q, flags) from pass 2 (flags: orientation.FLAG_* per sample)
     knee: OfflineKnee | None  # None with fewer than two sensors
     calibrations: dict  # sid -> CalibrationResult (pass 1's, or the one given)
     events: list = field(default_factory=list)
@@ -148,7 +148,7 @@ def _knee(samples, orient, th, sh, side, knee_settings) -> OfflineKnee:
     for sid in (th, sh):
         fit = clock.fit_clock(per[sid]["device_time_s"], per[sid]["host_time_s"])
         common[sid] = fit.to_common(per[sid]["device_time_s"])
-    t1, q1 = orient[th]
+    t1, q1 = orient[th][:2]
     q2 = knee.interp_compiled(common[sh], orient[sh][1], common[th])
     g2 = np.stack([np.interp(common[th], common[sh], per[sh]["gyro_dps"][:, i].astype(np.float64)) for i in range(3)], 1)
     a2 = np.stack([np.interp(common[th], common[sh], per[sh]["acc_g"][:, i].astype(np.float64)) for i in range(3)], 1)

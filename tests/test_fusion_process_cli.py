@@ -31,10 +31,11 @@ def test_process_writes_every_file(walk_bin, tmp_path, capsys):
     assert samples[0][:4] == ["sensor_id", "seq", "device_time_s", "host_time_s"]
     for sid in ("1", "2"):
         rows = _rows(out / f"orientation_{sid}.csv")
-        assert rows[0] == ["device_time_s", "qw", "qx", "qy", "qz"]
+        assert rows[0][:5] == ["device_time_s", "qw", "qx", "qy", "qz"]  # the first five as before, then quality
+        assert rows[0][5:] == ["mag_calibrated", "mag_used", "heading_settled"]
         mine = [r[2] for r in samples[1:] if r[0] == sid]
         assert [r[0] for r in rows[1:]] == mine  # same strings as samples.csv, one row per sample
-        q = np.array(rows[1:], dtype=float)[:, 1:]
+        q = np.array(rows[1:], dtype=float)[:, 1:5]
         np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
     knee = _rows(out / "knee.csv")
     assert knee[0] == ["time_s", "knee_deg", "knee_adduction_deg", "knee_rotation_deg"]

@@ -20,22 +20,24 @@ from .errors import UserError
 BLOCK_ROWS = 200_000  # rows converted to Arrow and written at a time (bounds the extra memory)
 
 
-def _arrow_column(x: np.ndarray):
+def _arrow_column(x):
     import pyarrow as pa
 
+    if isinstance(x, (pa.Array, pa.ChunkedArray)):
+        return x  # already Arrow (e.g. text cells)
     x = np.asarray(x)
     if x.dtype.kind in "iu":
         return pa.array(x.astype(np.int64, copy=False))
     return pa.array(np.asarray(x, dtype=np.float64), from_pandas=True)  # from_pandas: NaN -> null (empty)
 
 
-def write_csv(f, names: list[str], columns: list[np.ndarray], block_rows: int = BLOCK_ROWS) -> None:
-    """Write equal-length numpy columns under ``names`` to ``f`` (a binary file, or a text file
-    with a ``buffer``, such as sys.stdout or ``open(path, "w")``)."""
+def write_csv(f, names: list[str], columns: list, block_rows: int = BLOCK_ROWS, delimiter: str = ",") -> None:
+    """Write equal-length numpy (or Arrow) columns under ``names`` to ``f`` (a binary file, or a
+    text file with a ``buffer``, such as sys.stdout or ``open(path, "w")``)."""
     import pyarrow as pa
     import pyarrow.csv as pc
 
-    header = (",".join(names) + "\n").encode("ascii")
+    header = (delimiter.join(names) + "\n").encode("ascii")
     raw = getattr(f, "buffer", None)
     if raw is None:
         f.write(header)
@@ -44,7 +46,7 @@ def write_csv(f, names: list[str], columns: list[np.ndarray], block_rows: int = 
         f.write(header.decode("ascii"))
         f.flush()
     n = len(columns[0]) if columns else 0
-    opts = pc.WriteOptions(include_header=False, quoting_style="none")
+    opts = pc.WriteOptions(include_header=False, quoting_style="none", delimiter=delimiter)
     writer = None
     for b in range(0, n, block_rows):
         table = pa.table([_arrow_column(c[b:b + block_rows]) for c in columns], names=names)

@@ -8,7 +8,8 @@ Output files (quaternions scalar-first w, x, y, z, sensor-to-ENU; see fusion/ori
   fusion/quality.py);
 - DIR/knee.csv: time_s,knee_deg on the thigh's device_time_s (only with two sensors; knee_deg
   rounded to KNEE_DECIMALS); knee_deg is
-  empty until the flexion axis has been estimated (fusion/processor.py).
+  empty until the flexion axis has been estimated (fusion/processor.py);
+- with --opensim, DIR/orientations.sto and DIR/knee.mot (fusion/opensim.py: OpenSim's Y-up ground).
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from acquire.events import INFO
 
 QUAT_DECIMALS = 9  # orientation_<id>.csv: quaternion components rounded to 1e-9 (exact text, short lines)
 KNEE_DECIMALS = 6  # knee.csv: knee_deg rounded to 1e-6 deg, far below the estimate's accuracy
+OPENSIM_FILES = ("orientations.sto", "knee.mot")  # --opensim (fusion/opensim.py)
 
 
 def register(sub) -> None:
@@ -46,6 +48,9 @@ def register(sub) -> None:
                    help="the leg the sensors are on: sets the signs of knee_adduction_deg and knee_rotation_deg "
                         "(docs/fusion.md; default right)")
     p.add_argument("--overwrite", action="store_true", help="replace the output files in --out if they exist")
+    p.add_argument("--opensim", action="store_true",
+                   help="also write orientations.sto (OpenSense orientations, Y-up ground) and knee.mot (OpenSim "
+                        "motion) on the thigh's time, the shank paired as for the knee (fusion/opensim.py)")
     p.add_argument("--sensor-profile", default="default", metavar="NAME",
                    help="settings for a known device (fusion/profiles.py): default, myon-aktos-t; the magnetometer latency is learnt from the data either way, a profile only supplies it until then (default: default)")
     p.set_defaults(func=cmd_process)
@@ -203,6 +208,7 @@ def _check_process_outputs(args: argparse.Namespace, sensor_ids=()) -> None:
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         raise UserError(f"--out {args.out} is a file; process writes a directory of files")
     names = ["samples.csv", "calibration.json", "knee.csv"] + [f"orientation_{sid}.csv" for sid in sensor_ids]
+    names += list(OPENSIM_FILES) if args.opensim else []
     outs = [("--out", os.path.join(args.out, n)) for n in names]
     outs += [("--out", f) for f in sorted(glob.glob(os.path.join(glob.escape(args.out), "orientation_*.csv")))]
     check_outputs(outs, {"INPUT": args.input, "--calibration": args.calibration}, args.overwrite)
@@ -233,7 +239,7 @@ def cmd_process(args: argparse.Namespace) -> int:
             raise UserError(f"{args.calibration} has no calibration for sensor(s) {missing}; "
                             "process without --calibration to calibrate online")
     with OutputSet() as outs:  # every file under a temporary name until all are complete
-        orient, kn, events = _process_into(args, rec, cal, outs)
+        orient, kn, events, extra = _process_into(args, rec, cal, outs)
     rec.print_notes(args.input)
     for e in events[:20]:
         sys.stderr.write(f"gyromag: {'warning: ' if e.level != INFO else ''}{e.text}\n")
@@ -242,6 +248,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     files = ["samples.csv", "calibration.json"] + [f"orientation_{sid}.csv" for sid in orient]
     if kn is not None:
         files.append("knee.csv")
+    files += extra
     print(f"processed {len(s)} samples of sensor(s) {', '.join(map(str, sorted(orient)))} "
           f"in {time.perf_counter() - t0:.1f} s; wrote {', '.join(files)} to {args.out}")
     return 0
@@ -283,6 +290,24 @@ def _process_into(args: argparse.Namespace, rec, cal, outs):
         if kn is not None:
             _write_rows(out("knee.csv"), "time_s,knee_deg,knee_adduction_deg,knee_rotation_deg",
                         [kn.time_s] + [np.round(a, KNEE_DECIMALS) for a in (kn.flexion_deg, kn.adduction_deg, kn.rotation_deg)])
+        extra = _write_opensim(args, out, res.pairing, kn) if args.opensim else []
     except OSError as e:
         raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
-    return orient, kn, events
+    return orient, kn, events, extra
+
+
+def _write_opensim(args: argparse.Namespace, out, pairing, kn) -> list[str]:
+    """--opensim: orientations.sto (and knee.mot with a knee); one line on stderr for what is not written."""
+    from .opensim import export
+
+    names = export(out, pairing, kn, args.side) if pairing is not None else []
+    for name in OPENSIM_FILES:
+        stale = os.path.join(args.out, name)
+        if name not in names and os.path.exists(stale):  # --overwrite (checked): none now, so none from before
+            os.remove(stale)
+    if pairing is None:
+        sys.stderr.write("gyromag: --opensim: no orientations.sto or knee.mot: it needs two sensors on one time base "
+                         "(a thigh and a shank whose clocks are aligned)\n")
+    elif "knee.mot" not in names:
+        sys.stderr.write("gyromag: --opensim: no knee.mot: there is no knee (its reason is among the lines below)\n")
+    return names

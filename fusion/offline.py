@@ -9,7 +9,9 @@ replay stay causal (processor.py); docs/fusion.md says which does what.
 3. pass 2: the Processor again with that calibration applied from the first sample, so every
    orientation has the calibrated heading throughout (an unconverged sensor gets the file's
    safe stand-in: the prior or no correction, calib.result.safe_to_apply);
-4. the knee from pass 2's orientations over the whole recording (knee_offline).
+4. the shank paired with the thigh's samples on the common time axis (``Pairing``: the knee's
+   and the OpenSim export's one time base), and the knee from pass 2's orientations over the
+   whole recording (knee_offline).
 """
 from __future__ import annotations
 
@@ -33,6 +35,7 @@ class OfflineResult:
     events: list = field(default_factory=list)
     alignment: MotionAlignment | None = None  # set when the clocks were aligned from the motion
     heading_calibrated: dict = field(default_factory=dict)  # sid -> bool: pass 2 applied a converged calibration
+    pairing: "Pairing | None" = None  # thigh and shank on the thigh's samples (None: fewer than two, or clocks not aligned)
 
 
 def knee_ids(sensor_ids, thigh_id=None, shank_id=None):
@@ -110,7 +113,8 @@ def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, pro
                            {sid: bool(r.converged and problem(r) is None) for sid, r in cals.items()})
     if th is None or sh is None or (alignment is not None and not alignment.found):
         return result
-    result.knee = OfflineKnee(reason=no_gait) if no_gait else _knee(aligned, orient, th, sh, side, ks)
+    result.pairing = pair_shank_on_thigh(aligned, orient, th, sh)
+    result.knee = OfflineKnee(reason=no_gait) if no_gait else _knee(aligned, result.pairing, side, ks)
     if result.knee.reason:
         events.append(Event("knee-none", f"knee: {result.knee.reason}", WARN))
     events += [Event("knee-quality", w, WARN) for w in result.knee.warnings]
@@ -138,9 +142,23 @@ def _pass(progress, label: str) -> None:
         progress.next_pass(label)
 
 
-def _knee(samples, orient, th, sh, side, knee_settings) -> OfflineKnee:
-    """Pair the shank with the thigh on the common time axis (the clock fit of the samples' host
-    times) and run the whole-recording knee."""
+@dataclass
+class Pairing:
+    """The shank on the thigh's samples: the common time axis of the clock fit (the samples' host
+    times, or their stand-ins from the motion) pairs each thigh sample with the shank slerped to it."""
+
+    thigh_id: int
+    shank_id: int
+    time_s: np.ndarray  # the thigh's device time
+    q_thigh: np.ndarray  # (n, 4) sensor-to-ENU, scalar first
+    q_shank: np.ndarray  # (n, 4) the shank's, slerped to the thigh's samples
+    common_thigh_s: np.ndarray  # the thigh's samples on the common axis
+    common_shank_s: np.ndarray  # the shank's samples on the common axis
+    inside: np.ndarray  # bool: the shank's data reaches this thigh sample (elsewhere q_shank is held, not real)
+
+
+def pair_shank_on_thigh(samples, orient, th, sh) -> Pairing:
+    """Both sensors' orientations on the thigh's samples (Pairing)."""
     from . import clock, knee
 
     per = by_sensor(samples)
@@ -148,18 +166,26 @@ def _knee(samples, orient, th, sh, side, knee_settings) -> OfflineKnee:
     for sid in (th, sh):
         fit = clock.fit_clock(per[sid]["device_time_s"], per[sid]["host_time_s"])
         common[sid] = fit.to_common(per[sid]["device_time_s"])
-    t1, q1 = orient[th][:2]
     q2 = knee.interp_compiled(common[sh], orient[sh][1], common[th])
-    g2 = np.stack([np.interp(common[th], common[sh], per[sh]["gyro_dps"][:, i].astype(np.float64)) for i in range(3)], 1)
-    a2 = np.stack([np.interp(common[th], common[sh], per[sh]["acc_g"][:, i].astype(np.float64)) for i in range(3)], 1)
-    fs = 1.0 / float(np.median(np.diff(t1))) if len(t1) > 1 else 100.0
-    k = whole_recording_knee(t1, q1, q2, per[th]["gyro_dps"].astype(np.float64), g2,
-                             per[th]["acc_g"].astype(np.float64), a2, fs, knee_settings, side)
     inside = (common[th] >= common[sh][0]) & (common[th] <= common[sh][-1])
+    return Pairing(th, sh, orient[th][0], orient[th][1], q2, common[th], common[sh], inside)
+
+
+def _knee(samples, pair: Pairing, side, knee_settings) -> OfflineKnee:
+    """The whole-recording knee on the pairing's samples (the shank's gyro and acc interpolated
+    onto them on the common time axis as its orientation was)."""
+    per = by_sensor(samples)
+    th, sh, ct, cs = pair.thigh_id, pair.shank_id, pair.common_thigh_s, pair.common_shank_s
+    g2 = np.stack([np.interp(ct, cs, per[sh]["gyro_dps"][:, i].astype(np.float64)) for i in range(3)], 1)
+    a2 = np.stack([np.interp(ct, cs, per[sh]["acc_g"][:, i].astype(np.float64)) for i in range(3)], 1)
+    t1 = pair.time_s
+    fs = 1.0 / float(np.median(np.diff(t1))) if len(t1) > 1 else 100.0
+    k = whole_recording_knee(t1, pair.q_thigh, pair.q_shank, per[th]["gyro_dps"].astype(np.float64), g2,
+                             per[th]["acc_g"].astype(np.float64), a2, fs, knee_settings, side)
+    inside = pair.inside
     if len(k.time_s) and not inside.all():  # no shank there: no knee (never an extrapolated shank)
         for a in (k.flexion_deg, k.adduction_deg, k.rotation_deg):
             a[~inside] = np.nan
         k.notes.append(f"knee: {int((~inside).sum())} thigh sample(s) have no value: the shank's data does not "
                        f"reach them ({float(np.mean(~inside)) * 100:.2f} % of the recording, at its ends)")
     return k
-

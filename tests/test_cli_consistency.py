@@ -70,3 +70,8 @@ def test_a_damaged_samples_csv_is_one_line(tmp_path):
     p.write_text(",".join(CSV_COLUMNS) + "\n")
     r = _run("export", p, "--out", tmp_path / "o.csv")
     assert r.returncode == 2 and "no data rows" in r.stderr, r.stderr
+
+
+def test_simulate_rate_zero_is_refused_not_the_default(tmp_path):
+    r = _run("simulate", "walk", "--rate", "0", "--speed", "max", "--duration", "1", "--out", tmp_path / "x.bin")
+    assert r.returncode == 2 and "out of range" in r.stderr and not (tmp_path / "x.bin").exists(), r.stderr

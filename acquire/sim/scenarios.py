@@ -124,7 +124,7 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
     if bad:
         raise UserError(f"unknown scenario override(s) {', '.join(bad)}; valid: "
                         f"{', '.join(PER_SENSOR_KEYS + OTHER_KEYS)}")
-    fs_hz = float(fs_hz or DEFAULT_FS_HZ)
+    fs_hz = float(DEFAULT_FS_HZ if fs_hz is None else fs_hz)  # 0 is out of range, not the default
     if not fs_hz > 0 or fs_hz > 65535:
         raise UserError(f"sample rate {fs_hz} Hz is out of range; use 1-65535 Hz")
     kind, _, site_name = cname.partition("-")

@@ -15,14 +15,14 @@ def register(sub) -> None:
     """Called once by viz.cli.build_parser to add this package's subcommands."""
     p = sub.add_parser("calibrate", help="estimate magnetometer calibration from a recording",
                        description="Estimate hard/soft-iron calibration of every sensor in INPUT "
-                                   "(session log, .bin frame dump or vendor CSV).")
+                                   "(session log, .bin frame dump, vendor CSV or gyromag samples CSV).")
     p.add_argument("input", metavar="INPUT", nargs="+", help="recording(s) to calibrate from (several: one recording)")
     p.add_argument("--method", choices=METHODS, default="ekf",
                    help="ekf: production filter (default); ekf-prior: paper EKF from --prior; "
                         "ekf-seed: paper EKF from arbitrary init; ellipsoid / circle: batch fits")
     p.add_argument("--prior", metavar="calibration.json", help="prior calibration (needed by ekf-prior; optional for ekf)")
     p.add_argument("--model", choices=("diag", "full"), default="diag", help="soft-iron model of --method ekf (default diag)")
-    p.add_argument("--json", action="store_true", help="print only the JSON result on stdout")
+    p.add_argument("--json", action="store_true", help="print only the calibration file on stdout (the document --out writes; --calibration and --prior take it)")
     p.add_argument("--out", metavar="calibration.json", help="write the calibration file here")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(func=run_calibrate)

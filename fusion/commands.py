@@ -4,10 +4,12 @@ Output files (quaternions scalar-first w, x, y, z, sensor-to-ENU; see fusion/ori
 - DIR/samples.csv: the input's sample table, the columns of ``gyromag export``;
 - DIR/calibration.json: the calibration used per sensor (given, or the online one at the end);
 - DIR/orientation_<id>.csv: device_time_s,qw,qx,qy,qz, one row per sample of that sensor
-  (components rounded to QUAT_DECIMALS);
+  (components rounded to QUAT_DECIMALS), then mag_calibrated,mag_used,heading_settled (0/1,
+  fusion/quality.py);
 - DIR/knee.csv: time_s,knee_deg on the thigh's device_time_s (only with two sensors; knee_deg
   rounded to KNEE_DECIMALS); knee_deg is
-  empty until the flexion axis has been estimated (fusion/processor.py).
+  empty until the flexion axis has been estimated (fusion/processor.py);
+- with --opensim, DIR/orientations.sto and DIR/knee.mot (fusion/opensim.py: OpenSim's Y-up ground).
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from acquire.events import INFO
 
 QUAT_DECIMALS = 9  # orientation_<id>.csv: quaternion components rounded to 1e-9 (exact text, short lines)
 KNEE_DECIMALS = 6  # knee.csv: knee_deg rounded to 1e-6 deg, far below the estimate's accuracy
+OPENSIM_FILES = ("orientations.sto", "knee.mot")  # --opensim (fusion/opensim.py)
 
 
 def register(sub) -> None:
@@ -30,15 +33,15 @@ def register(sub) -> None:
     p = sub.add_parser(
         "process",
         help="calibrate, orient and compute the knee angle of a recording",
-        description="Run the pipeline over the whole of INPUT (session log, .bin frame dump or vendor CSV) as an "
+        description="Run the pipeline over the whole of INPUT (session log, .bin frame dump, vendor CSV or gyromag samples CSV) as an "
         "offline job: clocks aligned (from the motion when there are no host times), the calibration learnt over "
         "the whole recording and then applied from the first sample, the knee's zero, axes and relative heading "
         "found from all of it. Writes samples.csv, calibration.json, orientation_<id>.csv and knee.csv (flexion, "
         "ab/adduction, rotation) to --out.",
     )
     p.add_argument("input", metavar="INPUT", nargs="+",
-                   help="session log, .bin or vendor CSV; several: one recording, e.g. thigh.csv shank.csv (vendor CSVs "
-                        "become sensors 1, 2, ... in that order)")
+                   help="session log, .bin, vendor CSV or gyromag samples CSV; several: one recording, e.g. thigh.csv "
+                        "shank.csv (vendor CSVs become sensors 1, 2, ... in that order)")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument("--calibration", default=None, help="calibration.json to apply (default: calibrate online)")
     p.add_argument("--thigh", type=int, default=None, help="thigh sensor id (default: lowest id)")
@@ -47,6 +50,9 @@ def register(sub) -> None:
                    help="the leg the sensors are on: sets the signs of knee_adduction_deg and knee_rotation_deg "
                         "(docs/fusion.md; default right)")
     p.add_argument("--overwrite", action="store_true", help="replace the output files in --out if they exist")
+    p.add_argument("--opensim", action="store_true",
+                   help="also write orientations.sto (OpenSense orientations, Y-up ground) and knee.mot (OpenSim "
+                        "motion) on the thigh's time, the shank paired as for the knee (fusion/opensim.py)")
     p.add_argument("--sensor-profile", default="default", metavar="NAME",
                    help="settings for a known device (fusion/profiles.py): default, myon-aktos-t; the magnetometer latency is learnt from the data either way, a profile only supplies it until then (default: default)")
     p.set_defaults(func=cmd_process)
@@ -92,13 +98,22 @@ class _Progress:
 
 
 def _write_rows(path: str, header: str, cols: list[np.ndarray]) -> None:
-    """CSV with repr() floats (acquire/csvtext.py), NaN as empty; time columns match samples.csv."""
-    from acquire.csvtext import float_column, join_rows
+    """CSV through acquire/csvfile.py (shortest exact floats, NaN as empty); time columns match samples.csv."""
+    from acquire.csvfile import write_csv
 
     with open(path, "wb") as f:
-        f.write((header + "\n").encode("ascii"))
-        if len(cols[0]):
-            f.write(join_rows([float_column(c, empty_nan=True) for c in cols]))
+        write_csv(f, header.split(","), cols)
+
+
+def _write_orientation(path: str, t, q, flags, calibrated: bool, ps) -> None:
+    """orientation_<id>.csv: device_time_s,qw,qx,qy,qz (components rounded to QUAT_DECIMALS), then
+    the quality columns of fusion/quality.py."""
+    from .quality import COLUMNS, orientation_quality
+
+    qr = np.round(q, QUAT_DECIMALS)
+    qual = orientation_quality(t, flags, calibrated, ps.heading_settle_s, ps.orientation.mag_recovery_s)
+    _write_rows(path, ",".join(("device_time_s", "qw", "qx", "qy", "qz") + COLUMNS),
+                [t, qr[:, 0], qr[:, 1], qr[:, 2], qr[:, 3]] + [qual[c] for c in COLUMNS])
 
 
 def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shank_id=None, progress=None,
@@ -107,7 +122,8 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
     does (causal). threads: sensors processed in parallel (default: up to 2, one per core); the
     output is the same. knee: False skips the online knee (the offline job has its own).
 
-    Returns (per-sensor dict of (device_time_s, q), knee (time_s, knee_deg) or None, calibrations, events).
+    Returns (per-sensor dict of (device_time_s, q, flags), knee (time_s, knee_deg) or None,
+    calibrations, events); flags: the orientation filter's per-sample orientation.FLAG_* bits.
     """
     from acquire.samples import by_sensor
 
@@ -124,6 +140,7 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
                      threads=threads, knee=knee)
     batch = max(256, int(30 * sum(fs.values())))  # ~30 s per batch (fewer per-batch costs); the output does not depend on it
     qs = {sid: [] for sid in per}
+    fl = {sid: [] for sid in per}
     kt, kd, events = [], [], []
     n = len(samples)
     try:
@@ -131,6 +148,7 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
             o = proc.update(samples[i:i + batch])
             for sid, so in o.sensors.items():
                 qs[sid].append(so.q_world_sensor)
+                fl[sid].append(so.flags)
             if o.knee is not None:
                 kt.append(o.knee.time_s)
                 kd.append(o.knee.knee_deg)
@@ -144,7 +162,8 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
         kt.append(fin.knee.time_s)
         kd.append(fin.knee.knee_deg)
     events += fin.events
-    orient = {sid: (per[sid]["device_time_s"], np.concatenate(qs[sid])) for sid in per}
+    orient = {sid: (per[sid]["device_time_s"], np.concatenate(qs[sid]), np.concatenate(fl[sid]).astype(np.uint8))
+              for sid in per}
     kn = (np.concatenate(kt), np.concatenate(kd)) if len(per) >= 2 and kt else None
     return orient, kn, proc.calibrations(), events
 
@@ -191,6 +210,7 @@ def _check_process_outputs(args: argparse.Namespace, sensor_ids=()) -> None:
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         raise UserError(f"--out {args.out} is a file; process writes a directory of files")
     names = ["samples.csv", "calibration.json", "knee.csv"] + [f"orientation_{sid}.csv" for sid in sensor_ids]
+    names += list(OPENSIM_FILES) if args.opensim else []
     outs = [("--out", os.path.join(args.out, n)) for n in names]
     outs += [("--out", f) for f in sorted(glob.glob(os.path.join(glob.escape(args.out), "orientation_*.csv")))]
     check_outputs(outs, [("INPUT", p) for p in args.input] + [("--calibration", args.calibration)], args.overwrite)
@@ -221,7 +241,7 @@ def cmd_process(args: argparse.Namespace) -> int:
             raise UserError(f"{args.calibration} has no calibration for sensor(s) {missing}; "
                             "process without --calibration to calibrate online")
     with OutputSet() as outs:  # every file under a temporary name until all are complete
-        orient, kn, events = _process_into(args, rec, cal, outs)
+        orient, kn, events, extra = _process_into(args, rec, cal, outs)
     rec.print_notes(args.input)
     for e in events[:20]:
         sys.stderr.write(f"gyromag: {'warning: ' if e.level != INFO else ''}{e.text}\n")
@@ -230,6 +250,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     files = ["samples.csv", "calibration.json"] + [f"orientation_{sid}.csv" for sid in orient]
     if kn is not None:
         files.append("knee.csv")
+    files += extra
     print(f"processed {len(s)} samples of sensor(s) {', '.join(map(str, sorted(orient)))} "
           f"in {time.perf_counter() - t0:.1f} s; wrote {', '.join(files)} to {args.out}")
     return 0
@@ -250,8 +271,8 @@ def _process_into(args: argparse.Namespace, rec, cal, outs):
     # both is numpy or compiled code, which releases the GIL)
     csv_job = _Background(_write_samples, out("samples.csv"), s)
     try:
-        res = process_offline(s, cal, args.thigh, args.shank, bar, settings=settings_for(args.sensor_profile),
-                              side=args.side)
+        ps = settings_for(args.sensor_profile)
+        res = process_offline(s, cal, args.thigh, args.shank, bar, settings=ps, side=args.side)
     finally:
         csv_job.join()
     bar.close()
@@ -263,16 +284,32 @@ def _process_into(args: argparse.Namespace, rec, cal, outs):
         save_calibration(out("calibration.json"),  # the raw field's norm only where needed
                          {sid: r if r.converged and problem(r) is None else safe_to_apply(r, s["mag_uT"][s["sensor_id"] == sid])
                           for sid, r in cals.items()})
-        for sid, (t, q) in orient.items():
-            qr = np.round(q, QUAT_DECIMALS)
-            _write_rows(out(f"orientation_{sid}.csv"), "device_time_s,qw,qx,qy,qz",
-                        [t, qr[:, 0], qr[:, 1], qr[:, 2], qr[:, 3]])
+        for sid, (t, q, flags) in orient.items():
+            _write_orientation(out(f"orientation_{sid}.csv"), t, q, flags, res.heading_calibrated.get(sid, False), ps)
         stale = os.path.join(args.out, "knee.csv")
         if kn is None and os.path.exists(stale):  # --overwrite (checked): no knee now, so none from before
             os.remove(stale)
         if kn is not None:
             _write_rows(out("knee.csv"), "time_s,knee_deg,knee_adduction_deg,knee_rotation_deg",
                         [kn.time_s] + [np.round(a, KNEE_DECIMALS) for a in (kn.flexion_deg, kn.adduction_deg, kn.rotation_deg)])
+        extra = _write_opensim(args, out, res.pairing, kn) if args.opensim else []
     except OSError as e:
         raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
-    return orient, kn, events
+    return orient, kn, events, extra
+
+
+def _write_opensim(args: argparse.Namespace, out, pairing, kn) -> list[str]:
+    """--opensim: orientations.sto (and knee.mot with a knee); one line on stderr for what is not written."""
+    from .opensim import export
+
+    names = export(out, pairing, kn, args.side) if pairing is not None else []
+    for name in OPENSIM_FILES:
+        stale = os.path.join(args.out, name)
+        if name not in names and os.path.exists(stale):  # --overwrite (checked): none now, so none from before
+            os.remove(stale)
+    if pairing is None:
+        sys.stderr.write("gyromag: --opensim: no orientations.sto or knee.mot: it needs two sensors on one time base "
+                         "(a thigh and a shank whose clocks are aligned)\n")
+    elif "knee.mot" not in names:
+        sys.stderr.write("gyromag: --opensim: no knee.mot: there is no knee (its reason is among the lines below)\n")
+    return names

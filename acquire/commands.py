@@ -59,7 +59,6 @@ def cmd_record(args: argparse.Namespace) -> int:
     for proto in protocols:
         proto.log_writer = writer
     status = StatusLine(decoders, readers, stream=sys.stderr, t0_monotonic_s=t0)
-    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     interrupted = False
     fatal = None
     try:
@@ -67,7 +66,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the close
+        old_sig = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}  # a second Ctrl-C must not cut the close
         try:
             for r in readers:
                 r.stop()
@@ -77,12 +76,14 @@ def cmd_record(args: argparse.Namespace) -> int:
             except OSError as e:
                 fatal = fatal or f"cannot finish {args.out}: {e.strerror} (the data synced so far is readable)"
         finally:
-            signal.signal(signal.SIGINT, old_int)
-            signal.signal(signal.SIGTERM, old_term)
+            for sig, h in old_sig.items():
+                signal.signal(sig, h)
         status.clear()
     _print_summary(args.out, writer.bytes_written, summary, interrupted)
     if fatal:
         raise UserError(fatal)
+    if interrupted:
+        raise KeyboardInterrupt  # the one rule: an interrupted command exits 130 (viz/boundary.py)
     return 0
 
 
@@ -138,10 +139,6 @@ def _record_until_done(args: argparse.Namespace, readers, status, t0: float) -> 
             return f"recording stopped: port {dead[0].url}: {dead[0].fatal_error}"
         status.update()
         time.sleep(0.5 if args.duration is None else min(0.5, max(0.0, args.duration - elapsed)))
-
-
-def _raise_interrupt(signum, frame):  # SIGTERM ends a recording like Ctrl-C
-    raise KeyboardInterrupt
 
 
 def _summary(decoders, readers, elapsed_s: float) -> dict:

@@ -260,7 +260,7 @@ def test_record_then_export_matches_what_was_sent(tmp_path):
         if proc.poll() is None:
             proc.kill()
         pty.close()
-    assert proc.returncode == 0, se
+    assert proc.returncode == 130, se  # interrupted: files closed, exit 130 (README)
     assert "port 0 sensor 1: 3000 samples" in so and "port 0 sensor 2: 3000 samples" in so
     s = read_session_log(out)
     assert s.complete and s.note is None and s.end["sensors"]["0/1"]["gaps"] == 0
@@ -292,7 +292,7 @@ def test_record_survives_a_disconnect_and_keeps_every_frame(tmp_path):
         if proc.poll() is None:
             proc.kill()
         pty.close()
-    assert proc.returncode == 0, se
+    assert proc.returncode == 130, se  # SIGTERM is handled as Ctrl-C
     assert "reconnects 1" in so
     s = read_session_log(out)
     assert s.complete
@@ -454,7 +454,7 @@ def test_record_wait_for_a_port_that_appears_later(tmp_path):
             proc.kill()
         if pty:
             pty.close()
-    assert proc.returncode == 0 and "waiting for it" in se
+    assert proc.returncode == 130 and "waiting for it" in se
     _check_export(tmp_path, out, {1: truth}, 300)
 
 
@@ -479,7 +479,7 @@ def test_simulate_record_export_against_the_truth(tmp_path):
         if proc.poll() is None:
             proc.kill()
         dev.stop()
-    assert proc.returncode == 0, se
+    assert proc.returncode == 130, se
     s = read_session_log(out)
     info = [e for e in s.events if e["event"] == "device-info"]
     assert info and info[0]["sample_rate_hz"] == 100 and info[0]["firmware"] == "1.4.2"

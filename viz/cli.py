@@ -1,23 +1,23 @@
 """The ``gyromag`` command line. It only parses arguments and wires the packages together.
 
 Each package owns its subcommands in ``<package>/commands.py`` with a ``register(subparsers)``
-function; a handler returns an exit code. ``UserError`` becomes one line on stderr and exit 2.
+function; a handler returns an exit code. viz/boundary.py turns whatever a handler raises into
+one line and an exit code (2 for bad input or an unwritable file, 130 when interrupted).
 """
 from __future__ import annotations
 
 import argparse
 import sys
 
-from acquire.errors import UserError
+from .boundary import EXIT_USER, run_handler
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with a one-line error (usage line + message), exit 2."""
+    """argparse with a one-line error (the message and where the usage is), exit 2."""
 
     def error(self, message: str) -> None:  # called by argparse on bad arguments
-        self.print_usage(sys.stderr)
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(2)
+        sys.stderr.write(f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        raise SystemExit(EXIT_USER)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -74,20 +74,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
-        parser.print_usage(sys.stderr)
         sys.stderr.write("gyromag: error: a command is required (see gyromag --help)\n")
-        return 2
+        return EXIT_USER
     _note_first_compile(args.command)
-    try:
-        return int(args.func(args) or 0)
-    except UserError as e:
-        sys.stderr.write(f"gyromag: error: {e}\n")
-        return 2
-    except KeyboardInterrupt:
-        sys.stderr.write("gyromag: interrupted\n")
-        return 130
-    except BrokenPipeError:
-        return 0
+    return run_handler(args.func, args)
 
 
 def run() -> None:

@@ -127,7 +127,7 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
 
     from .blueprint import build_blueprint
     from .pipeline import LivePipeline, PipelineSettings, Step
-    from .recording import close_recording, finalize_rrd, open_recording
+    from .recording import open_recording
     from .rerun_sink import RerunSink
 
     settings = settings or PipelineSettings(baudrate=baud)
@@ -184,12 +184,8 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         print("live: running" + (f" for {duration_s:g} s" if duration_s else " until Ctrl-C"), file=out, flush=True)
         try:
             summary = pipe.run(duration_s)
-        finally:
-            close_recording(rec)  # also when a port cannot be opened or the Processor fails
-            if writer is not None and not writer.closed:
-                writer.close()
-            if choice.kind == "save":
-                finalize_rrd(choice.target, out)  # written without the footer, so memory stayed flat
+        finally:  # also when a port cannot be opened or the Processor fails
+            rrd_error = _close_live_outputs(rec, choice, writer, out)
     finally:
         if device is not None:
             device.stop()
@@ -197,7 +193,25 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
     if choice.kind == "save" and ss.flush_period_s > 0:
         note += f"; the file sink hands rows to rerun every {ss.flush_period_s:g} s"
     _print_live_summary(summary, choice, out, note)
+    if rrd_error:
+        raise UserError(rrd_error)
+    if summary.interrupted:
+        raise KeyboardInterrupt  # the one rule: an interrupted command exits 130 (viz/boundary.py)
     return summary
+
+
+def _close_live_outputs(rec, choice, writer, out) -> str | None:
+    """The .rrd (or viewer) and the session log, closed with Ctrl-C ignored; the .rrd's problem, if any."""
+    from .boundary import signals_ignored
+    from .recording import close_recording, finalize_rrd
+
+    with signals_ignored():
+        rrd_error = close_recording(rec, choice)
+        if writer is not None and not writer.closed:
+            writer.close()
+        if choice.kind == "save" and rrd_error is None:
+            finalize_rrd(choice.target, out)  # written without the footer, so memory stayed flat
+    return rrd_error
 
 
 def _print_live_summary(s, choice, out, latency_note: str = "") -> None:
@@ -213,22 +227,9 @@ def _print_live_summary(s, choice, out, latency_note: str = "") -> None:
     print(f"live: {choice.describe()}", file=out, flush=True)
 
 
-def _stop_on_sigterm() -> None:
-    """SIGTERM (kill, a service manager) stops a live session as cleanly as Ctrl-C does."""
-    import signal
-    import threading
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, handler)
-
-
 def cmd_live(args: argparse.Namespace) -> int:
     from .recording import choose_sink
 
-    _stop_on_sigterm()
     if args.duration is not None and not args.duration > 0:
         raise UserError("--duration must be > 0 seconds")
     if args.port and len(set(args.port)) != len(args.port):
@@ -266,7 +267,7 @@ def _register_replay(sub) -> None:
 
 def parse_speed(text: str) -> float | None:
     """--speed value -> factor (None = max)."""
-    if str(text).lower() in ("max", "inf", "0"):
+    if str(text).lower() in ("max", "inf"):
         return None
     try:
         v = float(text)
@@ -285,6 +286,7 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
     from acquire.importers import detect_kind
 
     from .blueprint import build_blueprint
+    from .boundary import signals_ignored
     from .pipeline import PipelineSettings, Step, data_time_s, replay
     from .progress import Progress
     from .recording import close_recording, open_recording
@@ -304,8 +306,14 @@ def run_replay(path: str, choice, speed: float | None, calibration=None, out=sys
     flush = 10.0 if speed is None else (1.0 if choice.kind == "save" else 0.0)
     sink = RerunSink(rec, SinkSettings(flush_period_s=flush), thigh_id=thigh)
     prog = Progress(total, label="replay") if progress else None
-    summary = replay(loaded, Step(processor, sink), speed, settings, prog)
-    close_recording(rec)
+    try:
+        summary = replay(loaded, Step(processor, sink), speed, settings, prog)
+    finally:  # Ctrl-C / SIGTERM too: the .rrd gets what was logged, and its footer
+        with signals_ignored():
+            sink.close()
+            rrd_error = close_recording(rec, choice)
+    if rrd_error:
+        raise UserError(rrd_error)
     print(f"replay: {summary.samples} samples ({summary.kind}, sensors {', '.join(map(str, ids))}), "
           f"{summary.data_duration_s:.1f} s of data in {summary.wall_s:.2f} s ({summary.speed_factor:.1f}x real time)", file=out)
     for sid, tc in sorted(summary.converged.items()):
@@ -348,7 +356,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if not args.duration > 0:
         raise UserError("--duration must be > 0 seconds")
-    _stop_on_sigterm()
     out_dir = args.out
     try:
         os.makedirs(out_dir, exist_ok=True)

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .boundary import signals_ignored
 from .health import LatencyStats, LiveHealth, SampleHealth
 
 
@@ -117,6 +118,7 @@ class LiveSummary:
     record_path: str | None = None
     processing_cpu_s: float = 0.0
     errors: list = field(default_factory=list)
+    interrupted: bool = False  # ended by Ctrl-C / SIGTERM before --duration
 
 
 class LivePipeline:
@@ -308,29 +310,11 @@ class LivePipeline:
                     break
                 time.sleep(0.05 if end is None else max(0.0, min(0.05, end - time.monotonic())))
         except KeyboardInterrupt:
-            pass
-        with _shutdown_signals_ignored():
+            self.summary.interrupted = True
+        with signals_ignored():
             return self.stop()
 
 
-class _shutdown_signals_ignored:
-    """A second Ctrl-C / SIGTERM while shutting down must not cut the session log or the .rrd short."""
-
-    def __enter__(self):
-        import signal
-
-        self._old = {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, signal.SIG_IGN)
-        return self
-
-    def __exit__(self, *exc):
-        import signal
-
-        for sig, h in self._old.items():
-            signal.signal(sig, h)
-        return False
 
 
 def _event_text(ev: dict, ports: list[str]) -> str:

@@ -6,6 +6,8 @@ else save to an .rrd and say where and how to open it.
 from __future__ import annotations
 
 import os
+import socket
+import sys
 import warnings
 from dataclasses import dataclass
 
@@ -14,6 +16,11 @@ import rerun as rr
 from acquire.errors import UserError
 
 APPLICATION_ID = "gyromag"
+FLUSH_STALL_S = 3.0
+"""At the end, rerun's flush is waited for while it makes progress: an .rrd that stops growing
+for this long, or a viewer that takes this long, counts as stuck (full disk, dead viewer).
+rerun's own flush and disconnect would wait for ever."""
+VIEWER_SCHEMES = ("rerun", "rerun+http", "rerun+https")
 
 
 @dataclass
@@ -48,6 +55,7 @@ def choose_sink(save: str | None, spawn: bool, connect: str | None, default_save
             raise UserError("--spawn needs a display (DISPLAY/WAYLAND_DISPLAY is not set); use --save out.rrd instead")
         return SinkChoice("spawn")
     if connect:
+        _viewer_address(connect)  # a malformed URL is one line now, not a client retrying for ever
         return SinkChoice("connect", connect)
     if has_display():
         return SinkChoice("spawn", defaulted=True)
@@ -88,12 +96,18 @@ def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = Non
                 rec.save(choice.target, default_blueprint=blueprint, write_footer=not stream_file)
         except OSError as e:
             raise UserError(f"cannot write {choice.target}: {e.strerror or e}") from None
+        except RuntimeError as e:  # rerun's own write error: "Failed to write: No space left on device ..."
+            raise UserError(f"cannot write {choice.target}: {str(e).split(': ')[-1]}") from None
     elif choice.kind == "spawn":
         try:
             rec.spawn(default_blueprint=blueprint)
         except Exception as e:  # rerun raises RuntimeError/OSError variants when the viewer cannot start
             raise UserError(f"cannot spawn the rerun viewer ({e}); use --save out.rrd instead") from None
     else:
+        if not viewer_listens(choice.target):
+            warn(f"no rerun viewer listens at {choice.target}: going on without a viewer "
+                 f"(start `rerun` first to watch)")
+            return rr.RecordingStream(APPLICATION_ID, recording_id=recording_id, default_enabled=False)
         try:
             rec.connect_grpc(choice.target, default_blueprint=blueprint)
         except Exception as e:  # bad URL
@@ -101,11 +115,81 @@ def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = Non
     return rec
 
 
-def close_recording(rec: rr.RecordingStream) -> None:
+def warn(text: str) -> None:
+    """One warning line on stderr."""
+    sys.stderr.write(f"gyromag: warning: {text}\n")
+    sys.stderr.flush()
+
+
+def _viewer_address(url: str) -> tuple[str, int]:
+    from urllib.parse import urlsplit
+
+    u = urlsplit(url)
+    try:
+        port = u.port
+    except ValueError:
+        port = None
+    if u.scheme not in VIEWER_SCHEMES or not u.hostname or port is None:
+        raise UserError(f"--connect {url}: give the viewer's URL, e.g. rerun+http://127.0.0.1:9876/proxy")
+    return u.hostname, port
+
+
+def viewer_listens(url: str, timeout_s: float = 1.0) -> bool:
+    """True if something accepts a TCP connection at the viewer URL's host and port. (rerun's
+    client retries a dead URL for ever and its flush and disconnect then never return.)"""
+    try:
+        socket.create_connection(_viewer_address(url), timeout=timeout_s).close()
+        return True
+    except OSError:
+        return False
+
+
+def close_recording(rec: rr.RecordingStream, choice: SinkChoice | None = None) -> str | None:
     """Called once at the end: flush and close the sink (an .rrd gets its footer unless it was
-    opened with ``stream_file``)."""
-    rec.flush()
-    rec.disconnect()
+    opened with ``stream_file``). Never blocks for long: returns None, or the one-line reason why
+    the .rrd could not be written. A viewer that is stuck or went away is a warning."""
+    if not rec.is_enabled():
+        return None
+    path = choice.target if choice is not None and choice.kind == "save" else None
+    flushed = _flush_while_progressing(rec, path)
+    if not flushed:
+        rr.unregister_shutdown()  # rerun's exit-time shutdown would wait for the stuck sink for ever
+        if path is not None:
+            return f"cannot write {path}: {_why_stuck(path)}"
+    else:
+        rec.disconnect()
+    if choice is not None and choice.kind == "connect":
+        if not viewer_listens(choice.target):
+            warn(f"the rerun viewer at {choice.target} went away during the session; what it did not "
+                 f"receive is lost (a session log keeps every byte)")
+        elif not flushed:
+            warn(f"the rerun viewer at {choice.target} stopped receiving; what it did not receive is lost")
+    return None
+
+
+def _flush_while_progressing(rec: rr.RecordingStream, path: str | None) -> bool:
+    """rerun's flush, waited for as long as the .rrd grows (at most FLUSH_STALL_S without growth)."""
+    size = -1
+    while True:
+        try:
+            rec.flush(timeout_sec=FLUSH_STALL_S)
+            return True
+        except RuntimeError:  # "Flush timed out"
+            pass
+        now = os.path.getsize(path) if path is not None and os.path.exists(path) else -1
+        if now <= size:
+            return False
+        size = now
+
+
+def _why_stuck(path: str) -> str:
+    try:
+        st = os.statvfs(os.path.dirname(os.path.abspath(path)))
+        if st.f_bavail * st.f_frsize < (1 << 20):
+            return "No space left on device (the .rrd is cut short)"
+    except OSError:
+        pass
+    return "rerun stopped writing it (the .rrd is cut short)"
 
 
 def finalize_rrd(path: str, out=None) -> bool:
@@ -113,14 +197,14 @@ def finalize_rrd(path: str, out=None) -> bool:
     which also merges small chunks) into a temporary file that replaces ``path`` only when it
     succeeded. False (and the file left as it was, still valid) if it failed."""
     import subprocess
-    import sys
 
     tmp = path + ".finalizing"
     if out is not None:
         print(f"live: adding the footer (chunk index) to {path} ...", file=out, flush=True)
     try:
+        # its own session: a Ctrl-C at the terminal must not kill it half-way (the caller ignores it)
         r = subprocess.run([sys.executable, "-m", "rerun", "rrd", "optimize", path, "-o", tmp],
-                           capture_output=True, text=True)
+                           capture_output=True, text=True, start_new_session=True)
         if r.returncode == 0 and os.path.getsize(tmp) > 0:
             os.replace(tmp, path)
             return True

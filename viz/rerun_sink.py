@@ -384,6 +384,7 @@ class RerunSink:
             self.rec.log(k, rr.Scalars(np.asarray(health[k], dtype=np.float64).reshape(-1)))
 
     def close(self) -> None:
-        """Called once at the end: send everything buffered and flush the recording."""
+        """Called once at the end: send everything buffered and start the recording's flush
+        (``recording.close_recording`` waits for it, within a bound)."""
         self.flush(force=True)
-        self.rec.flush()
+        self.rec.flush(timeout_sec=0.0)

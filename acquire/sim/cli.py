@@ -82,8 +82,6 @@ def run(args: argparse.Namespace) -> int:
         while not dev.wait(0.2):
             pass
         time.sleep(0.5)  # let a reader drain the kernel buffer before the pty goes away
-    except KeyboardInterrupt:
-        pass
-    finally:
+    finally:  # also on Ctrl-C / SIGTERM (exit 130): the pty and its /tmp/gyromag-sim-*/ link are removed
         dev.stop()
     return 0

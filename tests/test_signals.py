@@ -1,0 +1,58 @@
+"""SIGTERM is handled as Ctrl-C by every command: files closed, links removed, exit 130.
+
+The console script in a subprocess; rerun's own CLI verifies the .rrd.
+"""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+GYROMAG = str(Path(sys.executable).with_name("gyromag"))
+
+
+def _verify_rrd(path) -> subprocess.CompletedProcess:
+    # plain `rrd verify` in rerun 0.41 asks for the footer that a finalised .rrd has
+    return subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True,
+                          text=True, timeout=60)
+
+
+def test_sigterm_on_simulate_removes_its_pty_link():
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        p = subprocess.Popen([GYROMAG, "simulate", "walk"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            path = p.stdout.readline().strip()
+            assert path.endswith("gyromag-sim-ttyIMU0") and os.path.lexists(path)
+            p.send_signal(sig)
+            _, err = p.communicate(timeout=20)
+        finally:
+            if p.poll() is None:
+                p.kill()
+        assert p.returncode == 130, (sig, err)
+        assert not os.path.lexists(path)
+        assert not os.path.exists(os.path.dirname(path))
+        assert err.strip() == "gyromag: interrupted"
+
+
+def test_sigterm_on_replay_leaves_a_finalised_rrd(tmp_path):
+    walk = tmp_path / "w.bin"
+    subprocess.run([GYROMAG, "simulate", "walk", "--duration", "30", "--speed", "max", "--out", str(walk)],
+                   check=True, capture_output=True, timeout=60)
+    rrd = tmp_path / "w.rrd"
+    p = subprocess.Popen([GYROMAG, "replay", str(walk), "--speed", "1", "--save", str(rrd)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not (rrd.exists() and rrd.stat().st_size > 50_000):
+            time.sleep(0.1)  # replaying at real time: rows reach the file every second
+        assert rrd.exists()
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err
+    assert "Traceback" not in err
+    v = _verify_rrd(rrd)
+    assert v.returncode == 0, v.stderr

@@ -33,12 +33,26 @@ def _register_record(sub) -> None:
     )
     p.add_argument("--port", action="append", required=True, metavar="P",
                    help="serial port: device path, pty path, loop:// or socket://host:port (repeat for a 2nd port)")
-    p.add_argument("--baud", type=int, default=921600, help="baud rate (default 921600)")
+    p.add_argument("--baud", type=baud_rate, default=921600, help="baud rate (default 921600)")
     p.add_argument("--out", required=True, help="session log to create (never overwritten unless --overwrite)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--wait", action="store_true", help="if a port is missing at start, wait for it instead of failing")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(func=cmd_record)
+
+
+MAX_BAUD = 20_000_000  # above any USB serial adapter; the kernel takes a 32-bit speed
+
+
+def baud_rate(text: str) -> int:
+    """argparse type of --baud (record, live): an integer 1..MAX_BAUD, else one line."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of baud") from None
+    if not 1 <= v <= MAX_BAUD:
+        raise argparse.ArgumentTypeError(f"{v} is out of range (1 to {MAX_BAUD})")
+    return v
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -95,8 +109,6 @@ def _check_record_args(args: argparse.Namespace) -> None:
         raise UserError("the same --port was given twice")
     if args.duration is not None and not args.duration > 0:
         raise UserError("--duration must be > 0 seconds")
-    if args.baud <= 0:
-        raise UserError("--baud must be > 0")
     if os.path.exists(args.out) and not args.overwrite:
         raise UserError(f"{args.out} already exists: choose another --out (or pass --overwrite)")
     out_dir = os.path.dirname(os.path.abspath(args.out))

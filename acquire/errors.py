@@ -3,3 +3,36 @@
 
 class UserError(Exception):
     """Bad input or environment that the user can fix: printed as one line, never a traceback."""
+
+
+class naming:
+    """``with naming(path):`` an OSError raised inside without a file name (a write to an open
+    file on a full disk) gets ``path`` as its file name, so the error line names the file."""
+
+    def __init__(self, path) -> None:
+        self.path = path
+
+    def __enter__(self) -> "naming":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if isinstance(exc, OSError) and exc.filename is None and not isinstance(exc, BrokenPipeError):
+            exc.filename = str(self.path)
+        return False
+
+
+MIN_FREE_BYTES = 1 << 20
+
+
+def check_room(path, need_bytes: int = MIN_FREE_BYTES) -> None:
+    """OSError(ENOSPC) naming ``path`` if its folder has less than ``need_bytes`` free. For the
+    .rrd outputs: rerun's save never returns when the disk fills while it writes the file's start."""
+    import errno
+    import os
+
+    try:
+        st = os.statvfs(os.path.dirname(os.path.abspath(os.fspath(path))) or ".")
+    except OSError:
+        return  # the folder's own problem shows when the file is opened
+    if st.f_bavail * st.f_frsize < need_bytes:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), os.fspath(path))

@@ -40,7 +40,7 @@ def describe_open_error(url: str, exc: BaseException) -> str:
         return f"{url} is not a serial port"
     if code == errno.EBUSY or "[Errno 16]" in text:
         return f"serial port {url} is busy (another program has it open)"
-    if isinstance(exc, ValueError):
+    if isinstance(exc, (ValueError, OverflowError)):
         return f"cannot open {url}: {text}"
     return f"cannot open serial port {url}: {text}"
 
@@ -49,7 +49,7 @@ def open_port(url: str, baudrate: int = 921600, read_timeout_s: float = 0.05) ->
     """Open any URL pyserial accepts (device path, pty path, loop://, socket://); PortError on failure."""
     try:
         return serial.serial_for_url(url, baudrate=baudrate, timeout=read_timeout_s)
-    except (serial.SerialException, OSError, ValueError) as e:
+    except (serial.SerialException, OSError, ValueError, OverflowError) as e:  # Overflow: a baud rate the kernel cannot take
         raise PortError(describe_open_error(url, e)) from None
 
 

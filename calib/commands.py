@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 
-from acquire.errors import UserError
+from acquire.errors import UserError, naming
 
 METHODS = ("ekf", "ekf-prior", "ekf-seed", "ellipsoid", "circle")
 
@@ -79,7 +79,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
                                prior=prior, model=args.model)
         results[sid] = safe_to_apply(res, rows["mag_uT"], prior)
     if args.out:
-        save_calibration(args.out, results)
+        with naming(args.out):  # a full disk names the file
+            save_calibration(args.out, results)
     if args.json:
         sys.stdout.write(json_output(results) + "\n")
         return 0

@@ -8,10 +8,13 @@ DIR/exp1.md (the table, also printed) and DIR/exp1.rrd (raw vs corrected circles
 """
 from __future__ import annotations
 
+import errno
 import time
 from pathlib import Path
 
 import numpy as np
+
+from acquire.errors import check_room, naming
 
 from . import batch_fit
 from .evaluate import scores
@@ -136,9 +139,11 @@ def write_rrd(path: Path, data: list[dict], rows: list[dict]) -> None:
     from .result import apply_calibration
 
     rec = rr.RecordingStream("gyromag_exp1")
+    views = [rrb.Spatial2DView(origin=f"/{d['name']}/{plane}", name=f"{d['name']} {plane.upper()}")
+             for d in data for plane in batch_fit.PLANES]
+    open_rrd(rec, path, rrb.Blueprint(rrb.Grid(*views)))  # before logging: see open_rrd
     th = np.linspace(0, 2 * np.pi, 181)
     circle = np.column_stack([np.cos(th), np.sin(th)])
-    views = []
     for d in data:
         prod = next(r["res"] for r in rows if r["site"] == d["name"] and r["method"].startswith("production"))
         mc = apply_calibration(prod, d["mag_uT"], normalize=False)
@@ -150,9 +155,31 @@ def write_rrd(path: Path, data: list[dict], rows: list[dict]) -> None:
             rec.log(f"{base}/unit_circle", rr.LineStrips2D([circle], colors=[[128, 128, 128]]), static=True)
             rec.log(f"{base}/raw", rr.Points2D(raw[sel][:, [i, j]], colors=[[230, 80, 60]], radii=0.01), static=True)
             rec.log(f"{base}/corrected", rr.Points2D(mc[sel][:, [i, j]], colors=[[40, 140, 230]], radii=0.01), static=True)
-            views.append(rrb.Spatial2DView(origin=base, name=f"{d['name']} {plane.upper()}"))
-    rec.save(str(path), default_blueprint=rrb.Blueprint(rrb.Grid(*views)))
-    rec.flush()
+    close_rrd(rec, path)
+
+
+def open_rrd(rec, path, blueprint=None) -> None:
+    """Send ``rec`` to the .rrd ``path`` (reproduce's figures). Call it before logging: rows logged
+    before the file sink is set are handed to it inside rerun's save, which never returns if the
+    file cannot be written (a full disk)."""
+    check_room(path)
+    try:
+        rec.save(str(path), default_blueprint=blueprint)
+    except RuntimeError as e:  # rerun's own write error
+        raise OSError(errno.EIO, f"rerun could not write it ({str(e).split(': ')[-1]})", str(path)) from None
+
+
+def close_rrd(rec, path) -> None:
+    """Flush and close a recording opened with ``open_rrd``: an OSError naming ``path`` if rerun
+    could not write it, where rerun's own flush and its exit-time shutdown would wait for ever."""
+    import rerun as rr
+
+    try:
+        rec.flush(timeout_sec=10.0)
+    except RuntimeError:  # "Flush timed out": the file sink is stuck
+        rr.unregister_shutdown()
+        raise OSError(errno.ENOSPC, "rerun could not finish writing it (is the disk full?)", str(path)) from None
+    rec.disconnect()
 
 
 def main(args) -> int:
@@ -171,7 +198,8 @@ def main(args) -> int:
         rob = robustness(sites)
         md += ["## Robustness (production filter, arbitrary init)", "", rob, ""]
     text = "\n".join(md)
-    (out / "exp1.md").write_text(text)
+    with naming(out / "exp1.md"):
+        (out / "exp1.md").write_text(text)
     write_rrd(out / "exp1.rrd", data, rows)
     print(text)
     print(f"wrote {out / 'exp1.md'} and {out / 'exp1.rrd'}")

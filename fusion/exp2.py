@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from acquire.errors import UserError
+from acquire.errors import UserError, naming
 
 from . import quat
 from .processor import Processor, ProcessorSettings
@@ -127,7 +127,10 @@ def _plot(path, site, curves):
     """5 s of knee angle vs truth (from 60% of the walk) as a rerun recording."""
     import rerun as rr
 
+    from calib.exp1 import close_rrd, open_rrd
+
     rec = rr.RecordingStream("gyromag_exp2")
+    open_rrd(rec, path)  # before logging (see open_rrd)
     kt = curves["truth"][0]
     t0 = kt[0] + 0.6 * (kt[-1] - kt[0])
     for name, (t, v) in curves.items():
@@ -136,7 +139,7 @@ def _plot(path, site, curves):
         m &= np.isfinite(v)
         rec.send_columns(ent, indexes=[rr.TimeColumn("time", duration=t[m] - t0)],
                          columns=rr.Scalars.columns(scalars=v[m]))
-    rec.save(path)
+    close_rrd(rec, path)
 
 
 def main(args) -> int:
@@ -160,7 +163,7 @@ def main(args) -> int:
             lines.append(f"| {site} | {name}{note} | {rmse[0]:.2f} | {rmse[1]:.2f} | {100 * rmse[2]:.0f}% | {h} | {d} | {rmse[3]:.2f} |")
         _plot(os.path.join(out, f"exp2_{site}.rrd"), site, curves)
     text = "\n".join(lines) + "\n"
-    with open(os.path.join(out, "exp2.md"), "w") as f:
+    with naming(os.path.join(out, "exp2.md")), open(os.path.join(out, "exp2.md"), "w") as f:
         f.write(text)
     print(text)
     return 0

@@ -26,6 +26,8 @@ def _add_sink_options(p: argparse.ArgumentParser) -> None:
 
 # --- live ----------------------------------------------------------------------------------
 def _register_live(sub) -> None:
+    from acquire.commands import baud_rate
+
     p = sub.add_parser(
         "live",
         help="live view: serial port(s) or the synthetic device -> online calibration and knee angle -> rerun",
@@ -46,7 +48,7 @@ def _register_live(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="--simulate only: random seed (default 0)")
     p.add_argument("--sim-speed", type=float, default=1.0, metavar="X",
                    help="--simulate only: the device plays the scenario X times faster than real time (default 1)")
-    p.add_argument("--baud", type=int, default=921600, help="baud rate (default 921600)")
+    p.add_argument("--baud", type=baud_rate, default=921600, help="baud rate (default 921600)")
     p.set_defaults(func=cmd_live)
 
 

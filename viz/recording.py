@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import rerun as rr
 
-from acquire.errors import UserError
+from acquire.errors import UserError, check_room
 
 APPLICATION_ID = "gyromag"
 FLUSH_STALL_S = 3.0
@@ -87,10 +87,13 @@ def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = Non
     rec.set_log_tick_enabled(False)
     if choice.kind == "save":
         d = os.path.dirname(os.path.abspath(choice.target))
+        if os.path.exists(d) and not os.path.isdir(d):
+            raise UserError(f"cannot write {choice.target}: {d} is not a directory")
         try:
             os.makedirs(d, exist_ok=True)
             if os.path.isfile(choice.target):
                 os.remove(choice.target)  # rerun's file sink does not truncate: a longer old file leaves garbage
+            check_room(choice.target)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 rec.save(choice.target, default_blueprint=blueprint, write_footer=not stream_file)

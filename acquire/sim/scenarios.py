@@ -8,6 +8,7 @@ Quaternions are scalar-first (w, x, y, z), sensor-to-ENU. Deterministic for a gi
 """
 from __future__ import annotations
 
+import math
 import zlib
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -114,6 +115,21 @@ def _mount_error(sid: int, ov: dict, seed: int) -> np.ndarray:
     return axis_angle(u / np.linalg.norm(u), np.radians([deg]))[0]
 
 
+MAX_SAMPLES_PER_SENSOR = 3_600_000
+"""The longest scenario, in samples per sensor (1 h at 1 kHz): a scenario is generated whole, in memory."""
+
+
+def _check_length(duration_s: float | None, fs_hz: float) -> None:
+    """One line for a duration that is not a finite positive number or does not fit in memory."""
+    if duration_s is None:
+        return
+    if not (duration_s > 0 and math.isfinite(duration_s)):
+        raise UserError(f"duration {duration_s:g} s must be a finite number of seconds > 0")
+    if duration_s * fs_hz > MAX_SAMPLES_PER_SENSOR:
+        raise UserError(f"duration {duration_s:g} s at {fs_hz:g} Hz is {duration_s * fs_hz:.3g} samples per sensor; "
+                        f"at most {MAX_SAMPLES_PER_SENSOR:.3g} (1 h at 1 kHz) are generated")
+
+
 def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: float | None = None,
              **overrides) -> SimResult:
     """Generate a scenario; see the module docstring and docs/scenarios.md for names and overrides."""
@@ -122,9 +138,10 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
     if bad:
         raise UserError(f"unknown scenario override(s) {', '.join(bad)}; valid: "
                         f"{', '.join(PER_SENSOR_KEYS + OTHER_KEYS)}")
-    fs_hz = float(fs_hz or DEFAULT_FS_HZ)
+    fs_hz = DEFAULT_FS_HZ if fs_hz is None else float(fs_hz)  # 0 is refused, not the default
     if not fs_hz > 0 or fs_hz > 65535:
-        raise UserError(f"sample rate {fs_hz} Hz is out of range; use 1-65535 Hz")
+        raise UserError(f"sample rate {fs_hz:g} Hz is out of range; use 1-65535 Hz")
+    _check_length(duration_s, fs_hz)
     kind, _, site_name = cname.partition("-")
     site = overrides.get("site") or (site_name or "park")
     if isinstance(site, str):

@@ -49,7 +49,7 @@ def baud_rate(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of baud") from None
+        raise argparse.ArgumentTypeError(f"invalid value {text!r}: give a whole number of baud") from None
     if not 1 <= v <= MAX_BAUD:
         raise argparse.ArgumentTypeError(f"{v} is out of range (1 to {MAX_BAUD})")
     return v
@@ -103,10 +103,11 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 def _check_record_args(args: argparse.Namespace) -> None:
     """One-line errors for record's arguments, before anything is opened."""
+    from .reader import check_distinct_ports
+
     if len(args.port) > 2:
         raise UserError("at most two --port options (one per sensor receiver)")
-    if len(set(args.port)) != len(args.port):
-        raise UserError("the same --port was given twice")
+    check_distinct_ports(args.port)
     if args.duration is not None and not args.duration > 0:
         raise UserError("--duration must be > 0 seconds")
     if os.path.exists(args.out) and not args.overwrite:

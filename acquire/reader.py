@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import errno
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -38,7 +39,7 @@ def describe_open_error(url: str, exc: BaseException) -> str:
         return f"permission denied opening {url} (add your user to the 'dialout' group, then log in again)"
     if code == errno.ENOTTY or "Inappropriate ioctl" in text:
         return f"{url} is not a serial port"
-    if code == errno.EBUSY or "[Errno 16]" in text:
+    if code in (errno.EBUSY, errno.EAGAIN) or "[Errno 16]" in text or "exclusively lock" in text:
         return f"serial port {url} is busy (another program has it open)"
     if isinstance(exc, (ValueError, OverflowError)):
         return f"cannot open {url}: {text}"
@@ -46,11 +47,30 @@ def describe_open_error(url: str, exc: BaseException) -> str:
 
 
 def open_port(url: str, baudrate: int = 921600, read_timeout_s: float = 0.05) -> serial.SerialBase:
-    """Open any URL pyserial accepts (device path, pty path, loop://, socket://); PortError on failure."""
+    """Open any URL pyserial accepts (device path, pty path, loop://, socket://); PortError on failure.
+
+    Exclusively: on POSIX pyserial takes an flock on the device (a pty too), so a second reader of
+    the same port (another ``gyromag record``) is refused instead of getting half the bytes."""
     try:
-        return serial.serial_for_url(url, baudrate=baudrate, timeout=read_timeout_s)
+        return serial.serial_for_url(url, baudrate=baudrate, timeout=read_timeout_s, exclusive=True)
     except (serial.SerialException, OSError, ValueError, OverflowError) as e:  # Overflow: a baud rate the kernel cannot take
         raise PortError(describe_open_error(url, e)) from None
+
+
+def same_port(a: str, b: str) -> bool:
+    """True if two --port arguments name one device: a symlink and its target are one port."""
+    if "://" in a or "://" in b:
+        return a == b
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_distinct_ports(ports: list[str]) -> None:
+    """One-line UserError if two of ``ports`` are the same device (each would get half the bytes)."""
+    for i, a in enumerate(ports):
+        for b in ports[i + 1:]:
+            if same_port(a, b):
+                same = "twice" if a == b else f"twice ({a} and {b} are the same device)"
+                raise UserError(f"the same --port was given {same}")
 
 
 class Protocol:

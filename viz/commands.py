@@ -234,8 +234,10 @@ def cmd_live(args: argparse.Namespace) -> int:
 
     if args.duration is not None and not args.duration > 0:
         raise UserError("--duration must be > 0 seconds")
-    if args.port and len(set(args.port)) != len(args.port):
-        raise UserError("the same --port was given twice")
+    if args.port:
+        from acquire.reader import check_distinct_ports
+
+        check_distinct_ports(args.port)
     if args.fs is not None and not args.simulate:
         raise UserError("--fs only applies to --simulate")
     if args.fs is not None and not 1 <= args.fs <= 4000:

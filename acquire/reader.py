@@ -6,7 +6,8 @@ then decoded samples into the rings. Replay feeds the same decoder from the log,
 replay share all the code after the bytes.
 
 Unplugging: when the port vanishes or a read raises, the thread reports ``connection_lost(exc)``
-and reopens the port with backoff (0.1 s doubling to 2 s) until it is back or ``stop()`` is called.
+and reopens the port until it is back or ``stop()`` is called: every 50 ms for the first 5 s (a
+short unplug costs little more than itself), then backing off, doubling to 2 s (``next_backoff``).
 """
 from __future__ import annotations
 
@@ -99,10 +100,12 @@ class ReaderSettings:
     """longest a read waits for the first byte (s): bounds stop() latency and the tick rate; default 0.05."""
     reconnect: bool = True
     """reopen after a disconnect (True) or end the thread (False); default True."""
-    backoff_initial_s: float = 0.1
-    """first delay between reopen attempts, doubling up to ``backoff_max_s`` (s); default 0.1."""
+    backoff_initial_s: float = 0.05
+    """delay between reopen attempts for the first ``fast_retry_for_s`` of an outage (s); default 0.05."""
+    fast_retry_for_s: float = 5.0
+    """how long the port is retried every ``backoff_initial_s`` before backing off (s); default 5."""
     backoff_max_s: float = 2.0
-    """longest delay between reopen attempts (s); default 2."""
+    """after the fast phase the delay doubles up to this (s); default 2."""
     wait_for_port: bool = False
     """if the port is missing at start, keep retrying instead of raising PortError; default False."""
     max_chunk_bytes: int = 1 << 16
@@ -112,6 +115,14 @@ class ReaderSettings:
     Each decoder call has a fixed cost, so this bounds the reader to <= 50 chunks/s
     (benchmarks/bench_live_reader.py measures it). It is also the resolution of host_time_s. The
     OS buffers the waiting bytes (20 ms at 921600 baud = 1.8 kB, well under a tty buffer); default 0.02."""
+
+
+def next_backoff(delay_s: float, down_s: float, settings: ReaderSettings) -> float:
+    """The wait before the next reopen attempt, after waiting ``delay_s``, ``down_s`` into an outage:
+    a failed open costs a stat, so retry fast while the outage may be a short unplug, then back off."""
+    if down_s < settings.fast_retry_for_s:
+        return settings.backoff_initial_s
+    return min(max(delay_s, settings.backoff_initial_s) * 2, settings.backoff_max_s)
 
 
 class ReaderThread(threading.Thread):
@@ -223,13 +234,14 @@ class ReaderThread(threading.Thread):
     def _loop(self) -> None:
         backoff = self.backoff_initial_s
         ever_connected = False
+        down_since = time.monotonic()
         while not self._stop_event.is_set():
             if self.serial is None:
                 if not self._try_open():
                     if ever_connected and not self.reconnect:
                         break
                     self._stop_event.wait(backoff)
-                    backoff = min(backoff * 2, self.backoff_max_s)
+                    backoff = next_backoff(backoff, time.monotonic() - down_since, self.settings)
                     self.protocol.tick(self.now_s())
                     continue
             if not self.connected:
@@ -247,6 +259,7 @@ class ReaderThread(threading.Thread):
                 # TypeError/AttributeError: pyserial internals after the fd vanished under us
                 self.last_error = str(e)
                 self._close()
+                down_since = time.monotonic()
                 self.protocol.connection_lost(e)
                 if not self.reconnect:
                     break

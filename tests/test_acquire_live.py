@@ -514,3 +514,26 @@ def test_reader_thread_as_a_context_manager_starts_and_stops(tmp_path):
                                       np.zeros((5, 3))).tobytes())
         _wait(lambda: r.bytes_read >= 5 * 31, what="frames read")
     assert not r.is_alive() and r.serial is None
+
+
+def _attempt_times(settings, until_s):
+    """Reopen attempt times after a loss at 0 s under the reader's backoff (its own next_backoff)."""
+    from acquire.reader import next_backoff
+
+    t, delay, out = 0.0, settings.backoff_initial_s, [0.0]
+    while t < until_s:
+        t += delay
+        out.append(t)
+        delay = next_backoff(delay, t, settings)
+    return np.array(out)
+
+
+def test_reconnect_backoff_costs_little_more_than_a_short_outage():
+    """The schedule that ReaderThread follows (the lost time is measured in benchmarks/bench_reconnect.py)."""
+    st = ReaderSettings()
+    times = _attempt_times(st, 120.0)
+    for outage in np.arange(0.05, st.fast_retry_for_s, 0.05):
+        first = times[np.searchsorted(times, outage)]
+        assert first - outage <= st.backoff_initial_s + 1e-9, outage  # back within one fast retry
+    assert np.diff(times).max() == pytest.approx(st.backoff_max_s)  # then it backs off ...
+    assert len(times) < st.fast_retry_for_s / st.backoff_initial_s + 120 / st.backoff_max_s + 10  # ... to a bounded rate

@@ -87,13 +87,18 @@ def cmd_record(args: argparse.Namespace) -> int:
             summary = _summary(decoders, readers, time.monotonic() - t0)
             try:
                 writer.close(summary)
-            except OSError as e:
-                fatal = fatal or f"cannot finish {args.out}: {e.strerror} (the data synced so far is readable)"
+            except OSError:  # kept in writer.error
+                pass
+            if writer.error is not None:  # count what was saved, not what was received
+                summary = _saved_summary(args.out, readers, summary["duration_s"])
+                fatal = (f"cannot write {args.out}: {writer.error.strerror}: recording stopped at "
+                         f"{summary['duration_s']:.1f} s (the log is readable up to there)")
         finally:
             for sig, h in old_sig.items():
                 signal.signal(sig, h)
         status.clear()
-    _print_summary(args.out, writer.bytes_written, summary, interrupted)
+    nbytes = os.path.getsize(args.out) if writer.error is not None else writer.bytes_written
+    _print_summary(args.out, nbytes, summary, interrupted)
     if fatal:
         raise UserError(fatal)
     if interrupted:
@@ -168,6 +173,24 @@ def _summary(decoders, readers, elapsed_s: float) -> dict:
         ],
         "sensors": sensors,
     }
+
+
+def _saved_summary(path: str, readers, elapsed_s: float) -> dict:
+    """The summary of what the session log holds (after a write error: not what was received)."""
+    from .decoder import FrameDecoder
+    from .sessionlog import read_session_log
+
+    log = read_session_log(path)
+    decoders = [FrameDecoder() for _ in readers]
+    saved = [0] * len(readers)
+    for port, t, data in log.chunks:
+        if port < len(decoders):
+            decoders[port].feed(data, t)
+            saved[port] += len(data)
+    summary = _summary(decoders, readers, elapsed_s)
+    for p, n in zip(summary["ports"], saved):
+        p["bytes"] = n
+    return summary
 
 
 def _print_summary(out: str, nbytes: int, summary: dict, interrupted: bool) -> None:

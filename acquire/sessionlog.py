@@ -88,6 +88,7 @@ class SessionLogWriter:
         self._lock = threading.Lock()  # guards the file object and counters
         self._sync_lock = threading.Lock()  # one fsync at a time; close waits for it
         self._closed = False
+        self.error: OSError | None = None  #: the write error that ended the log, if any
         self.bytes_written = 0
         self.chunks = 0
         self.events = 0
@@ -105,9 +106,26 @@ class SessionLogWriter:
         return time.monotonic() - self.t0_monotonic_s
 
     def _write_raw(self, b: bytes) -> None:
-        self._f.write(b)
+        try:
+            self._f.write(b)
+        except OSError as e:
+            self._fail(e)
+            raise
         self.bytes_written += len(b)
         self._dirty = True
+
+    def _fail(self, e: OSError) -> None:
+        """The first write error (a full disk) ends the log: ``error`` keeps it (naming the file),
+        later writes are dropped, and the file is closed as it is: readable up to the failure.
+        Called with ``_lock`` held."""
+        if e.filename is None:
+            e.filename = self.path
+        self.error = e
+        self._closed = True
+        try:
+            self._f.close()  # its last flush fails too; the descriptor is closed either way
+        except OSError:
+            pass
 
     def write_chunk(self, port: int, host_time_s: float, data: bytes) -> None:
         """Called by a reader thread with each chunk exactly as received."""
@@ -146,10 +164,19 @@ class SessionLogWriter:
                 self._last_sync = time.monotonic() if now is None else now
                 if not self._dirty:
                     return
-                self._f.flush()
+                try:
+                    self._f.flush()
+                except OSError as e:
+                    self._fail(e)
+                    raise
                 self._dirty = False
                 fd = self._f.fileno()
-            os.fsync(fd)  # close() takes _sync_lock first, so fd stays open here
+            try:
+                os.fsync(fd)  # close() takes _sync_lock first, so fd stays open here
+            except OSError as e:
+                with self._lock:
+                    self._fail(e)
+                raise
 
     def close(self, summary: dict | None = None) -> None:
         """Called once on clean shutdown: writes the END record, syncs and closes the file."""
@@ -157,8 +184,12 @@ class SessionLogWriter:
             if self._closed:
                 return
             self._write_raw(encode_record(END, 0, self.now_s(), json.dumps(summary or {}, default=str).encode()))
-            self._f.flush()
-            os.fsync(self._f.fileno())
+            try:
+                self._f.flush()
+                os.fsync(self._f.fileno())
+            except OSError as e:
+                self._fail(e)
+                raise
             self._f.close()
             self._closed = True
 

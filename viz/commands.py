@@ -195,6 +195,8 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
     if choice.kind == "save" and ss.flush_period_s > 0:
         note += f"; the file sink hands rows to rerun every {ss.flush_period_s:g} s"
     _print_live_summary(summary, choice, out, note)
+    if summary.fatal:
+        raise UserError(summary.fatal)
     if rrd_error:
         raise UserError(rrd_error)
     if summary.interrupted:

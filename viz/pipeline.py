@@ -119,6 +119,7 @@ class LiveSummary:
     processing_cpu_s: float = 0.0
     errors: list = field(default_factory=list)
     interrupted: bool = False  # ended by Ctrl-C / SIGTERM before --duration
+    fatal: str | None = None  # why the session stopped early (the session log could not be written ...)
 
 
 class LivePipeline:
@@ -279,8 +280,12 @@ class LivePipeline:
         self._log_events()
         self.sink.close()
         if self.log_writer is not None:
-            self.log_writer.close(summary={"source": "gyromag live"})
+            try:
+                self.log_writer.close(summary={"source": "gyromag live"})
+            except OSError:  # kept in log_writer.error: failure() says it
+                pass
         s = self.summary
+        s.fatal = s.fatal or self.failure()
         s.duration_s = self.now_s()
         s.samples = self.step.samples_in
         s.batches = self.step.batches
@@ -300,6 +305,18 @@ class LivePipeline:
             raise self._error
         return s
 
+    def failure(self) -> str | None:
+        """Why the session must stop now, in one line: the session log could not be written (a full
+        disk), or a reader's protocol failed. None while all is well."""
+        err = getattr(self.log_writer, "error", None)
+        if err is not None:
+            return (f"cannot write {err.filename}: {err.strerror or err}: the session stopped at "
+                    f"{self.now_s():.1f} s (the log is readable up to there)")
+        for r in self.readers:
+            if r.fatal_error is not None:
+                return f"port {r.url}: {r.fatal_error}: the session stopped"
+        return None
+
     def run(self, duration_s: float | None = None) -> LiveSummary:
         """Start, wait ``duration_s`` (None: until Ctrl-C), stop. Ctrl-C stops cleanly too."""
         self.start()
@@ -308,6 +325,9 @@ class LivePipeline:
             while end is None or time.monotonic() < end:
                 if self._error is not None:
                     break
+                self.summary.fatal = self.failure()
+                if self.summary.fatal:
+                    break  # at once: the session log, written first, can no longer keep up
                 time.sleep(0.05 if end is None else max(0.0, min(0.05, end - time.monotonic())))
         except KeyboardInterrupt:
             self.summary.interrupted = True

@@ -155,3 +155,24 @@ def test_a_malformed_viewer_url_is_one_line(tmp_path):
     assert r.returncode == 2
     lines = _stderr_lines(r.stderr)
     assert len(lines) == 1 and "--connect localhost" in lines[0], r.stderr
+
+
+def test_replay_survives_a_viewer_that_goes_away(tmp_path, rerun_server):
+    server, port = rerun_server
+    walk = tmp_path / "w.bin"
+    subprocess.run([GYROMAG, "simulate", "walk", "--duration", "20", "--speed", "max", "--out", str(walk)],
+                   check=True, capture_output=True, timeout=60)
+    p = subprocess.Popen([GYROMAG, "replay", str(walk), "--speed", "2", "--connect", _url(port)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(4.0)  # start-up, then a few seconds of the 10 s replay
+        server.kill()  # the viewer goes away mid-replay
+        server.wait(timeout=10)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    lines = _stderr_lines(err)
+    assert len(lines) == 1 and "went away" in lines[0], err
+    assert "4000 samples" in out

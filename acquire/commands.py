@@ -33,12 +33,26 @@ def _register_record(sub) -> None:
     )
     p.add_argument("--port", action="append", required=True, metavar="P",
                    help="serial port: device path, pty path, loop:// or socket://host:port (repeat for a 2nd port)")
-    p.add_argument("--baud", type=int, default=921600, help="baud rate (default 921600)")
+    p.add_argument("--baud", type=baud_rate, default=921600, help="baud rate (default 921600)")
     p.add_argument("--out", required=True, help="session log to create (never overwritten unless --overwrite)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--wait", action="store_true", help="if a port is missing at start, wait for it instead of failing")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(func=cmd_record)
+
+
+MAX_BAUD = 20_000_000  # above any USB serial adapter; the kernel takes a 32-bit speed
+
+
+def baud_rate(text: str) -> int:
+    """argparse type of --baud (record, live): an integer 1..MAX_BAUD, else one line."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid value {text!r}: give a whole number of baud") from None
+    if not 1 <= v <= MAX_BAUD:
+        raise argparse.ArgumentTypeError(f"{v} is out of range (1 to {MAX_BAUD})")
+    return v
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -56,7 +70,6 @@ def cmd_record(args: argparse.Namespace) -> int:
                             port=port)
                for i, (url, d, port) in enumerate(zip(args.port, decoders, ports))]
     status = StatusLine(decoders, readers, stream=sys.stderr, t0_monotonic_s=t0)
-    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     interrupted = False
     fatal = None
     try:
@@ -64,31 +77,39 @@ def cmd_record(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the close
+        old_sig = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}  # a second Ctrl-C must not cut the close
         try:
             for r in readers:
                 r.stop()
             summary = _summary(decoders, readers, time.monotonic() - t0)
             try:
                 writer.close(summary)
-            except OSError as e:
-                fatal = fatal or f"cannot finish {args.out}: {e.strerror} (the data synced so far is readable)"
+            except OSError:  # kept in writer.error
+                pass
+            if writer.error is not None:  # count what was saved, not what was received
+                summary = _saved_summary(args.out, readers, summary["duration_s"])
+                fatal = (f"cannot write {args.out}: {writer.error.strerror}: recording stopped at "
+                         f"{summary['duration_s']:.1f} s (the log is readable up to there)")
         finally:
-            signal.signal(signal.SIGINT, old_int)
-            signal.signal(signal.SIGTERM, old_term)
+            for sig, h in old_sig.items():
+                signal.signal(sig, h)
         status.clear()
-    _print_summary(args.out, writer.bytes_written, summary, interrupted)
+    nbytes = os.path.getsize(args.out) if writer.error is not None else writer.bytes_written
+    _print_summary(args.out, nbytes, summary, interrupted)
     if fatal:
         raise UserError(fatal)
+    if interrupted:
+        raise KeyboardInterrupt  # the one rule: an interrupted command exits 130 (viz/boundary.py)
     return 0
 
 
 def _check_record_args(args: argparse.Namespace) -> None:
     """One-line errors for record's arguments, before anything is opened."""
+    from .reader import check_distinct_ports
+
     if len(args.port) > 2:
         raise UserError("at most two --port options (one per sensor receiver)")
-    if len(set(args.port)) != len(args.port):
-        raise UserError("the same --port was given twice")
+    check_distinct_ports(args.port)
     if args.duration is not None and not args.duration > 0:
         raise UserError("--duration must be > 0 seconds")
     if args.baud <= 0:
@@ -141,10 +162,6 @@ def _record_until_done(args: argparse.Namespace, readers, status, t0: float) -> 
         time.sleep(0.5 if args.duration is None else min(0.5, max(0.0, args.duration - elapsed)))
 
 
-def _raise_interrupt(signum, frame):  # SIGTERM ends a recording like Ctrl-C
-    raise KeyboardInterrupt
-
-
 def _summary(decoders, readers, elapsed_s: float) -> dict:
     sensors = {}
     for p, d in enumerate(decoders):
@@ -159,6 +176,24 @@ def _summary(decoders, readers, elapsed_s: float) -> dict:
         ],
         "sensors": sensors,
     }
+
+
+def _saved_summary(path: str, readers, elapsed_s: float) -> dict:
+    """The summary of what the session log holds (after a write error: not what was received)."""
+    from .decoder import FrameDecoder
+    from .sessionlog import read_session_log
+
+    log = read_session_log(path)
+    decoders = [FrameDecoder() for _ in readers]
+    saved = [0] * len(readers)
+    for port, t, data in log.chunks:
+        if port < len(decoders):
+            decoders[port].feed(data, t)
+            saved[port] += len(data)
+    summary = _summary(decoders, readers, elapsed_s)
+    for p, n in zip(summary["ports"], saved):
+        p["bytes"] = n
+    return summary
 
 
 def _print_summary(out: str, nbytes: int, summary: dict, interrupted: bool) -> None:

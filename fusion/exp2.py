@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from acquire.errors import UserError
+from acquire.errors import UserError, naming
 
 from . import quat
 from .processor import Processor, ProcessorSettings
@@ -157,7 +157,10 @@ def _plot(path, site, curves):
     """5 s of knee angle vs truth (from 60% of the walk) as a rerun recording."""
     import rerun as rr
 
+    from calib.exp1 import close_rrd, open_rrd
+
     rec = rr.RecordingStream("gyromag_exp2")
+    open_rrd(rec, path)  # before logging (see open_rrd)
     kt = curves["truth"][0]
     t0 = kt[0] + 0.6 * (kt[-1] - kt[0])
     for name, (t, v) in curves.items():
@@ -166,9 +169,7 @@ def _plot(path, site, curves):
         m &= np.isfinite(v)
         rec.send_columns(ent, indexes=[rr.TimeColumn("time", duration=t[m] - t0)],
                          columns=rr.Scalars.columns(scalars=v[m]))
-    rec.save(path)
-    rec.flush()
-    rec.disconnect()  # the file is complete once this returns
+    close_rrd(rec, path)
 
 
 def _f(x, fmt="{:.1f}") -> str:
@@ -246,7 +247,7 @@ def main(args) -> int:
             _plot(outs.add(os.path.join(out, f"exp2_{site}.rrd")), site, curves)
         lines += ["", "What the table shows:", ""] + summary(results)
         text = "\n".join(lines) + "\n"
-        with open(outs.add(os.path.join(out, "exp2.md")), "w") as f:
+        with naming(os.path.join(out, "exp2.md")), open(outs.add(os.path.join(out, "exp2.md")), "w") as f:
             f.write(text)
     print(text)
     print(f"exp2: wrote {', '.join(os.path.join(out, f) for f in OUTPUTS)}", file=sys.stderr)

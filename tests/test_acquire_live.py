@@ -260,7 +260,7 @@ def test_record_then_export_matches_what_was_sent(tmp_path):
         if proc.poll() is None:
             proc.kill()
         pty.close()
-    assert proc.returncode == 0, se
+    assert proc.returncode == 130, se  # interrupted: files closed, exit 130 (README)
     assert "port 0 sensor 1: 3000 samples" in so and "port 0 sensor 2: 3000 samples" in so
     s = read_session_log(out)
     assert s.complete and s.note is None and s.end["sensors"]["0/1"]["gaps"] == 0
@@ -292,7 +292,7 @@ def test_record_survives_a_disconnect_and_keeps_every_frame(tmp_path):
         if proc.poll() is None:
             proc.kill()
         pty.close()
-    assert proc.returncode == 0, se
+    assert proc.returncode == 130, se  # SIGTERM is handled as Ctrl-C
     assert "reconnects 1" in so
     s = read_session_log(out)
     assert s.complete
@@ -454,7 +454,7 @@ def test_record_wait_for_a_port_that_appears_later(tmp_path):
             proc.kill()
         if pty:
             pty.close()
-    assert proc.returncode == 0 and "waiting for it" in se
+    assert proc.returncode == 130 and "waiting for it" in se
     _check_export(tmp_path, out, {1: truth}, 300)
 
 
@@ -479,7 +479,7 @@ def test_simulate_record_export_against_the_truth(tmp_path):
         if proc.poll() is None:
             proc.kill()
         dev.stop()
-    assert proc.returncode == 0, se
+    assert proc.returncode == 130, se
     s = read_session_log(out)
     info = [e for e in s.events if e.kind == "device-info"]
     assert info and info[0].fields["sample_rate_hz"] == 100 and info[0].fields["firmware"] == "1.4.2"
@@ -514,3 +514,26 @@ def test_reader_thread_as_a_context_manager_starts_and_stops(tmp_path):
                                       np.zeros((5, 3))).tobytes())
         _wait(lambda: r.bytes_read >= 5 * 31, what="frames read")
     assert not r.is_alive() and r.serial is None
+
+
+def _attempt_times(settings, until_s):
+    """Reopen attempt times after a loss at 0 s under the reader's backoff (its own next_backoff)."""
+    from acquire.reader import next_backoff
+
+    t, delay, out = 0.0, settings.backoff_initial_s, [0.0]
+    while t < until_s:
+        t += delay
+        out.append(t)
+        delay = next_backoff(delay, t, settings)
+    return np.array(out)
+
+
+def test_reconnect_backoff_costs_little_more_than_a_short_outage():
+    """The schedule that ReaderThread follows (the lost time is measured in benchmarks/bench_reconnect.py)."""
+    st = ReaderSettings()
+    times = _attempt_times(st, 120.0)
+    for outage in np.arange(0.05, st.fast_retry_for_s, 0.05):
+        first = times[np.searchsorted(times, outage)]
+        assert first - outage <= st.backoff_initial_s + 1e-9, outage  # back within one fast retry
+    assert np.diff(times).max() == pytest.approx(st.backoff_max_s)  # then it backs off ...
+    assert len(times) < st.fast_retry_for_s / st.backoff_initial_s + 120 / st.backoff_max_s + 10  # ... to a bounded rate

@@ -42,6 +42,8 @@ def _add_sink_options(p: argparse.ArgumentParser) -> None:
 
 # --- live ----------------------------------------------------------------------------------
 def _register_live(sub) -> None:
+    from acquire.commands import baud_rate
+
     p = sub.add_parser(
         "live",
         help="live view: serial port(s) or the synthetic device -> online calibration and knee angle -> rerun",
@@ -64,7 +66,7 @@ def _register_live(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="--simulate only: random seed (default 0)")
     p.add_argument("--sim-speed", type=float, default=1.0, metavar="X",
                    help="--simulate only: the device plays the scenario X times faster than real time (default 1)")
-    p.add_argument("--baud", type=int, default=921600, help="baud rate (default 921600)")
+    p.add_argument("--baud", type=baud_rate, default=921600, help="baud rate (default 921600)")
     p.add_argument("--overwrite", action="store_true", help="replace --save / --record if they exist")
     _add_knee_options(p)
     p.set_defaults(func=cmd_live)
@@ -188,7 +190,7 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
 
     from .blueprint import build_blueprint
     from .pipeline import LivePipeline, PipelineSettings, Step
-    from .recording import close_recording, finalize_rrd, open_recording
+    from .recording import open_recording
     from .rerun_sink import RerunSink
 
     settings = settings or PipelineSettings(baudrate=baud)
@@ -267,13 +269,10 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
             if save_path:
                 print(f"live: the unfinished recording is kept as {save_path}", file=out, flush=True)
             raise
-        finally:
-            close_recording(rec)  # also when a port cannot be opened or the Processor fails
-            if writer is not None and not writer.closed:
-                writer.close()
-            if choice.kind == "save":
-                finalize_rrd(save_path, out, choice.target)  # written without the footer, so memory stayed flat
-        outs.commit()  # the .rrd appears under its name only now
+        finally:  # also when a port cannot be opened or the Processor fails
+            rrd_error = _close_live_outputs(rec, choice, writer, out, save_path)
+        if rrd_error is None:
+            outs.commit()  # the .rrd appears under its name only now
     finally:
         if device is not None:
             device.stop()
@@ -281,6 +280,12 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
     if choice.kind == "save" and ss.flush_period_s > 0:
         note += f"; the file sink hands rows to rerun every {ss.flush_period_s:g} s"
     _print_live_summary(summary, choice, out, note)
+    if summary.fatal:
+        raise UserError(summary.fatal)
+    if rrd_error:
+        raise UserError(rrd_error)
+    if summary.interrupted:
+        raise KeyboardInterrupt  # the one rule: an interrupted command exits 130 (viz/boundary.py)
     return summary
 
 
@@ -313,6 +318,21 @@ def _sensor_views(rec, step, sensor_ids, thigh_id, shank_id):
     return on_sensors
 
 
+def _close_live_outputs(rec, choice, writer, out, save_path=None) -> str | None:
+    """The .rrd (or viewer) and the session log, closed with Ctrl-C ignored; the .rrd's problem, if
+    any. ``save_path``: the file being written (a temporary name until the caller commits it)."""
+    from .boundary import signals_ignored
+    from .recording import close_recording, finalize_rrd
+
+    with signals_ignored():
+        rrd_error = close_recording(rec, choice, save_path)
+        if writer is not None and not writer.closed:
+            writer.close()
+        if choice.kind == "save" and rrd_error is None:
+            finalize_rrd(save_path or choice.target, out, choice.target)  # written without the footer, so memory stayed flat
+    return rrd_error
+
+
 def _print_live_summary(s, choice, out, latency_note: str = "") -> None:
     print(f"live: {s.samples} samples in {s.duration_s:.1f} s, {s.batches} batches; frames lost {s.frames_lost}, "
           f"CRC errors {s.crc_errors}, ring overruns {s.ring_overruns}, reconnects {s.reconnects}", file=out)
@@ -328,28 +348,17 @@ def _print_live_summary(s, choice, out, latency_note: str = "") -> None:
     print(f"live: {choice.describe()}", file=out, flush=True)
 
 
-def _stop_on_sigterm() -> None:
-    """SIGTERM (kill, a service manager) stops a live session as cleanly as Ctrl-C does."""
-    import signal
-    import threading
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, handler)
-
-
 def cmd_live(args: argparse.Namespace) -> int:
     from acquire.outputs import check_outputs
 
     from .recording import choose_sink
 
-    _stop_on_sigterm()
     if args.duration is not None and not args.duration > 0:
         raise UserError("--duration must be > 0 seconds")
-    if args.port and len(set(args.port)) != len(args.port):
-        raise UserError("the same --port was given twice")
+    if args.port:
+        from acquire.reader import check_distinct_ports
+
+        check_distinct_ports(args.port)
     if args.rate is not None and not args.simulate:
         raise UserError("--rate only applies to --simulate")
     if args.rate is not None and not 1 <= args.rate <= 4000:
@@ -389,7 +398,7 @@ def _register_replay(sub) -> None:
 
 def parse_speed(text: str) -> float | None:
     """--speed value -> factor (None = max)."""
-    if str(text).lower() in ("max", "inf", "0"):
+    if str(text).lower() in ("max", "inf"):
         return None
     try:
         v = float(text)
@@ -415,6 +424,7 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
     from .blueprint import build_blueprint
     from fusion.clock import recording_timeline_s
 
+    from .boundary import signals_ignored
     from .pipeline import PipelineSettings, Step, replay
     from .progress import Progress
     from .recording import close_recording, open_recording
@@ -445,15 +455,19 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
         save_path = outs.add(choice.target) if choice.kind == "save" else None
         rec = open_recording(choice, build_blueprint(ids, knee=thigh is not None), recording_id=recording_id,
                              save_path=save_path)
+        flush = 10.0 if speed is None else (1.0 if choice.kind == "save" else 0.0)
+        sink = RerunSink(rec, SinkSettings(flush_period_s=flush), thigh_id=thigh)
+        if clock_event is not None:
+            sink.log_event(clock_event)
+        prog = Progress(total, label="replay") if progress else None
         try:
-            flush = 10.0 if speed is None else (1.0 if choice.kind == "save" else 0.0)
-            sink = RerunSink(rec, SinkSettings(flush_period_s=flush), thigh_id=thigh)
-            if clock_event is not None:
-                sink.log_event(clock_event)
-            prog = Progress(total, label="replay") if progress else None
             summary = replay(loaded, Step(processor, sink), speed, settings, prog)
-        finally:
-            close_recording(rec)
+        finally:  # Ctrl-C / SIGTERM too: the recording is closed (and, interrupted, no file is left)
+            with signals_ignored():
+                sink.close()
+                rrd_error = close_recording(rec, choice, save_path)
+        if rrd_error:
+            raise UserError(rrd_error)
     print(f"replay: {summary.samples} samples ({summary.kind}, sensors {', '.join(map(str, ids))}), "
           f"{summary.data_duration_s:.1f} s of data in {summary.wall_s:.2f} s ({summary.speed_factor:.1f}x real time)", file=out)
     for sid, tc in sorted(summary.converged.items()):
@@ -504,7 +518,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if not args.duration > 0:
         raise UserError("--duration must be > 0 seconds")
-    _stop_on_sigterm()
     out_dir = args.out
     try:
         os.makedirs(out_dir, exist_ok=True)

@@ -28,6 +28,7 @@ import numpy as np
 from acquire.events import WARN, Event
 from fusion.clock import recording_timeline_s
 
+from .boundary import signals_ignored
 from .health import LatencyStats, LiveHealth, SampleHealth
 from .phases import apply_phase
 
@@ -126,6 +127,8 @@ class LiveSummary:
     record_path: str | None = None
     processing_cpu_s: float = 0.0
     errors: list = field(default_factory=list)
+    interrupted: bool = False  # ended by Ctrl-C / SIGTERM before --duration
+    fatal: str | None = None  # why the session stopped early (the session log could not be written ...)
 
 
 class LivePipeline:
@@ -310,8 +313,12 @@ class LivePipeline:
         self._log_events()
         self.sink.close()
         if self.log_writer is not None:
-            self.log_writer.close(summary={"source": "gyromag live"})
+            try:
+                self.log_writer.close(summary={"source": "gyromag live"})
+            except OSError:  # kept in log_writer.error: failure() says it
+                pass
         s = self.summary
+        s.fatal = s.fatal or self.failure()
         s.duration_s = self.now_s()
         s.samples = self.step.samples_in
         s.batches = self.step.batches
@@ -334,6 +341,18 @@ class LivePipeline:
             raise self._error
         return s
 
+    def failure(self) -> str | None:
+        """Why the session must stop now, in one line: the session log could not be written (a full
+        disk), or a reader's protocol failed. None while all is well."""
+        err = getattr(self.log_writer, "error", None)
+        if err is not None:
+            return (f"cannot write {err.filename}: {err.strerror or err}: the session stopped at "
+                    f"{self.now_s():.1f} s (the log is readable up to there)")
+        for r in self.readers:
+            if r.fatal_error is not None:
+                return f"port {r.url}: {r.fatal_error}: the session stopped"
+        return None
+
     def run(self, duration_s: float | None = None, status=None) -> LiveSummary:
         """Start, wait ``duration_s`` (None: until Ctrl-C), stop. Ctrl-C stops cleanly too.
         ``status``: an acquire.status.StatusLine redrawn twice a second meanwhile."""
@@ -344,36 +363,21 @@ class LivePipeline:
             while end is None or time.monotonic() < end:
                 if self._error is not None:
                     break
+                self.summary.fatal = self.failure()
+                if self.summary.fatal:
+                    break  # at once: the session log, written first, can no longer keep up
                 if status is not None and time.monotonic() >= next_status:
                     status.update()
                     next_status += 0.5
                 time.sleep(0.05 if end is None else max(0.0, min(0.05, end - time.monotonic())))
         except KeyboardInterrupt:
-            pass
+            self.summary.interrupted = True
         if status is not None:
             status.clear()
-        with _shutdown_signals_ignored():
+        with signals_ignored():
             return self.stop()
 
 
-class _shutdown_signals_ignored:
-    """A second Ctrl-C / SIGTERM while shutting down must not cut the session log or the .rrd short."""
-
-    def __enter__(self):
-        import signal
-
-        self._old = {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, signal.SIG_IGN)
-        return self
-
-    def __exit__(self, *exc):
-        import signal
-
-        for sig, h in self._old.items():
-            signal.signal(sig, h)
-        return False
 
 
 # --- replay ----------------------------------------------------------------------------------

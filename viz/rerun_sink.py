@@ -377,8 +377,9 @@ class RerunSink:
             log_row(self.rec, k, SCALARS, np.asarray(health[k], dtype=np.float64).reshape(-1))
 
     def close(self) -> None:
-        """Called once at the end: send everything buffered and flush the recording."""
+        """Called once at the end: send everything buffered and start the recording's flush
+        (``recording.close_recording`` waits for it, within a bound)."""
         for sid in sorted(self._sensors):
             self._send_points(sid, self._sensors[sid])
         self.flush(force=True)
-        self.rec.flush()
+        self.rec.flush(timeout_sec=0.0)

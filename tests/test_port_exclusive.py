@@ -41,7 +41,7 @@ def test_a_second_open_of_one_pty_is_refused(pty_link):
 
 def _events(path) -> list[str]:
     try:
-        return [e["event"] for e in read_session_log(path).events]
+        return [e.kind for e in read_session_log(path).events]
     except Exception:  # not created yet
         return []
 

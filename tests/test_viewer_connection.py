@@ -56,7 +56,7 @@ def _log_samples(path) -> int:
 
 def _events(path) -> list[str]:
     try:
-        return [e["event"] for e in read_session_log(path).events]
+        return [e.kind for e in read_session_log(path).events]
     except Exception:  # not created yet
         return []
 
@@ -144,7 +144,7 @@ def test_replay_to_a_dead_url_ends_with_one_warning(tmp_path):
     r = subprocess.run([GYROMAG, "replay", str(walk), "--speed", "max", "--connect", _url(_free_port())],
                        capture_output=True, text=True, timeout=90)
     assert r.returncode == 0, r.stderr
-    lines = _stderr_lines(r.stderr)
+    lines = [x for x in _stderr_lines(r.stderr) if "clocks:" not in x]  # (a 10 s .bin: too short to align)
     assert len(lines) == 1 and "no rerun viewer listens" in lines[0], r.stderr
     assert "2000 samples" in r.stdout
 
@@ -173,6 +173,6 @@ def test_replay_survives_a_viewer_that_goes_away(tmp_path, rerun_server):
         if p.poll() is None:
             p.kill()
     assert p.returncode == 0, err
-    lines = _stderr_lines(err)
+    lines = [x for x in _stderr_lines(err) if "clocks:" not in x]  # (a .bin: its clocks aligned from the motion)
     assert len(lines) == 1 and "went away" in lines[0], err
     assert "4000 samples" in out

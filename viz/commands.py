@@ -439,8 +439,6 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
     loaded.print_notes(path)
     ids = sorted(int(s) for s in np.unique(loaded.samples["sensor_id"])) if loaded.samples.shape[0] else [1]
     knee, clock_event = _replay_clocks(loaded, ids, thigh_id, shank_id)
-    if clock_event is not None:
-        print(f"gyromag: {'warning: ' if clock_event.level != 'INFO' else ''}{clock_event.text}", file=sys.stderr)
     t = recording_timeline_s(loaded.samples)
     total = float(t.max() - t.min()) if t.shape[0] else 0.0
     from .phases import knee_held
@@ -468,6 +466,8 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
                 rrd_error = close_recording(rec, choice, save_path)
         if rrd_error:
             raise UserError(rrd_error)
+    if clock_event is not None:  # said once the replay has succeeded (a failure is then the one line)
+        print(f"gyromag: {'warning: ' if clock_event.level != 'INFO' else ''}{clock_event.text}", file=sys.stderr)
     print(f"replay: {summary.samples} samples ({summary.kind}, sensors {', '.join(map(str, ids))}), "
           f"{summary.data_duration_s:.1f} s of data in {summary.wall_s:.2f} s ({summary.speed_factor:.1f}x real time)", file=out)
     for sid, tc in sorted(summary.converged.items()):

@@ -178,7 +178,7 @@ def close_recording(rec: rr.RecordingStream, choice: SinkChoice | None = None,
     if not flushed:
         rr.unregister_shutdown()  # rerun's exit-time shutdown would wait for the stuck sink for ever
         if path is not None:
-            return f"cannot write {path}: {_why_stuck(path)}"
+            return f"cannot write {choice.target}: {_why_stuck(path)}"
     else:
         rec.disconnect()
     if choice is not None and choice.kind == "connect":

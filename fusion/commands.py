@@ -258,8 +258,6 @@ def cmd_process(args: argparse.Namespace) -> int:
 
 def _process_into(args: argparse.Namespace, rec, cal, outs):
     """Run the pipeline over rec and write its files under ``outs``' temporary names."""
-    from calib import save_calibration
-    from calib.result import problem, safe_to_apply
 
     from .offline import process_offline
     from .profiles import settings_for
@@ -276,35 +274,46 @@ def _process_into(args: argparse.Namespace, rec, cal, outs):
     finally:
         csv_job.join()
     bar.close()
-    orient, cals, events, kn = res.orient, res.calibrations, res.events, res.knee
-    if kn is not None and kn.reason:
-        kn = None
     try:
         csv_job.result()
-        save_calibration(out("calibration.json"),  # the raw field's norm only where needed
-                         {sid: r if r.converged and problem(r) is None else safe_to_apply(r, s["mag_uT"][s["sensor_id"] == sid])
-                          for sid, r in cals.items()})
-        for sid, (t, q, flags) in orient.items():
-            _write_orientation(out(f"orientation_{sid}.csv"), t, q, flags, res.heading_calibrated.get(sid, False), ps)
-        stale = os.path.join(args.out, "knee.csv")
-        if kn is None and os.path.exists(stale):  # --overwrite (checked): no knee now, so none from before
-            os.remove(stale)
-        if kn is not None:
-            _write_rows(out("knee.csv"), "time_s,knee_deg,knee_adduction_deg,knee_rotation_deg",
-                        [kn.time_s] + [np.round(a, KNEE_DECIMALS) for a in (kn.flexion_deg, kn.adduction_deg, kn.rotation_deg)])
-        extra = _write_opensim(args, out, res.pairing, kn) if args.opensim else []
+        kn, extra = write_results(out, args.out, s, res, ps, args.opensim, args.side)
     except OSError as e:
         raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
-    return orient, kn, events, extra
+    return res.orient, kn, res.events, extra
 
 
-def _write_opensim(args: argparse.Namespace, out, pairing, kn) -> list[str]:
+def write_results(out, out_dir: str, samples, res, ps, opensim: bool = False, side: str = "right"):
+    """The files of ``gyromag process`` for an offline result (fusion.offline.OfflineResult) but
+    samples.csv: calibration.json, orientation_<id>.csv, knee.csv and, with ``opensim``, the
+    OpenSim files; ``out(name)`` gives the path to write each (a temporary name until an
+    acquire.outputs.OutputSet commits them). A knee.csv left in ``out_dir`` from before is removed
+    when there is no knee now. Returns (the knee written or None, the OpenSim files written)."""
+    from calib import save_calibration
+    from calib.result import problem, safe_to_apply
+
+    kn = res.knee if res.knee is not None and not res.knee.reason else None
+    save_calibration(out("calibration.json"),  # the raw field's norm only where needed
+                     {sid: r if r.converged and problem(r) is None else safe_to_apply(r, samples["mag_uT"][samples["sensor_id"] == sid])
+                      for sid, r in res.calibrations.items()})
+    for sid, (t, q, flags) in res.orient.items():
+        _write_orientation(out(f"orientation_{sid}.csv"), t, q, flags, res.heading_calibrated.get(sid, False), ps)
+    stale = os.path.join(out_dir, "knee.csv")
+    if kn is None and os.path.exists(stale):  # --overwrite (checked): no knee now, so none from before
+        os.remove(stale)
+    if kn is not None:
+        _write_rows(out("knee.csv"), "time_s,knee_deg,knee_adduction_deg,knee_rotation_deg",
+                    [kn.time_s] + [np.round(a, KNEE_DECIMALS) for a in (kn.flexion_deg, kn.adduction_deg, kn.rotation_deg)])
+    extra = _write_opensim(out_dir, side, out, res.pairing, kn) if opensim else []
+    return kn, extra
+
+
+def _write_opensim(out_dir: str, side: str, out, pairing, kn) -> list[str]:
     """--opensim: orientations.sto (and knee.mot with a knee); one line on stderr for what is not written."""
     from .opensim import export
 
-    names = export(out, pairing, kn, args.side) if pairing is not None else []
+    names = export(out, pairing, kn, side) if pairing is not None else []
     for name in OPENSIM_FILES:
-        stale = os.path.join(args.out, name)
+        stale = os.path.join(out_dir, name)
         if name not in names and os.path.exists(stale):  # --overwrite (checked): none now, so none from before
             os.remove(stale)
     if pairing is None:

@@ -10,7 +10,6 @@ import signal
 import sys
 import time
 
-
 from .errors import UserError
 from .samples_csv import read_samples_csv, write_samples_csv  # noqa: F401  (export's format; also imported from here)
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import sys
 import time
 
-from calib import CalibratorSettings, jigsim, make_calibrator
+from gyromag.calib import CalibratorSettings, jigsim, make_calibrator
 
 
 def bench(method, sim, settings=None, batch=None, repeat=3):

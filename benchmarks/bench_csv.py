@@ -19,8 +19,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from acquire.commands import read_samples_csv, write_samples_csv  # noqa: E402
-from acquire.samples import CSV_COLUMNS, empty  # noqa: E402
+from gyromag.acquire.commands import read_samples_csv, write_samples_csv  # noqa: E402
+from gyromag.acquire.samples import CSV_COLUMNS, empty  # noqa: E402
 
 
 def make_table(n: int) -> np.ndarray:

@@ -15,9 +15,8 @@ import sys
 import time
 
 import numpy as np
-
-from acquire.decoder import FrameDecoder, decode_bytes
-from acquire.wire import DeviceInfo, encode_info, encode_samples
+from gyromag.acquire.decoder import FrameDecoder, decode_bytes
+from gyromag.acquire.wire import DeviceInfo, encode_info, encode_samples
 
 
 def make_stream(seconds: float, fs_hz: float = 1000.0, seed: int = 0) -> tuple[bytes, int]:

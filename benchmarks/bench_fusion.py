@@ -9,8 +9,7 @@ import tempfile
 import time
 
 import numpy as np
-
-from fusion import orientation
+from gyromag.fusion import orientation
 
 
 def bench_filter(n: int = 200_000, repeats: int = 5) -> float:
@@ -28,8 +27,8 @@ def bench_filter(n: int = 200_000, repeats: int = 5) -> float:
 
 
 def bench_process() -> tuple[float, float]:
-    from acquire.sim import scenarios
-    from acquire.wire import encode_samples
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.wire import encode_samples
 
     sim = scenarios.generate("walk-park", seed=0, duration_s=600.0)
     s = sim.samples
@@ -44,8 +43,8 @@ def bench_process() -> tuple[float, float]:
         subprocess.run([exe, "process", p, "--out", os.path.join(d, "o")], check=True, capture_output=True)
         wall = time.perf_counter() - t
         # the pipeline alone, without interpreter start-up and CSV writing
-        from acquire.importers import load
-        from fusion.commands import process_recording
+        from gyromag.acquire.importers import load
+        from gyromag.fusion.commands import process_recording
 
         rec = load(p)
         t = time.perf_counter()

@@ -93,8 +93,8 @@ def main() -> int:
     ap.add_argument("--batch", type=float, default=None, help="processing batch period (s); default PipelineSettings'")
     args = ap.parse_args()
 
-    from viz.commands import run_live
-    from viz.recording import SinkChoice
+    from gyromag.viz.commands import run_live
+    from gyromag.viz.recording import SinkChoice
 
     d = args.keep or tempfile.mkdtemp(prefix="gyromag-bench-live-")
     os.makedirs(d, exist_ok=True)
@@ -111,8 +111,7 @@ def main() -> int:
             mon.start()
 
     out = io.StringIO()
-    import viz.pipeline as vp
-
+    import gyromag.viz.pipeline as vp
     steps = []
     orig_init = vp.Step.__init__
 
@@ -121,7 +120,7 @@ def main() -> int:
         steps.append(self)
 
     vp.Step.__init__ = init
-    from viz.pipeline import PipelineSettings
+    from gyromag.viz.pipeline import PipelineSettings
 
     ps = PipelineSettings()
     if args.coalesce is not None:

@@ -20,12 +20,11 @@ import time
 import tty
 
 import numpy as np
-
-from acquire.decoder import FrameDecoder, decode_bytes
-from acquire.reader import DecodingProtocol, ReaderSettings, ReaderThread
-from acquire.ring import SensorRings
-from acquire.sessionlog import SessionLogWriter, read_session_log
-from acquire.wire import DeviceInfo, encode_info, encode_samples
+from gyromag.acquire.decoder import FrameDecoder, decode_bytes
+from gyromag.acquire.reader import DecodingProtocol, ReaderSettings, ReaderThread
+from gyromag.acquire.ring import SensorRings
+from gyromag.acquire.sessionlog import SessionLogWriter, read_session_log
+from gyromag.acquire.wire import DeviceInfo, encode_info, encode_samples
 
 
 def _device(master_fd: int, seconds: float, fs_hz: float, tick_s: float, ready, go) -> None:

@@ -11,11 +11,11 @@ from __future__ import annotations
 import argparse
 import time
 
-from acquire.decoder import FrameDecoder
-from acquire.reader import DecodingProtocol, ReaderSettings, ReaderThread
-from acquire.sim import scenarios
-from acquire.sim.device import DeviceSettings, SyntheticDevice
-from acquire.sim.faults import FaultSpec
+from gyromag.acquire.decoder import FrameDecoder
+from gyromag.acquire.reader import DecodingProtocol, ReaderSettings, ReaderThread
+from gyromag.acquire.sim import scenarios
+from gyromag.acquire.sim.device import DeviceSettings, SyntheticDevice
+from gyromag.acquire.sim.faults import FaultSpec
 
 
 def one_run(outage_s: float, settings: ReaderSettings, seed: int) -> tuple[float, float]:

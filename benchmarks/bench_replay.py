@@ -21,8 +21,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 def build_log(path: str, minutes: float, fs_hz: float) -> float:
     """Write a session log of the simulated walk (the device's exact bytes); returns its duration (s)."""
-    from acquire.sim import scenarios
-    from acquire.sim.stream import build_stream, write_session_log
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.sim.stream import build_stream, write_session_log
 
     sim = scenarios.generate("walk", seed=0, fs_hz=fs_hz, duration_s=minutes * 60.0)
     return write_session_log(build_stream(sim), path, port="sim://walk", overwrite=True)
@@ -35,8 +35,8 @@ def main() -> int:
     ap.add_argument("--keep", default=None, help="directory to keep session.log and replay.rrd in")
     args = ap.parse_args()
 
-    from viz.commands import run_replay
-    from viz.recording import SinkChoice
+    from gyromag.viz.commands import run_replay
+    from gyromag.viz.recording import SinkChoice
 
     d = args.keep or tempfile.mkdtemp(prefix="gyromag-bench-replay-")
     os.makedirs(d, exist_ok=True)

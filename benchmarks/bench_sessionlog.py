@@ -15,8 +15,15 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.dirname(__file__))
 
-from acquire.sessionlog import DATA, END, HEADER, MAGIC, encode_record, parse_session_log  # noqa: E402
 from bench_decode import make_stream  # noqa: E402
+from gyromag.acquire.sessionlog import (  # noqa: E402
+    DATA,
+    END,
+    HEADER,
+    MAGIC,
+    encode_record,
+    parse_session_log,
+)
 
 
 def build_log(seconds: float, chunk_bytes: int = 1240) -> tuple[bytes, list[int]]:

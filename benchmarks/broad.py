@@ -22,15 +22,14 @@ import os
 import sys
 
 import numpy as np
-
-from acquire.importers import load
-from calib import apply_calibration
-from calib.commands import calibrate_sensor
-from calib.result import safe_to_apply
-from fusion import quat
-from fusion.commands import process_recording
-from fusion.orientation import Settings
-from fusion.processor import ProcessorSettings
+from gyromag.acquire.importers import load
+from gyromag.calib import apply_calibration
+from gyromag.calib.commands import calibrate_sensor
+from gyromag.calib.result import safe_to_apply
+from gyromag.fusion import quat
+from gyromag.fusion.commands import process_recording
+from gyromag.fusion.orientation import Settings
+from gyromag.fusion.processor import ProcessorSettings
 
 DIR = os.environ.get("BROAD_DIR", os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "broad"))
 #: trial -> (category, affine limit, online VQF total RMSE; both deg, as published in the data's README)

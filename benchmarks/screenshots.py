@@ -43,8 +43,8 @@ LOAD_WAIT_S = 4.0  # the headless viewer (software Vulkan) loads the file and pa
 
 def record_demo(out_dir: str, duration_s: float) -> str:
     """The demo's live session (the pty, the serial reader, the pipeline) into out_dir/demo.rrd."""
-    from viz.commands import DEMO_SCENARIO, run_live
-    from viz.recording import SinkChoice
+    from gyromag.viz.commands import DEMO_SCENARIO, run_live
+    from gyromag.viz.recording import SinkChoice
 
     rrd = os.path.join(out_dir, "demo.rrd")
     print(f"screenshots: recording the demo for {duration_s:g} s (real time) ...", flush=True)

@@ -10,7 +10,7 @@ Public API::
 """
 from __future__ import annotations
 
-from acquire.errors import UserError
+from gyromag.acquire.errors import UserError
 
 from .result import CalibrationResult, apply_calibration
 from .settings import CalibratorSettings

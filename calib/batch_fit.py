@@ -11,9 +11,8 @@ All return a CalibrationResult whose quality figures are computed over the input
 from __future__ import annotations
 
 import numpy as np
+from gyromag.acquire.errors import UserError
 from scipy.optimize import least_squares
-
-from acquire.errors import UserError
 
 from .coverage import coverage_fraction
 from .result import CalibrationResult, apply_calibration, from_diag, from_matrix

@@ -5,8 +5,7 @@ import argparse
 import sys
 
 import numpy as np
-
-from acquire.errors import UserError, naming
+from gyromag.acquire.errors import UserError, naming
 
 METHODS = ("ekf", "ekf-prior", "ekf-seed", "ellipsoid", "circle")
 
@@ -29,7 +28,7 @@ def register(sub) -> None:
 
 
 def _load_samples(path: str) -> np.ndarray:
-    from acquire.importers import load
+    from gyromag.acquire.importers import load
 
     return load(path).samples
 
@@ -58,12 +57,11 @@ def calibrate_sensor(method: str, t_s, gyro_dps, mag_uT, prior=None, model: str 
 
 def run_calibrate(args: argparse.Namespace) -> int:
     """Handler of ``gyromag calibrate``."""
-    from acquire.samples import by_sensor
+    from gyromag.acquire.outputs import check_outputs
+    from gyromag.acquire.samples import by_sensor
 
     from .result import safe_to_apply
     from .storage import json_output, load_calibration, save_calibration
-
-    from acquire.outputs import check_outputs
 
     check_outputs({"--out": args.out}, [("INPUT", p) for p in args.input] + [("--prior", args.prior)], args.overwrite)
     if args.method == "ekf-prior" and not args.prior:

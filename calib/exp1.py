@@ -13,8 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from acquire.errors import check_room, naming
+from gyromag.acquire.errors import check_room, naming
 
 from . import batch_fit
 from .evaluate import scores
@@ -28,8 +27,8 @@ GYRO_LSB_DPS = 1.0 / 16.4
 
 def jig_data(name: str, seed: int = 0, **overrides) -> dict:
     """Sensor 1 of a jig scenario, quantised to the wire LSBs, with its truth (row-aligned)."""
-    from acquire.samples import by_sensor
-    from acquire.sim import scenarios
+    from gyromag.acquire.samples import by_sensor
+    from gyromag.acquire.sim import scenarios
 
     sim = scenarios.generate(name, seed=seed, **overrides)
     rows = by_sensor(sim.samples)[1]
@@ -187,7 +186,7 @@ OUTPUTS = ("exp1.md", "exp1.rrd")  # the files main writes into args.out
 
 def main(args) -> int:
     """Entry of ``gyromag reproduce exp1``: args.out (dir), args.quick (one site)."""
-    from acquire.outputs import OutputSet
+    from gyromag.acquire.outputs import OutputSet
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -18,8 +18,7 @@ import math
 
 import numba
 import numpy as np
-
-from acquire.errors import UserError
+from gyromag.acquire.errors import UserError
 
 from . import production_core as core
 from .latency import LatencyEstimator

@@ -27,9 +27,8 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+from gyromag.acquire.jitmath import inv3, qexp, qmul
 from numba import njit
-
-from acquire.jitmath import inv3, qexp, qmul
 
 from .coverage import cell_index
 

@@ -20,8 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from acquire.errors import UserError
+from gyromag.acquire.errors import UserError
 
 from .result import CalibrationResult, from_diag
 

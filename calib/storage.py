@@ -21,8 +21,7 @@ import math
 from pathlib import Path
 
 import numpy as np
-
-from acquire.errors import UserError
+from gyromag.acquire.errors import UserError
 
 from .result import CalibrationResult
 
@@ -125,7 +124,7 @@ def save_calibration(path, results: dict[int, CalibrationResult]) -> None:
     """Write ``{sensor_id: result}`` as a versioned calibration file, atomically (the file appears
     only when complete; an existing one is replaced). A result that cannot be applied (NaN,
     singular, zero variance: ``calib.result.problem``) is a UserError and nothing is written."""
-    from acquire.outputs import atomic_open
+    from gyromag.acquire.outputs import atomic_open
 
     doc = calibration_document(results, path)
     text = json.dumps(doc, indent=2, allow_nan=False) + "\n"

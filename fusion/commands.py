@@ -19,9 +19,8 @@ import sys
 import time
 
 import numpy as np
-
-from acquire.errors import UserError
-from acquire.events import INFO
+from gyromag.acquire.errors import UserError
+from gyromag.acquire.events import INFO
 
 QUAT_DECIMALS = 9  # orientation_<id>.csv: quaternion components rounded to 1e-9 (exact text, short lines)
 KNEE_DECIMALS = 6  # knee.csv: knee_deg rounded to 1e-6 deg, far below the estimate's accuracy
@@ -99,7 +98,7 @@ class _Progress:
 
 def _write_rows(path: str, header: str, cols: list[np.ndarray]) -> None:
     """CSV through acquire/csvfile.py (shortest exact floats, NaN as empty); time columns match samples.csv."""
-    from acquire.csvfile import write_csv
+    from gyromag.acquire.csvfile import write_csv
 
     with open(path, "wb") as f:
         write_csv(f, header.split(","), cols)
@@ -125,7 +124,7 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
     Returns (per-sensor dict of (device_time_s, q, flags), knee (time_s, knee_deg) or None,
     calibrations, events); flags: the orientation filter's per-sample orientation.FLAG_* bits.
     """
-    from acquire.samples import by_sensor
+    from gyromag.acquire.samples import by_sensor
 
     from .processor import Processor
 
@@ -169,7 +168,7 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
 
 
 def _write_samples(path: str, samples: np.ndarray) -> None:
-    from acquire.commands import write_samples_csv
+    from gyromag.acquire.commands import write_samples_csv
 
     with open(path, "w", newline="") as f:
         write_samples_csv(f, samples)
@@ -205,7 +204,7 @@ def _check_process_outputs(args: argparse.Namespace, sensor_ids=()) -> None:
     """The output rule (acquire/outputs.py) for every file process writes into --out."""
     import glob
 
-    from acquire.outputs import check_outputs
+    from gyromag.acquire.outputs import check_outputs
 
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         raise UserError(f"--out {args.out} is a file; process writes a directory of files")
@@ -218,10 +217,9 @@ def _check_process_outputs(args: argparse.Namespace, sensor_ids=()) -> None:
 
 def cmd_process(args: argparse.Namespace) -> int:
     """gyromag process INPUT --out DIR."""
-    from acquire.importers import load
-    from acquire.outputs import OutputSet
-
-    from calib.storage import load_for_use
+    from gyromag.acquire.importers import load
+    from gyromag.acquire.outputs import OutputSet
+    from gyromag.calib.storage import load_for_use
 
     t0 = time.perf_counter()
     _check_process_outputs(args)
@@ -288,8 +286,8 @@ def write_results(out, out_dir: str, samples, res, ps, opensim: bool = False, si
     OpenSim files; ``out(name)`` gives the path to write each (a temporary name until an
     acquire.outputs.OutputSet commits them). A knee.csv left in ``out_dir`` from before is removed
     when there is no knee now. Returns (the knee written or None, the OpenSim files written)."""
-    from calib import save_calibration
-    from calib.result import problem, safe_to_apply
+    from gyromag.calib import save_calibration
+    from gyromag.calib.result import problem, safe_to_apply
 
     kn = res.knee if res.knee is not None and not res.knee.reason else None
     save_calibration(out("calibration.json"),  # the raw field's norm only where needed

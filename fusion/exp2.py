@@ -21,8 +21,7 @@ import sys
 import time
 
 import numpy as np
-
-from acquire.errors import UserError, naming
+from gyromag.acquire.errors import UserError, naming
 
 from . import quat
 from .processor import Processor, ProcessorSettings
@@ -43,7 +42,7 @@ def _with_host_times(sim, seed=1):
 
 
 def _batch_fits(s, sids, fs):
-    from calib.batch_fit import fit_ellipsoid_aligned
+    from gyromag.calib.batch_fit import fit_ellipsoid_aligned
 
     fits = {}
     for sid in sids:
@@ -57,7 +56,7 @@ def _batch_fits(s, sids, fs):
 
 
 def _identity(sid, norm):
-    from calib.result import from_diag
+    from gyromag.calib.result import from_diag
 
     return from_diag(np.full(3, norm), np.zeros(3))
 
@@ -85,7 +84,7 @@ def _run(s, fs, **kw):
 
 def _safe(r, s, sid):
     """A calibration result as ``gyromag process`` applies it (an unconverged one: no correction)."""
-    from calib.result import problem, safe_to_apply
+    from gyromag.calib.result import problem, safe_to_apply
 
     return r if r.converged and problem(r) is None else safe_to_apply(r, s["mag_uT"][s["sensor_id"] == sid])
 
@@ -100,9 +99,9 @@ def _heading_err(q, qt, declination_deg=0.0):
 
 
 def run_site(site: str, quick: bool):
-    from acquire.sim import scenarios, sites
-    from calib import make_calibrator
-    from calib.result import from_matrix
+    from gyromag.acquire.sim import scenarios, sites
+    from gyromag.calib import make_calibrator
+    from gyromag.calib.result import from_matrix
 
     sim = scenarios.generate(site, seed=0, duration_s=40.0 if quick else 180.0)
     fs = sim.fs_hz
@@ -156,8 +155,7 @@ def run_site(site: str, quick: bool):
 def _plot(path, site, curves):
     """5 s of knee angle vs truth (from 60% of the walk) as a rerun recording."""
     import rerun as rr
-
-    from calib.exp1 import close_rrd, open_rrd
+    from gyromag.calib.exp1 import close_rrd, open_rrd
 
     rec = rr.RecordingStream("gyromag_exp2")
     open_rrd(rec, path)  # before logging (see open_rrd)
@@ -215,7 +213,7 @@ OUTPUTS = ("exp2.md",) + tuple(f"exp2_{site}.rrd" for site in SITES)  # the file
 
 def main(args) -> int:
     """Entry of ``gyromag reproduce exp2``: args.out (dir), args.quick (shorter walks)."""
-    from acquire.outputs import OutputSet
+    from gyromag.acquire.outputs import OutputSet
 
     out = getattr(args, "out", "out/reproduce")
     quick = bool(getattr(args, "quick", False))

@@ -27,10 +27,12 @@ Definitions (stated once, here):
 from __future__ import annotations
 
 import numpy as np
+from gyromag.acquire.jitmath import (
+    qmul as _qmul,  # the one per-sample Hamilton product (numba register_jitable)
+)
 from numba import njit
 
 from . import quat
-from acquire.jitmath import qmul as _qmul  # the one per-sample Hamilton product (numba register_jitable)
 
 
 def relative(q_thigh: np.ndarray, q_shank: np.ndarray) -> np.ndarray:

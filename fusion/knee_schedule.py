@@ -9,8 +9,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-
-from acquire.events import Event
+from gyromag.acquire.events import Event
 
 from . import knee, segment
 

@@ -18,10 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from acquire.errors import UserError
-from acquire.events import INFO, WARN, Event
-from acquire.samples import by_sensor
+from gyromag.acquire.errors import UserError
+from gyromag.acquire.events import INFO, WARN, Event
+from gyromag.acquire.samples import by_sensor
 
 from .knee_offline import OfflineKnee, OfflineKneeSettings, whole_recording_knee
 from .motion_align import MotionAlignment, align_from_motion
@@ -84,7 +83,7 @@ def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, pro
                     safe_calibration=None) -> OfflineResult:
     """The offline job (module docstring). ``safe_calibration(sid, result)``: the calibration pass 2
     applies for pass 1's result (default: calib.result.safe_to_apply with that sensor's field)."""
-    from calib.result import problem, safe_to_apply
+    from gyromag.calib.result import problem, safe_to_apply
 
     from .commands import process_recording
 

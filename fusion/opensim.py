@@ -76,7 +76,7 @@ def _quat_cells(q: np.ndarray):
 
 def write_orientations_sto(f, t_s: np.ndarray, quats: dict[str, np.ndarray]) -> None:
     """OpenSense orientations file: ``quats`` maps an IMU label to (n, 4) sensor-to-ground quaternions."""
-    from acquire.csvfile import write_csv
+    from gyromag.acquire.csvfile import write_csv
 
     head = (f"DataRate={_rate_hz(t_s):.6f}\nDataType=Quaternion\nversion=3\n"
             f"OpenSimVersion={OPENSIM_VERSION}\nendheader\n")
@@ -86,7 +86,7 @@ def write_orientations_sto(f, t_s: np.ndarray, quats: dict[str, np.ndarray]) -> 
 
 def write_knee_mot(f, t_s: np.ndarray, angles_deg: dict[str, np.ndarray], name: str = "knee") -> None:
     """OpenSim motion (Storage version 1) file of angle columns in degrees."""
-    from acquire.csvfile import write_csv
+    from gyromag.acquire.csvfile import write_csv
 
     head = f"{name}\nversion=1\nnRows={len(t_s)}\nnColumns={1 + len(angles_deg)}\ninDegrees=yes\nendheader\n"
     f.write(head.encode("ascii"))

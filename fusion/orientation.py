@@ -56,10 +56,9 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from gyromag.acquire.jitmath import inv3, mm, mv, qexp, qfrom_mat, qmat, qmul
 from numba import njit
 from numba.extending import register_jitable
-
-from acquire.jitmath import inv3, mm, mv, qexp, qfrom_mat, qmat, qmul
 
 D2R = np.pi / 180.0
 

@@ -27,18 +27,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from acquire.events import INFO, WARN, Event
-from acquire.samples import by_sensor
-from calib import apply_calibration
-from calib.latency import LatencyEstimator, LatencySettings
-from calib.production import ProductionCalibrator, saturated
-from calib.settings import CalibratorSettings
+from gyromag.acquire.events import INFO, WARN, Event
+from gyromag.acquire.samples import by_sensor
+from gyromag.calib import apply_calibration
+from gyromag.calib.latency import LatencyEstimator, LatencySettings
+from gyromag.calib.production import ProductionCalibrator, saturated
+from gyromag.calib.settings import CalibratorSettings
 
 from . import clock
 from .knee_schedule import KneeOutput, KneeSchedule
 from .orientation import FLAG_MAG_DISTURBED, OrientationFilter, Settings
-
 
 #: field samples with an axis at or beyond this are saturated (calib.settings documents it)
 _SATURATION_UT = CalibratorSettings().mag_saturation_uT
@@ -146,7 +144,7 @@ class Output:
 
 def _make_calibrator(fs_hz: float, default_lag_samples: int = 0):
     """calib's production calibrator (``make_calibrator("ekf")``)."""
-    from calib import make_calibrator
+    from gyromag.calib import make_calibrator
 
     return make_calibrator("ekf", fs_hz=fs_hz, prior=None, default_lag_samples=default_lag_samples)
 
@@ -387,7 +385,7 @@ class Processor:
             if self.calibration is not None:
                 cal = self.calibration.get(sid)
                 if cal is None:
-                    from acquire.errors import UserError
+                    from gyromag.acquire.errors import UserError
 
                     raise UserError(f"the calibration has no entry for sensor {sid}; "
                                     f"recalibrate or process without --calibration")

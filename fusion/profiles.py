@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from acquire.errors import UserError
+from gyromag.acquire.errors import UserError
 
 from .processor import ProcessorSettings
 

@@ -8,9 +8,7 @@ magnetic north).
 from __future__ import annotations
 
 import numpy as np
-
-from acquire.jitmath import qmul_arrays
-
+from gyromag.acquire.jitmath import qmul_arrays
 
 #: Hamilton product a * b for (..., 4) wxyz arrays (broadcasting); one definition for the
 #: simulator and fusion (acquire/jitmath.py).

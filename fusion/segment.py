@@ -64,7 +64,9 @@ def fit_hinge_axes(gyro1_dps: np.ndarray, gyro2_dps: np.ndarray, j1_init=None, j
     j1_0 = dominant(w1) if j1_init is None else np.asarray(j1_init, float)
     j2_0 = dominant(w2) if j2_init is None else np.asarray(j2_init, float)
     p0 = np.r_[_angles(j1_0), _angles(j2_0)]
-    from scipy.optimize import least_squares  # imported on first use: 0.3 s that live start-up and process need not wait for
+    from scipy.optimize import (
+        least_squares,  # imported on first use: 0.3 s that live start-up and process need not wait for
+    )
 
     sol = least_squares(hinge_residual, p0, jac=hinge_jacobian, args=(w1, w2), method="lm", max_nfev=200)
     j1, j2 = _unit(sol.x[0], sol.x[1]), _unit(sol.x[2], sol.x[3])

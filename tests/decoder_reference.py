@@ -13,15 +13,29 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
-
-from acquire.crc import crc16
-from acquire.decoder import _INFO_FRAME, _SAMPLE_FRAME, PortCounters, SensorCounters, _info_of, _rows
-from acquire.samples import SAMPLE_DTYPE
-from acquire.wire import (
-    DEFAULT_SCALES, INFO_FRAME_BYTES, N_MAX, N_MIN, N_SAMPLE, SAMPLE_FRAME_BYTES, TYPE_INFO, TYPE_SAMPLE,
-    DeviceInfo, Scales,
+from gyromag.acquire.crc import crc16
+from gyromag.acquire.decoder import (
+    _INFO_FRAME,
+    _SAMPLE_FRAME,
+    PortCounters,
+    SensorCounters,
+    _info_of,
+    _rows,
 )
+from gyromag.acquire.samples import SAMPLE_DTYPE
+from gyromag.acquire.wire import (
+    DEFAULT_SCALES,
+    INFO_FRAME_BYTES,
+    N_MAX,
+    N_MIN,
+    N_SAMPLE,
+    SAMPLE_FRAME_BYTES,
+    TYPE_INFO,
+    TYPE_SAMPLE,
+    DeviceInfo,
+    Scales,
+)
+from numpy.lib.stride_tricks import sliding_window_view
 
 
 @dataclass

@@ -1,11 +1,10 @@
 """acquire/csvfile.py: every float64 reads back bit-exact, NaN as an empty cell; bad files are one-line errors."""
 import numpy as np
 import pytest
+from gyromag.acquire.csvfile import read_csv, write_csv
+from gyromag.acquire.errors import UserError
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from acquire.csvfile import read_csv, write_csv
-from acquire.errors import UserError
 
 
 def _round_trip(tmp_path, cols, names, ints=()):

@@ -6,14 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from acquire.commands import read_samples_csv, write_samples_csv
-from acquire.decoder import FrameDecoder
-from acquire.errors import UserError
-from acquire.importers import detect_kind, load
-from acquire.samples import CSV_COLUMNS
-from acquire.sessionlog import SessionLogWriter
-from acquire.wire import DeviceInfo, Scales, encode_info, encode_samples
+from gyromag.acquire.commands import read_samples_csv, write_samples_csv
+from gyromag.acquire.decoder import FrameDecoder
+from gyromag.acquire.errors import UserError
+from gyromag.acquire.importers import detect_kind, load
+from gyromag.acquire.samples import CSV_COLUMNS
+from gyromag.acquire.sessionlog import SessionLogWriter
+from gyromag.acquire.wire import DeviceInfo, Scales, encode_info, encode_samples
 
 GYROMAG = str(Path(sys.executable).with_name("gyromag"))  # the running environment's console script
 BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad" / "02_undisturbed_slow_rotation_B.bin"  # ../shared beside the repo
@@ -171,7 +170,7 @@ def test_unimportable_files_are_one_line_errors(tmp_path):
 
 
 def test_export_csv_round_trips_exactly(tmp_path):
-    from acquire.decoder import decode_bytes
+    from gyromag.acquire.decoder import decode_bytes
 
     s, _ = decode_bytes(_stream(400))
     s["host_time_s"][::2] = np.arange(200) * 0.1 + 1 / 3
@@ -220,9 +219,9 @@ def test_vendor_csv_toml_column_map_and_zero_as_missing(tmp_path):
 def test_lost_duplicate_and_reordered_frames_are_reported(command, tmp_path, capsys):
     """A .bin with 5 frames of sensor 2 lost, one frame of sensor 1 sent twice and two swapped:
     export, process and replay say so, as live's status line does; a swap is no loss."""
-    from acquire.sim import scenarios
-    from acquire.wire import encode_samples
-    from viz.cli import main
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.wire import encode_samples
+    from gyromag.viz.cli import main
 
     s = scenarios.generate("walk", seed=0, duration_s=12.0).samples
     fr = encode_samples(s["sensor_id"], s["seq"], s["device_time_us"], s["acc_g"], s["gyro_dps"], s["mag_uT"])
@@ -248,8 +247,8 @@ def test_two_devices_with_one_sensor_id_on_one_port_are_reported(seq_b, tmp_path
     """Two devices that both say they are sensor 1, interleaved on one port: with seqs in step
     (the second's frames look like duplicates but carry other times) or far apart (every frame
     jumps back and forth), export says two devices report that id."""
-    from acquire.wire import encode_samples
-    from viz.cli import main
+    from gyromag.acquire.wire import encode_samples
+    from gyromag.viz.cli import main
 
     n = 500
     seq = np.arange(n)

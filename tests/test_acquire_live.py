@@ -12,13 +12,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import serial
-
-from acquire.commands import read_samples_csv
-from acquire.decoder import FrameDecoder
-from acquire.reader import DecodingProtocol, PortError, ReaderSettings, ReaderThread, describe_open_error, open_port
-from acquire.ring import SensorRings
-from acquire.sessionlog import SessionLogWriter, read_session_log
-from acquire.wire import DeviceInfo, encode_info, encode_samples, quantise
+from gyromag.acquire.commands import read_samples_csv
+from gyromag.acquire.decoder import FrameDecoder
+from gyromag.acquire.reader import (
+    DecodingProtocol,
+    PortError,
+    ReaderSettings,
+    ReaderThread,
+    describe_open_error,
+    open_port,
+)
+from gyromag.acquire.ring import SensorRings
+from gyromag.acquire.sessionlog import SessionLogWriter, read_session_log
+from gyromag.acquire.wire import DeviceInfo, encode_info, encode_samples, quantise
 
 GYROMAG = str(Path(sys.executable).with_name("gyromag"))  # the running environment's console script
 
@@ -222,7 +228,7 @@ def _log_bytes(out, port=0):
 def _export(log, csv):
     """`gyromag export` through the CLI entry point, in-process (the console script is exercised by
     test_cli_errors_are_one_line_exit_2 and test_acquire_importers; a subprocess costs ~1 s of imports)."""
-    from viz.cli import main
+    from gyromag.viz.cli import main
 
     return main(["export", str(log), "--out", str(csv)])
 
@@ -332,7 +338,7 @@ class _Result:
 
 def test_more_cli_errors_in_process(tmp_path, capsys):
     """Same entry point (viz.cli.main) in-process, to keep the suite fast."""
-    from viz.cli import main
+    from gyromag.viz.cli import main
 
     def run(*args):
         try:
@@ -460,8 +466,8 @@ def test_record_wait_for_a_port_that_appears_later(tmp_path):
 
 def test_simulate_record_export_against_the_truth(tmp_path):
     """helper SIM's synthetic device (pty + symlink, real-time pacing at 4x) -> gyromag record -> export."""
-    from acquire.sim import scenarios
-    from acquire.sim.device import DeviceSettings, SyntheticDevice
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.sim.device import DeviceSettings, SyntheticDevice
 
     sim = scenarios.generate("walk", seed=1, duration_s=6.0)
     dev = SyntheticDevice(sim, settings=DeviceSettings(speed=4.0, link_dir=str(tmp_path), linger_s=1.0))
@@ -518,7 +524,7 @@ def test_reader_thread_as_a_context_manager_starts_and_stops(tmp_path):
 
 def _attempt_times(settings, until_s):
     """Reopen attempt times after a loss at 0 s under the reader's backoff (its own next_backoff)."""
-    from acquire.reader import next_backoff
+    from gyromag.acquire.reader import next_backoff
 
     t, delay, out = 0.0, settings.backoff_initial_s, [0.0]
     while t < until_s:

@@ -3,9 +3,8 @@ import threading
 import time
 
 import numpy as np
-
-from acquire.ring import RingBuffer, SensorRings
-from acquire.samples import SAMPLE_DTYPE, empty
+from gyromag.acquire.ring import RingBuffer, SensorRings
+from gyromag.acquire.samples import SAMPLE_DTYPE, empty
 
 
 def _rows(start, n, sid=1):

@@ -3,9 +3,13 @@ import threading
 import time
 
 import pytest
-
-from acquire.errors import UserError
-from acquire.sessionlog import MAGIC, SessionLogWriter, parse_session_log, read_session_log
+from gyromag.acquire.errors import UserError
+from gyromag.acquire.sessionlog import (
+    MAGIC,
+    SessionLogWriter,
+    parse_session_log,
+    read_session_log,
+)
 
 
 def _small_log(path):

@@ -22,16 +22,16 @@ def _bench():
 
 @pytest.fixture(scope="module")
 def trials():
-    from acquire.importers import load
+    from gyromag.acquire.importers import load
 
     return {n: (load(os.path.join(DIR, n + ".bin")).samples, np.load(os.path.join(DIR, n + "_truth.npz")))
             for n in _bench().TRIALS}
 
 
 def test_calibrate_never_harms_and_calibrates_the_attached_magnet(trials):
-    from calib import apply_calibration
-    from calib.commands import calibrate_sensor
-    from calib.result import safe_to_apply
+    from gyromag.calib import apply_calibration
+    from gyromag.calib.commands import calibrate_sensor
+    from gyromag.calib.result import safe_to_apply
 
     b = _bench()
     for name, (s, tr) in trials.items():
@@ -50,7 +50,7 @@ def test_calibrate_never_harms_and_calibrates_the_attached_magnet(trials):
 
 
 def test_magnetometer_lag_is_learnt_where_the_motion_shows_it(trials):
-    from calib.latency import LatencyEstimator
+    from gyromag.calib.latency import LatencyEstimator
 
     for name, (s, _) in trials.items():
         e = LatencyEstimator()
@@ -62,7 +62,7 @@ def test_magnetometer_lag_is_learnt_where_the_motion_shows_it(trials):
 
 
 def test_orientation_with_defaults_beats_vqf_and_holds_every_category(trials):
-    from fusion.commands import process_recording
+    from gyromag.fusion.commands import process_recording
 
     b = _bench()
     ours, vqf = {}, {}
@@ -79,8 +79,8 @@ def test_orientation_with_defaults_beats_vqf_and_holds_every_category(trials):
 def test_strong_hard_and_soft_iron_on_real_motion_is_calibrated(trials):
     """Trial 02's real motion with a strong magnet added (hard iron of 150-640 uT, up to 30 % soft
     iron): the calibrator converges from arbitrary constants and the field is right again."""
-    from calib import apply_calibration
-    from calib.commands import calibrate_sensor
+    from gyromag.calib import apply_calibration
+    from gyromag.calib.commands import calibrate_sensor
 
     b = _bench()
     s, tr = trials["02_undisturbed_slow_rotation_B"]

@@ -6,11 +6,10 @@ import subprocess
 import sys
 
 import numpy as np
+from gyromag.acquire.wire import encode_samples
+from gyromag.calib import jigsim, load_calibration
 
-from acquire.wire import encode_samples
-from calib import jigsim, load_calibration
-
-CLI = [sys.executable, "-c", "import sys; from viz.cli import main; sys.exit(main())"]
+CLI = [sys.executable, "-c", "import sys; from gyromag.viz.cli import main; sys.exit(main())"]
 
 
 def _bin(tmp_path, sim, sid=1):
@@ -76,7 +75,7 @@ def test_unconverged_calibration_file_is_safe_to_apply(tmp_path):
     estimate only as a diagnostic), and `process --calibration` says so in one line and uses the raw field."""
     from types import SimpleNamespace
 
-    from calib import apply_calibration
+    from gyromag.calib import apply_calibration
 
     rng = np.random.default_rng(3)
     n = 3000

@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from calib import exp1
+from gyromag.calib import exp1
 
 
 def test_exp1_quick(tmp_path):
@@ -28,9 +28,9 @@ def test_exp1_quick(tmp_path):
 
 
 def test_production_on_sim_floor28_with_2dps_bias_and_1khz():
-    from calib import batch_fit
-    from calib.evaluate import scores
-    from calib.production import ProductionCalibrator
+    from gyromag.calib import batch_fit
+    from gyromag.calib.evaluate import scores
+    from gyromag.calib.production import ProductionCalibrator
 
     for ov in (dict(gyro_bias_dps=(2.0, -2.0, 2.0)), dict(fs_hz=1000.0)):
         d = exp1.jig_data("jig-floor28", **ov)
@@ -46,11 +46,10 @@ def test_production_on_sim_floor28_with_2dps_bias_and_1khz():
 
 def test_production_converges_walking_indoors_on_sim():
     import numpy as np
-
-    from acquire.samples import by_sensor
-    from acquire.sim import scenarios
-    from calib.evaluate import scores
-    from calib.production import ProductionCalibrator
+    from gyromag.acquire.samples import by_sensor
+    from gyromag.acquire.sim import scenarios
+    from gyromag.calib.evaluate import scores
+    from gyromag.calib.production import ProductionCalibrator
 
     sim = scenarios.generate("walk-floor28", seed=0)
     for sid, rows in by_sensor(sim.samples).items():

@@ -7,13 +7,12 @@ import json
 
 import numpy as np
 import pytest
-
-from acquire.errors import UserError
-from acquire.sim import scenarios
-from acquire.sim.stream import build_stream, write_session_log
-from calib import batch_fit, load_calibration, save_calibration
-from calib.result import from_diag, safe_to_apply
-from viz.cli import main
+from gyromag.acquire.errors import UserError
+from gyromag.acquire.sim import scenarios
+from gyromag.acquire.sim.stream import build_stream, write_session_log
+from gyromag.calib import batch_fit, load_calibration, save_calibration
+from gyromag.calib.result import from_diag, safe_to_apply
+from gyromag.viz.cli import main
 
 
 def _good_entry() -> dict:

@@ -3,11 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from acquire.samples import by_sensor
-from acquire.sim import scenarios
-from calib import jigsim
-from calib.latency import LatencyEstimator
+from gyromag.acquire.samples import by_sensor
+from gyromag.acquire.sim import scenarios
+from gyromag.calib import jigsim
+from gyromag.calib.latency import LatencyEstimator
 
 
 @pytest.fixture(scope="module")

@@ -3,10 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from acquire.errors import UserError
-from calib import batch_fit, jigsim, make_calibrator
-from calib.seed_ekf import SeedEKF
+from gyromag.acquire.errors import UserError
+from gyromag.calib import batch_fit, jigsim, make_calibrator
+from gyromag.calib.seed_ekf import SeedEKF
 
 
 @pytest.fixture(scope="module")

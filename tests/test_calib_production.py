@@ -8,12 +8,16 @@ import sys
 
 import numpy as np
 import pytest
+from gyromag.calib import (
+    apply_calibration,
+    jigsim,
+    load_calibration,
+    make_calibrator,
+    save_calibration,
+)
+from gyromag.calib.evaluate import direction_error_deg, rms
+from gyromag.calib.storage import json_output
 from scipy.spatial.transform import Rotation
-
-from calib import apply_calibration, load_calibration, make_calibrator, save_calibration
-from calib import jigsim
-from calib.evaluate import direction_error_deg, rms
-from calib.storage import json_output
 
 
 def _run(sim, **kw):
@@ -120,7 +124,7 @@ def test_one_axis_only_reason():
 
 
 def test_full_model_option(jig):
-    from calib import CalibratorSettings
+    from gyromag.calib import CalibratorSettings
 
     sim = jigsim.simulate(jigsim.jig_rotations(100.0), 100.0, soft_offdiag=0.08)
     cal = make_calibrator("ekf", 100.0, settings=CalibratorSettings(model="full"))
@@ -149,8 +153,8 @@ def test_json_round_trip(tmp_path, jig):
 
 _REF = r"""
 import sys, numpy as np
-from calib import jigsim
-from calib.production import ProductionCalibrator
+from gyromag.calib import jigsim
+from gyromag.calib.production import ProductionCalibrator
 sim = jigsim.jig_site("jig-park", seed=3)
 n = int(sys.argv[1])
 c = ProductionCalibrator(sim.fs_hz, matrix_form=sys.argv[2] == "1")
@@ -172,7 +176,7 @@ def test_numba_matches_pure_numpy_reference(tmp_path):
 def test_saturating_magnet_is_detected_reported_and_not_used(jig):
     """A magnet held against the sensor drives the field to full scale: those samples are counted,
     reported, and left out, so the calibration is the same as without them."""
-    from fusion.processor import Processor
+    from gyromag.fusion.processor import Processor
 
     M = jig.mag_uT.copy()
     M[2000:2100] = np.clip(M[2000:2100] * 200, -4915, 4915)
@@ -184,7 +188,7 @@ def test_saturating_magnet_is_detected_reported_and_not_used(jig):
     assert res.extra["saturated_samples"] == 100 and "full scale" in res.extra["warning"]
     assert res.converged and _final_dir_err(res, jig) < 1.5 and np.allclose(res.gain, clean.gain, rtol=0.02)
     n = len(jig.t_s)
-    from acquire.samples import SAMPLE_DTYPE
+    from gyromag.acquire.samples import SAMPLE_DTYPE
 
     s = np.zeros(n, SAMPLE_DTYPE)
     s["sensor_id"], s["device_time_s"], s["gyro_dps"], s["mag_uT"] = 4, jig.t_s, jig.gyro_dps, M

@@ -4,8 +4,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
-
-CLI = [sys.executable, "-c", "import sys; from viz.cli import main; sys.exit(main())"]
+CLI = [sys.executable, "-c", "import sys; from gyromag.viz.cli import main; sys.exit(main())"]
 
 
 def _run(*args, timeout=240):
@@ -13,7 +12,7 @@ def _run(*args, timeout=240):
 
 
 def test_sample_rate_is_rate_in_simulate_and_live_and_fs_still_parses():
-    from viz.cli import build_parser
+    from gyromag.viz.cli import build_parser
 
     p = build_parser()
     assert p.parse_args(["simulate", "walk", "--rate", "200"]).rate == 200
@@ -34,9 +33,9 @@ def test_rate_errors_name_the_option_in_one_line(tmp_path):
 def test_own_samples_csv_is_an_input_of_every_command(tmp_path):
     """export's samples.csv goes back into export, calibrate, process and replay, with the same
     results as the recording it came from."""
-    from acquire.importers import detect_kind
-    from acquire.sim import scenarios
-    from acquire.wire import encode_samples
+    from gyromag.acquire.importers import detect_kind
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.wire import encode_samples
 
     s = scenarios.generate("walk-park", seed=0, duration_s=20.0).samples
     walk = tmp_path / "walk.bin"
@@ -60,7 +59,7 @@ def test_own_samples_csv_is_an_input_of_every_command(tmp_path):
 
 
 def test_a_damaged_samples_csv_is_one_line(tmp_path):
-    from acquire.samples import CSV_COLUMNS
+    from gyromag.acquire.samples import CSV_COLUMNS
 
     p = tmp_path / "bad.csv"
     p.write_text(",".join(CSV_COLUMNS) + "\n1,0,0.0,,1,2,3,4,5,6,7,8,oops\n")

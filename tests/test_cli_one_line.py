@@ -9,10 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from acquire.errors import UserError
-from viz.boundary import run_handler
-from viz.cli import main
+from gyromag.acquire.errors import UserError
+from gyromag.viz.boundary import run_handler
+from gyromag.viz.cli import main
 
 GYROMAG = str(Path(sys.executable).with_name("gyromag"))
 

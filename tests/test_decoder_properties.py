@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from decoder_reference import (
+    decode_bytes_reference,  # tests/decoder_reference.py: the vectorised oracle
+)
+from gyromag.acquire.crc import crc16
+from gyromag.acquire.decoder import FrameDecoder, decode_bytes
+from gyromag.acquire.wire import DeviceInfo, Scales, encode_info, encode_samples
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from acquire.crc import crc16
-from acquire.decoder import FrameDecoder, decode_bytes
-from decoder_reference import decode_bytes_reference  # tests/decoder_reference.py: the vectorised oracle
-from acquire.wire import DeviceInfo, Scales, encode_info, encode_samples
 
 SPEC_SAMPLE = bytes.fromhex("aa551a01012a0040420f00000000000008a4000000aeffc800e4ffee00522e")
 SPEC_INFO = bytes.fromhex("aa 55 14 02 01 00 00 00 00 00 00 64 00 00 08 a4 00 96 00 01 04 02 00 ca fa")
@@ -196,7 +197,7 @@ def test_truncated_tail_is_kept_until_finish():
 @given(rows=st.lists(st.binary(min_size=1, max_size=70), min_size=1, max_size=20))
 def test_compiled_crc_matches_binascii(rows):
     """The stdlib's binascii.crc_hqx(data, 0xFFFF) is the oracle of both compiled forms."""
-    from acquire.crc import TABLE8_U16, TABLE16_U16, crc16_one, crc16_rows
+    from gyromag.acquire.crc import TABLE8_U16, TABLE16_U16, crc16_one, crc16_rows
 
     want = [crc16(r) for r in rows]
     buf = np.frombuffer(b"".join(rows), dtype=np.uint8)

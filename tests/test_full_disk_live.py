@@ -12,9 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from acquire.importers import load
-from acquire.sessionlog import read_session_log
+from gyromag.acquire.importers import load
+from gyromag.acquire.sessionlog import read_session_log
 
 GYROMAG = str(Path(sys.executable).with_name("gyromag"))
 
@@ -54,8 +53,8 @@ def test_live_record_onto_a_disk_that_fills(tmp_path, tiny_disk):
 
 
 def test_record_summary_counts_only_the_saved_samples(tmp_path, tiny_disk):
-    from acquire.sim import scenarios
-    from acquire.sim.device import DeviceSettings, SyntheticDevice
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.sim.device import DeviceSettings, SyntheticDevice
 
     sim = scenarios.generate("walk", seed=2, fs_hz=1000, duration_s=20.0)
     log = tiny_disk / "s.log"

@@ -2,8 +2,7 @@
 times that are only ever late (exponential latency, occasional long stalls)."""
 import numpy as np
 import pytest
-
-from fusion import clock
+from gyromag.fusion import clock
 
 
 def test_recovers_offset_and_drift():
@@ -54,8 +53,8 @@ def test_window_minima_one_window_shortcut_matches_the_sort(seed):
 
 
 def test_host_timeline_fills_only_missing_host_times():
-    from fusion.clock import host_timeline_s, recording_timeline_s
-    from acquire.samples import SAMPLE_DTYPE
+    from gyromag.acquire.samples import SAMPLE_DTYPE
+    from gyromag.fusion.clock import host_timeline_s, recording_timeline_s
 
     dev = np.array([10.0, 10.01, 10.02, 10.03])
     host = np.array([np.nan, 5.2, np.nan, 5.4])

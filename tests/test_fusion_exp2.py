@@ -1,7 +1,7 @@
 """`gyromag reproduce exp2 --quick`: the table reproduces and shows what experiment 2 is about."""
 from __future__ import annotations
 
-from viz.cli import main
+from gyromag.viz.cli import main
 
 
 def test_exp2_shows_the_calibration_in_the_seeds_pipeline_and_not_in_ours(tmp_path, capsys):

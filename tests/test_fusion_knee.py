@@ -2,11 +2,10 @@
 batch-split invariance. Quaternions are scalar-first (w, x, y, z)."""
 import numpy as np
 import pytest
-
-from acquire.sim import scenarios
-from calib.result import from_matrix
-from fusion import quat, segment
-from fusion.processor import Processor
+from gyromag.acquire.sim import scenarios
+from gyromag.calib.result import from_matrix
+from gyromag.fusion import quat, segment
+from gyromag.fusion.processor import Processor
 
 
 def _walk(duration_s=60.0, **ov):
@@ -89,8 +88,8 @@ def test_processor_output_independent_of_batch_split_and_threads():
 
 
 def test_magnetometer_latency_profile_is_batch_independent_and_delays_the_calibrator_gyro():
-    from acquire.errors import UserError
-    from fusion.profiles import settings_for
+    from gyromag.acquire.errors import UserError
+    from gyromag.fusion.profiles import settings_for
 
     ps = settings_for("myon-aktos-t")
     assert ps.mag_latency_s > 0
@@ -119,7 +118,7 @@ def test_magnetometer_latency_profile_is_batch_independent_and_delays_the_calibr
 
 
 def test_pair_window_keeps_every_stride_th_pair_whatever_the_batches():
-    from fusion.knee_schedule import _PairWindow
+    from gyromag.fusion.knee_schedule import _PairWindow
 
     rng = np.random.default_rng(5)
     rows = rng.normal(size=(5000, 14))
@@ -146,7 +145,7 @@ def test_pair_window_keeps_every_stride_th_pair_whatever_the_batches():
 def test_compiled_knee_series_matches_the_numpy_composition(seed):
     """knee.interp_compiled + flexion_compiled = quat.interp + relative_pair + flexion_deg, on
     random orientations, shank times around and beyond the thigh's, and rows without an axis."""
-    from fusion import knee
+    from gyromag.fusion import knee
 
     rng = np.random.default_rng(seed)
     m, n = int(rng.integers(1, 40)), int(rng.integers(1, 60))

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from acquire.sim import scenarios
-from fusion.commands import process_recording
-from fusion.exp2 import _with_host_times
+from gyromag.acquire.sim import scenarios
+from gyromag.fusion.commands import process_recording
+from gyromag.fusion.exp2 import _with_host_times
 
 
 @pytest.mark.parametrize("name,seed", [("walk-park", 1), ("walk-basement", 2), ("walk3d-park", 0), ("walk3d-basement", 1)])
@@ -47,7 +46,7 @@ def test_no_knee_without_the_shank(fault, tmp_path, capsys):
     """Where the shank's data stops, pauses 3 s or its clock sticks, neither the live knee nor
     process's knee.csv has a value, and an event says so. (Times in the shank's clock, which runs
     0.37 s ahead of the thigh's: its 20 s is the thigh's 19.63 s.)"""
-    from viz.cli import main
+    from gyromag.viz.cli import main
 
     sim = scenarios.generate("walk-park", seed=1, duration_s=30.0)
     s = _with_host_times(sim)
@@ -77,8 +76,8 @@ def test_no_knee_without_the_shank(fault, tmp_path, capsys):
 
 def _as_log(tmp_path, s):
     """The sample table as a session log with its host times: one chunk of frames per sample."""
-    from acquire.sessionlog import SessionLogWriter
-    from acquire.wire import encode_samples
+    from gyromag.acquire.sessionlog import SessionLogWriter
+    from gyromag.acquire.wire import encode_samples
 
     path = tmp_path / "x.log"
     w = SessionLogWriter(str(path), ["sim://walk"], t0_monotonic_s=0.0)

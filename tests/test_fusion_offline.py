@@ -7,13 +7,12 @@ import csv
 
 import numpy as np
 import pytest
-
-from acquire.samples import by_sensor
-from acquire.sim import scenarios
-from acquire.sim.stream import build_stream, write_session_log
-from acquire.wire import encode_samples
-from fusion.motion_align import align_from_motion
-from viz.cli import main
+from gyromag.acquire.samples import by_sensor
+from gyromag.acquire.sim import scenarios
+from gyromag.acquire.sim.stream import build_stream, write_session_log
+from gyromag.acquire.wire import encode_samples
+from gyromag.fusion.motion_align import align_from_motion
+from gyromag.viz.cli import main
 
 
 def _knee_csv(path):

@@ -5,12 +5,11 @@ import csv
 
 import numpy as np
 import pytest
-
-from acquire.sim import scenarios
-from acquire.wire import encode_samples
-from fusion import quat
-from fusion.opensim import Q_GROUND_ENU, to_ground
-from viz.cli import main
+from gyromag.acquire.sim import scenarios
+from gyromag.acquire.wire import encode_samples
+from gyromag.fusion import quat
+from gyromag.fusion.opensim import Q_GROUND_ENU, to_ground
+from gyromag.viz.cli import main
 
 
 def parse_opensim(path):

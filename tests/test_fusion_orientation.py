@@ -5,9 +5,8 @@ import os
 
 import numpy as np
 import pytest
-
-from fusion import orientation as o
-from fusion import quat
+from gyromag.fusion import orientation as o
+from gyromag.fusion import quat
 
 FS = 100.0
 
@@ -104,7 +103,7 @@ def test_broad_tilt_with_inertial_acc_lowpass(trial):
     path = os.path.join(BROAD_DIR, trial)
     if not os.path.exists(path + ".bin"):
         pytest.skip("BROAD sample trials not available")
-    from acquire.importers import load
+    from gyromag.acquire.importers import load
 
     s = load(path + ".bin").samples
     tr = np.load(path + "_truth.npz")

@@ -3,10 +3,9 @@ import csv
 
 import numpy as np
 import pytest
-
-from acquire.sim import scenarios
-from acquire.wire import encode_samples
-from viz.cli import main
+from gyromag.acquire.sim import scenarios
+from gyromag.acquire.wire import encode_samples
+from gyromag.viz.cli import main
 
 
 @pytest.fixture(scope="module")

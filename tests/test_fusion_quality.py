@@ -2,12 +2,11 @@
 import csv
 
 import numpy as np
-
-from acquire.sim import scenarios
-from acquire.wire import encode_samples
-from fusion.orientation import FLAG_ACC, FLAG_MAG, FLAG_MAG_DISTURBED
-from fusion.quality import orientation_quality
-from viz.cli import main
+from gyromag.acquire.sim import scenarios
+from gyromag.acquire.wire import encode_samples
+from gyromag.fusion.orientation import FLAG_ACC, FLAG_MAG, FLAG_MAG_DISTURBED
+from gyromag.fusion.quality import orientation_quality
+from gyromag.viz.cli import main
 
 
 def test_settled_after_settle_s_of_accepted_field_and_again_after_a_long_rejection():

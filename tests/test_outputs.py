@@ -12,12 +12,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from acquire.outputs import PARTIAL_SUFFIX, OutputSet, atomic_open
-from acquire.sim import scenarios
-from acquire.sim.stream import build_stream, write_session_log
-from acquire.wire import encode_samples
-from viz.cli import main
+from gyromag.acquire.outputs import PARTIAL_SUFFIX, OutputSet, atomic_open
+from gyromag.acquire.sim import scenarios
+from gyromag.acquire.sim.stream import build_stream, write_session_log
+from gyromag.acquire.wire import encode_samples
+from gyromag.viz.cli import main
 
 GYROMAG = str(Path(sys.executable).with_name("gyromag"))
 
@@ -121,9 +120,9 @@ def test_every_command_refuses_an_existing_output_without_overwrite(inputs, tmp_
 
 
 def test_overwrite_replaces_the_output(inputs, tmp_path, capsys):
-    from acquire.commands import read_samples_csv
-    from calib import load_calibration
-    from viz.readback import read_rrd
+    from gyromag.acquire.commands import read_samples_csv
+    from gyromag.calib import load_calibration
+    from gyromag.viz.readback import read_rrd
 
     log = str(inputs["log"])
     out = tmp_path / "o"

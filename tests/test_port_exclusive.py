@@ -10,9 +10,8 @@ import tty
 from pathlib import Path
 
 import pytest
-
-from acquire.reader import PortError, open_port
-from acquire.sessionlog import read_session_log
+from gyromag.acquire.reader import PortError, open_port
+from gyromag.acquire.sessionlog import read_session_log
 
 GYROMAG = str(Path(sys.executable).with_name("gyromag"))
 

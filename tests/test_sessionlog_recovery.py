@@ -6,11 +6,19 @@ from __future__ import annotations
 import json
 import struct
 
+from gyromag.acquire.sessionlog import (
+    _REC,
+    DATA,
+    END,
+    EVENT,
+    HEADER,
+    MAGIC,
+    MAX_PAYLOAD,
+    encode_record,
+    parse_session_log,
+)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from acquire.sessionlog import (DATA, END, EVENT, HEADER, MAGIC, MAX_PAYLOAD, _REC, encode_record,
-                                parse_session_log)
 
 
 def _records(n_data: int, seed: int = 0) -> list[tuple[int, int, float, bytes]]:
@@ -192,10 +200,10 @@ def _is_subsequence(sub, seq) -> bool:
 
 
 def test_export_of_a_log_with_a_length_past_the_end_keeps_the_samples_after_it(tmp_path, capsys):
-    from acquire.commands import read_samples_csv
-    from acquire.sim import scenarios
-    from acquire.sim.stream import build_stream, write_session_log
-    from viz.cli import main
+    from gyromag.acquire.commands import read_samples_csv
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.sim.stream import build_stream, write_session_log
+    from gyromag.viz.cli import main
 
     log = tmp_path / "s.log"
     write_session_log(build_stream(scenarios.generate("walk", seed=0, fs_hz=100, duration_s=10.0)), log)

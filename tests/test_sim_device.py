@@ -10,14 +10,13 @@ import time
 import numpy as np
 import pytest
 import serial
-
-from acquire.decoder import FrameDecoder, decode_bytes
-from acquire.errors import UserError
-from acquire.wire import DEFAULT_SCALES, quantise
-from acquire.sim import cli, scenarios
-from acquire.sim.device import DeviceSettings, SyntheticDevice
-from acquire.sim.faults import parse_faults
-from acquire.sim.stream import build_stream
+from gyromag.acquire.decoder import FrameDecoder, decode_bytes
+from gyromag.acquire.errors import UserError
+from gyromag.acquire.sim import cli, scenarios
+from gyromag.acquire.sim.device import DeviceSettings, SyntheticDevice
+from gyromag.acquire.sim.faults import parse_faults
+from gyromag.acquire.sim.stream import build_stream
+from gyromag.acquire.wire import DEFAULT_SCALES, quantise
 
 SC = DEFAULT_SCALES
 
@@ -151,7 +150,7 @@ def test_cli_errors_are_one_line(argv, msg):
 
 
 def test_cli_prints_the_port_and_streams(tmp_path):
-    code = ("import argparse, sys; from acquire.sim import cli; p = argparse.ArgumentParser(); "
+    code = ("import argparse, sys; from gyromag.acquire.sim import cli; p = argparse.ArgumentParser(); "
             "cli.register(p.add_subparsers()); a = p.parse_args(sys.argv[1:]); sys.exit(a.func(a))")
     proc = subprocess.Popen([sys.executable, "-c", code, "simulate", "static", "--duration", "2", "--speed", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -3,13 +3,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from acquire.decoder import FrameDecoder, decode_bytes
-from acquire.errors import UserError
-from acquire.wire import DEFAULT_SCALES, DeviceInfo, quantise
-from acquire.sim import scenarios
-from acquire.sim.faults import FaultSpec, apply_faults, parse_faults
-from acquire.sim.stream import build_stream, emission_times
+from gyromag.acquire.decoder import FrameDecoder, decode_bytes
+from gyromag.acquire.errors import UserError
+from gyromag.acquire.sim import scenarios
+from gyromag.acquire.sim.faults import FaultSpec, apply_faults, parse_faults
+from gyromag.acquire.sim.stream import build_stream, emission_times
+from gyromag.acquire.wire import DEFAULT_SCALES, DeviceInfo, quantise
 
 SC = DEFAULT_SCALES
 

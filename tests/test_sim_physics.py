@@ -3,11 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from acquire.errors import UserError
-from acquire.samples import SAMPLE_DTYPE, by_sensor
-from acquire.sim import scenarios, trajectory
-from acquire.sim.rotations import axis_angle, qconj, qmul, qrot, qrot_inv
+from gyromag.acquire.errors import UserError
+from gyromag.acquire.samples import SAMPLE_DTYPE, by_sensor
+from gyromag.acquire.sim import scenarios, trajectory
+from gyromag.acquire.sim.rotations import axis_angle, qconj, qmul, qrot, qrot_inv
 
 
 def _integrate(q0, gyro_dps, t_s):

@@ -2,11 +2,10 @@
 from __future__ import annotations
 
 import numpy as np
-
-from acquire.samples import by_sensor
-from acquire.sim import scenarios
-from acquire.sim.rotations import qconj, qmul, qrot_inv
-from acquire.sim.session import SessionSettings, SessionTrajectory
+from gyromag.acquire.samples import by_sensor
+from gyromag.acquire.sim import scenarios
+from gyromag.acquire.sim.rotations import qconj, qmul, qrot_inv
+from gyromag.acquire.sim.session import SessionSettings, SessionTrajectory
 
 
 def test_phases_follow_the_seed_session():

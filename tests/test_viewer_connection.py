@@ -12,8 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-
-from acquire.sessionlog import read_session_log
+from gyromag.acquire.sessionlog import read_session_log
 
 GYROMAG = str(Path(sys.executable).with_name("gyromag"))
 
@@ -49,7 +48,7 @@ def _wait(cond, timeout_s: float, what: str) -> None:
 
 
 def _log_samples(path) -> int:
-    from acquire.importers import load
+    from gyromag.acquire.importers import load
 
     return int(load(str(path)).samples.shape[0])
 

@@ -9,14 +9,13 @@ import sys
 
 import numpy as np
 import pytest
-
-from acquire.samples import by_sensor
-from acquire.sim import scenarios
-from viz import entities as E
-from viz.commands import DEMO_SCENARIO, _make_processor, run_live, run_replay
-from viz.phases import PhaseFollower
-from viz.readback import read_rrd
-from viz.recording import SinkChoice
+from gyromag.acquire.samples import by_sensor
+from gyromag.acquire.sim import scenarios
+from gyromag.viz import entities as E
+from gyromag.viz.commands import DEMO_SCENARIO, _make_processor, run_live, run_replay
+from gyromag.viz.phases import PhaseFollower
+from gyromag.viz.readback import read_rrd
+from gyromag.viz.recording import SinkChoice
 
 
 @pytest.fixture(scope="module")
@@ -99,6 +98,6 @@ def test_phases_and_knee_do_not_depend_on_the_batching():
 
 
 def test_demo_help_says_60_s_and_the_phases():
-    r = subprocess.run([sys.executable, "-m", "viz.cli", "demo", "--help"], capture_output=True, text=True, timeout=60,
+    r = subprocess.run([sys.executable, "-m", "gyromag.viz.cli", "demo", "--help"], capture_output=True, text=True, timeout=60,
                        env={**os.environ, "COLUMNS": "200"})
     assert r.returncode == 0 and "default 60" in r.stdout and "XY, YZ and ZX planes" in r.stdout

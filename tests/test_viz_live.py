@@ -2,20 +2,19 @@
 from __future__ import annotations
 
 import io
-import time
 import os
 import subprocess
 import sys
 import threading
+import time
 import warnings
 
 import numpy as np
 import pytest
-
-from viz import entities as E
-from viz.commands import run_live
-from viz.readback import read_rrd
-from viz.recording import SinkChoice
+from gyromag.viz import entities as E
+from gyromag.viz.commands import run_live
+from gyromag.viz.readback import read_rrd
+from gyromag.viz.recording import SinkChoice
 
 RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
 
@@ -125,7 +124,7 @@ def test_stream_health_and_events(live):
 
 
 def test_session_log_holds_every_processed_sample_and_threads_end(live):
-    from acquire.importers import load
+    from gyromag.acquire.importers import load
 
     rec = load(live["log"])
     assert rec.meta.complete  # END record: the log was closed cleanly
@@ -138,8 +137,7 @@ def test_session_log_holds_every_processed_sample_and_threads_end(live):
 def test_a_streamed_file_gets_its_footer_at_the_end(tmp_path):
     """Live files are written without rerun's footer (flat memory) and finalised at close."""
     import rerun as rr
-
-    from viz.recording import close_recording, finalize_rrd, open_recording
+    from gyromag.viz.recording import close_recording, finalize_rrd, open_recording
 
     path = str(tmp_path / "s.rrd")
     rec = open_recording(SinkChoice("save", path), None, stream_file=True)
@@ -159,7 +157,7 @@ def test_one_sensor_id_on_two_ports_is_never_merged(tmp_path):
     are not mixed in; an event says so, and the session log keeps both ports' bytes."""
     import threading
 
-    from acquire.sessionlog import read_session_log
+    from gyromag.acquire.sessionlog import read_session_log
     from test_acquire_live import Pty, _frames
 
     a, b = Pty(), Pty()
@@ -196,10 +194,10 @@ def test_sensor_ids_other_than_1_and_2_on_two_ports(tmp_path):
     views appear when they do, and the knee comes from --thigh 9 --shank 5."""
     import threading
 
-    from acquire.sim import scenarios
-    from acquire.wire import encode_samples
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.wire import encode_samples
+    from gyromag.viz.readback import blueprint_view_names
     from test_acquire_live import Pty
-    from viz.readback import blueprint_view_names
 
     sim = scenarios.generate("walk", seed=2, duration_s=20.0)
     s = sim.samples
@@ -247,8 +245,8 @@ def test_sensor_ids_are_found_in_the_stream(tmp_path):
     added when its first samples arrive (a new blueprint; an event says so)."""
     import threading
 
+    from gyromag.viz.readback import blueprint_view_names
     from test_acquire_live import Pty, _frames
-    from viz.readback import blueprint_view_names
 
     a, b = Pty(), Pty()
     fa, _ = _frames(9, 0, 400, 1)
@@ -266,7 +264,7 @@ def test_sensor_ids_are_found_in_the_stream(tmp_path):
     rrd = str(tmp_path / "found.rrd")
     run_live([a.path, b.path], None, None, SinkChoice("save", rrd), 2.5, out=io.StringIO())
     th.join()
-    from viz.readback import blueprint_stores
+    from gyromag.viz.readback import blueprint_stores
 
     layouts = [blueprint_view_names(rrd, i) for i in range(blueprint_stores(rrd))]
     assert any(not any(n.startswith("sensor") for n in v) for v in layouts)  # at first: no empty "sensor 1" panes

@@ -7,17 +7,16 @@ import sys
 
 import numpy as np
 import pytest
-
-from viz import entities as E
-from viz.commands import run_replay
-from viz.pipeline import PipelineSettings
-from viz.readback import logged_digest, read_rrd
-from viz.recording import SinkChoice
+from gyromag.viz import entities as E
+from gyromag.viz.commands import run_replay
+from gyromag.viz.pipeline import PipelineSettings
+from gyromag.viz.readback import logged_digest, read_rrd
+from gyromag.viz.recording import SinkChoice
 
 
 def _sim_stream(duration_s: float):
-    from acquire.sim import scenarios
-    from acquire.sim.stream import build_stream
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.sim.stream import build_stream
 
     return build_stream(scenarios.generate("walk", seed=3, duration_s=duration_s))
 
@@ -25,7 +24,7 @@ def _sim_stream(duration_s: float):
 @pytest.fixture(scope="module")
 def session_log(tmp_path_factory):
     """A session log as a live recording writes it: 5 ms chunks with their host receive times."""
-    from acquire.sim.stream import write_session_log
+    from gyromag.acquire.sim.stream import write_session_log
 
     path = str(tmp_path_factory.mktemp("replay") / "walk.log")
     write_session_log(_sim_stream(20.0), path, chunk_s=0.005, port="sim://walk")
@@ -111,7 +110,7 @@ def test_knee_and_events_sit_on_the_thigh_samples_timeline(session_log, tmp_path
 
 
 def test_cli_errors_are_one_line(tmp_path):
-    exe = [sys.executable, "-m", "viz.cli"]
+    exe = [sys.executable, "-m", "gyromag.viz.cli"]
     r = subprocess.run(exe + ["replay", str(tmp_path / "missing.log"), "--save", str(tmp_path / "x.rrd")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such file" in r.stderr
@@ -133,8 +132,8 @@ def test_a_cut_off_log_replays_what_it_holds_and_says_so(session_log, tmp_path, 
 def test_replay_of_a_bin_aligns_the_clocks_from_the_motion(tmp_path, capsys):
     """A .bin has no host times and the simulated shank's clock runs 0.37 s ahead: replay aligns
     the clocks from the motion, says so, and the knee it logs follows the truth."""
-    from acquire.sim import scenarios
-    from acquire.sim.stream import build_stream
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.sim.stream import build_stream
 
     sim = scenarios.generate("walk", seed=5, duration_s=30.0)
     path = tmp_path / "walk.bin"

@@ -4,13 +4,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import rerun as rr
-
-from acquire.errors import UserError
-from viz import geometry as geo
-from viz.columns import ARROWS3D, POINTS2D, POINTS3D, QUATERNION, SCALARS, STRIPS2D, ColumnBatch, log_row
-from viz.readback import logged_digest
-from viz.recording import choose_sink
-from viz.rerun_sink import _Decimator
+from gyromag.acquire.errors import UserError
+from gyromag.viz import geometry as geo
+from gyromag.viz.columns import (
+    ARROWS3D,
+    POINTS2D,
+    POINTS3D,
+    QUATERNION,
+    SCALARS,
+    STRIPS2D,
+    ColumnBatch,
+    log_row,
+)
+from gyromag.viz.readback import logged_digest
+from gyromag.viz.recording import choose_sink
+from gyromag.viz.rerun_sink import _Decimator
 
 
 def _write(path, use_batch: bool):

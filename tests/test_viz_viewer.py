@@ -9,27 +9,26 @@ import sys
 
 import numpy as np
 import pytest
-
-from acquire.importers import load
-from acquire.samples import by_sensor
+from gyromag.acquire.importers import load
+from gyromag.acquire.samples import by_sensor
+from gyromag.viz import entities as E
+from gyromag.viz.readback import blueprint_view_names, logged_digest, read_rrd
 from rerun_server import RerunServer, free_port, native_rerun, stop_pid
-from viz import entities as E
-from viz.readback import blueprint_view_names, logged_digest, read_rrd
 
 TIMEOUT_S = 180
 RAW_SCALE_UT = 50.0  # viz.rerun_sink.SinkSettings.raw_scale_uT
 
 
 def _gyromag(*args, env=None, cwd=None):
-    r = subprocess.run([sys.executable, "-m", "viz.cli", *args], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", "gyromag.viz.cli", *args], capture_output=True, text=True,
                        timeout=TIMEOUT_S, env=env, cwd=cwd)
     assert r.returncode == 0, r.stderr[-2000:]
     return r
 
 
 def _expected_views(tmp_path) -> list[str]:
-    from viz.blueprint import build_blueprint
-    from viz.recording import APPLICATION_ID
+    from gyromag.viz.blueprint import build_blueprint
+    from gyromag.viz.recording import APPLICATION_ID
 
     path = str(tmp_path / "layout.rbl")
     build_blueprint([1, 2]).save(APPLICATION_ID, path)

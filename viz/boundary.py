@@ -16,7 +16,7 @@ import threading
 import time
 import traceback
 
-from acquire.errors import UserError
+from gyromag.acquire.errors import UserError
 
 EXIT_USER = 2
 EXIT_INTERRUPTED = 130

@@ -9,8 +9,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from gyromag.acquire.errors import UserError
+
 from .boundary import EXIT_USER, run_handler
-from acquire.errors import UserError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -22,11 +23,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from acquire import commands as acquire_commands
-    from acquire.sim import cli as sim_commands
-    from calib import commands as calib_commands
-    from fusion import commands as fusion_commands
-    from viz import commands as viz_commands
+    from gyromag.acquire import commands as acquire_commands
+    from gyromag.acquire.sim import cli as sim_commands
+    from gyromag.calib import commands as calib_commands
+    from gyromag.fusion import commands as fusion_commands
+    from gyromag.viz import commands as viz_commands
 
     p = _Parser(prog="gyromag", description="IMU acquisition, online magnetometer calibration and knee angle.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -45,9 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
 def _reproduce(args: argparse.Namespace) -> int:
     import os
 
-    from acquire.outputs import check_outputs
-    from calib import exp1
-    from fusion import exp2
+    from gyromag.acquire.outputs import check_outputs
+    from gyromag.calib import exp1
+    from gyromag.fusion import exp2
 
     mod = exp1 if args.experiment == "exp1" else exp2
     if os.path.exists(args.out) and not os.path.isdir(args.out):
@@ -65,9 +66,7 @@ def _note_first_compile(command: str) -> None:
     import glob
     import os
 
-    import calib
-    import fusion
-
+    from gyromag import calib, fusion
     if command not in _COMPILING_COMMANDS or not sys.stderr.isatty():  # a note for people, not for scripts
         return
     cached = all(glob.glob(os.path.join(os.path.dirname(m.__file__), "__pycache__", "*.nbi")) for m in (calib, fusion))

@@ -7,7 +7,7 @@ import os
 import sys
 import time
 
-from acquire.errors import UserError
+from gyromag.acquire.errors import UserError
 
 
 def register(sub) -> None:
@@ -42,7 +42,7 @@ def _add_sink_options(p: argparse.ArgumentParser) -> None:
 
 # --- live ----------------------------------------------------------------------------------
 def _register_live(sub) -> None:
-    from acquire.commands import baud_rate
+    from gyromag.acquire.commands import baud_rate
 
     p = sub.add_parser(
         "live",
@@ -75,7 +75,7 @@ def _register_live(sub) -> None:
 def _load_calibration(path: str | None):
     if not path:
         return None
-    from calib.storage import load_for_use
+    from gyromag.calib.storage import load_for_use
 
     if not os.path.exists(path):
         raise UserError(f"{path}: no such calibration file")
@@ -92,14 +92,14 @@ def _make_processor(calibration, sensor_ids, fs_hz=None, knee_held: bool = False
     lowest ids (the lower is the thigh; with ids still unknown, live, the Processor picks them as
     they appear); ``knee_held``: no knee until ``Processor.start_knee`` (a session that
     calibrates first); knee=False: no knee at all (thigh None)."""
-    from fusion.offline import knee_ids
-    from fusion.processor import Processor
+    from gyromag.fusion.offline import knee_ids
+    from gyromag.fusion.processor import Processor
 
     ids = sorted(int(s) for s in sensor_ids)
     thigh, shank = knee_ids(ids, thigh_id, shank_id) if knee else (None, None)
     if not knee_held:
         return Processor(calibration=calibration, thigh_id=thigh, shank_id=shank, fs_hz=fs_hz, knee=knee), thigh
-    from fusion.processor import ProcessorSettings
+    from gyromag.fusion.processor import ProcessorSettings
 
     # started once the sensors are on the leg, everything after is gait: the first axis fit after
     # KNEE_HELD_FIRST_FIT_S of it (3-4 strides) instead of the default 10 s
@@ -114,7 +114,7 @@ def _replay_clocks(loaded, ids, thigh_id=None, shank_id=None):
     does (fusion.offline.align_clocks), so the knee is not computed from misaligned clocks.
     Returns (whether a knee can be computed, the alignment Event or None); the samples are
     replaced by the aligned table."""
-    from fusion.offline import align_clocks, alignment_event, knee_ids
+    from gyromag.fusion.offline import align_clocks, alignment_event, knee_ids
 
     if len(ids) < 2:
         return True, None
@@ -130,8 +130,7 @@ def warm_up(calibration, sensor_ids, fs_hz=None) -> None:
     """Run one throwaway second of still samples through a fresh Processor before going live, so
     numba's first-call compilation does not land in the first live batches (a latency spike)."""
     import numpy as np
-
-    from acquire.samples import empty
+    from gyromag.acquire.samples import empty
 
     ids = sorted(int(s) for s in sensor_ids)
     p, _ = _make_processor(calibration, ids, fs_hz)
@@ -184,9 +183,9 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
     A saved .rrd is written under a temporary name and renamed to ``choice.target`` at the end
     (Ctrl-C included); if the session fails, it stays under that name and ``out`` says where."""
     out = out or sys.stdout  # looked up now: a default bound at import would outlive a replaced stdout
-    from acquire.outputs import OutputSet
-    from acquire.sessionlog import SessionLogWriter
-    from acquire.status import StatusLine
+    from gyromag.acquire.outputs import OutputSet
+    from gyromag.acquire.sessionlog import SessionLogWriter
+    from gyromag.acquire.status import StatusLine
 
     from .blueprint import build_blueprint
     from .pipeline import LivePipeline, PipelineSettings, Step
@@ -196,8 +195,8 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
     settings = settings or PipelineSettings(baudrate=baud)
     device = None
     if simulate:
-        from acquire.sim import scenarios
-        from acquire.sim.device import DeviceSettings, SyntheticDevice
+        from gyromag.acquire.sim import scenarios
+        from gyromag.acquire.sim.device import DeviceSettings, SyntheticDevice
 
         sim_len = None if duration_s is None else (duration_s + 5.0) * sim_speed
         try:
@@ -214,7 +213,7 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
     else:
         if len(ports) > 2:
             raise UserError("at most two --port options (one per receiver)")
-        from acquire.reader import open_port
+        from gyromag.acquire.reader import open_port
 
         for url in ports:  # fail with one line before creating any file (PortError is a UserError)
             open_port(url, baud).close()
@@ -293,8 +292,8 @@ def _sensor_views(rec, step, sensor_ids, thigh_id, shank_id):
     """The pipeline's on_sensors: when sensor ids appear in the stream that the layout does not
     have, a new blueprint with their views (and the knee's, once there are two) is sent, the sink
     learns the thigh, and an event names them."""
-    from acquire.events import Event
-    from fusion.offline import knee_ids
+    from gyromag.acquire.events import Event
+    from gyromag.fusion.offline import knee_ids
 
     from .blueprint import build_blueprint
 
@@ -349,14 +348,14 @@ def _print_live_summary(s, choice, out, latency_note: str = "") -> None:
 
 
 def cmd_live(args: argparse.Namespace) -> int:
-    from acquire.outputs import check_outputs
+    from gyromag.acquire.outputs import check_outputs
 
     from .recording import choose_sink
 
     if args.duration is not None and not args.duration > 0:
         raise UserError("--duration must be > 0 seconds")
     if args.port:
-        from acquire.reader import check_distinct_ports
+        from gyromag.acquire.reader import check_distinct_ports
 
         check_distinct_ports(args.port)
     if args.rate is not None and not args.simulate:
@@ -418,12 +417,11 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
 
     out = out or sys.stdout
 
-    from acquire.importers import detect_kind
-    from acquire.outputs import OutputSet
+    from gyromag.acquire.importers import detect_kind
+    from gyromag.acquire.outputs import OutputSet
+    from gyromag.fusion.clock import recording_timeline_s
 
     from .blueprint import build_blueprint
-    from fusion.clock import recording_timeline_s
-
     from .boundary import signals_ignored
     from .pipeline import PipelineSettings, Step, replay
     from .progress import Progress
@@ -432,7 +430,7 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
 
     for p in (path if isinstance(path, (list, tuple)) else [path]):
         detect_kind(p)  # one-line UserError for a missing / unimportable file before any sink opens
-    from acquire.importers import load
+    from gyromag.acquire.importers import load
 
     settings = settings or PipelineSettings()
     loaded = load(path)
@@ -477,7 +475,7 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from acquire.outputs import check_outputs
+    from gyromag.acquire.outputs import check_outputs
 
     from .recording import choose_sink
 
@@ -510,9 +508,9 @@ def _register_demo(sub) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from acquire.commands import write_samples_csv
-    from acquire.importers import load
-    from acquire.outputs import atomic_open
+    from gyromag.acquire.commands import write_samples_csv
+    from gyromag.acquire.importers import load
+    from gyromag.acquire.outputs import atomic_open
 
     from .recording import SinkChoice, has_display
 

@@ -10,8 +10,7 @@ on). A replay of that session log does the same from the recorded events (``appl
 from __future__ import annotations
 
 import numpy as np
-
-from acquire.events import Event
+from gyromag.acquire.events import Event
 
 KNEE_PHASE = "standing"
 

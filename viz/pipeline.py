@@ -24,9 +24,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from acquire.events import WARN, Event
-from fusion.clock import recording_timeline_s
+from gyromag.acquire.events import WARN, Event
+from gyromag.fusion.clock import recording_timeline_s
 
 from .boundary import signals_ignored
 from .health import LatencyStats, LiveHealth, SampleHealth
@@ -143,9 +142,13 @@ class LivePipeline:
                  t0_monotonic_s: float | None = None, on_batch=None, on_sensors=None) -> None:
         """on_sensors(ids): called in the processing thread when sensor ids appear in the stream
         (sorted, all seen so far), before their first batch is processed."""
-        from acquire.decoder import FrameDecoder
-        from acquire.reader import DecodingProtocol, ReaderSettings, ReaderThread
-        from acquire.ring import SensorRings
+        from gyromag.acquire.decoder import FrameDecoder
+        from gyromag.acquire.reader import (
+            DecodingProtocol,
+            ReaderSettings,
+            ReaderThread,
+        )
+        from gyromag.acquire.ring import SensorRings
 
         self.settings = settings or PipelineSettings()
         self.step = step
@@ -418,7 +421,7 @@ def replay(source, step: Step, speed: float | None = None, settings: PipelineSet
            progress=None) -> ReplaySummary:
     """Replay ``source`` (a path, or an ``acquire.importers.Recording`` already loaded) through
     ``step`` at ``speed`` x real time (None = as fast as possible)."""
-    from acquire.importers import load
+    from gyromag.acquire.importers import load
 
     settings = settings or PipelineSettings()
     rec = load(source) if isinstance(source, (str, bytes, os.PathLike)) else source

@@ -12,8 +12,7 @@ import warnings
 from dataclasses import dataclass
 
 import rerun as rr
-
-from acquire.errors import UserError, check_room
+from gyromag.acquire.errors import UserError, check_room
 
 APPLICATION_ID = "gyromag"
 FLUSH_STALL_S = 3.0

@@ -18,14 +18,22 @@ from dataclasses import dataclass
 
 import numpy as np
 import rerun as rr
-
-from acquire.events import Event
-from calib import apply_calibration
+from gyromag.acquire.events import Event
+from gyromag.calib import apply_calibration
 
 from . import entities as E
 from . import geometry as geo
+from .columns import (
+    ARROWS3D,
+    POINTS2D,
+    POINTS3D,
+    QUATERNION,
+    SCALARS,
+    STRIPS2D,
+    ColumnBatch,
+    log_row,
+)
 from .health import LatencyStats
-from .columns import ARROWS3D, POINTS2D, POINTS3D, QUATERNION, SCALARS, STRIPS2D, ColumnBatch, log_row
 
 RAW_COLOR = (255, 140, 0)  # orange
 CORRECTED_COLOR = (30, 144, 255)  # blue

@@ -15,9 +15,8 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
+from gyromag.acquire.jitmath import qmul_arrays
 from scipy.spatial.transform import Rotation
-
-from acquire.jitmath import qmul_arrays
 
 EX, EY, EZ = np.eye(3)
 

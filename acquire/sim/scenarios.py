@@ -21,10 +21,10 @@ import numpy as np
 from ..errors import UserError
 from ..samples import SAMPLE_DTYPE
 from . import imu, sites, trajectory
+from .names import ALIASES, SCENARIOS  # noqa: E402  (re-exported)
 from .rotations import axis_angle, qrot_inv
 from .session import SessionTrajectory
 
-from .names import ALIASES, SCENARIOS  # noqa: E402  (re-exported)
 DEFAULT_FS_HZ = 100.0
 DEFAULT_MOUNTING_ERROR_DEG = 8.0
 #: per-sensor overrides: a value for every sensor, or a dict {sensor_id: value}

@@ -24,7 +24,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .rotations import EX, EZ, axis_angle, chain, qconj, qmul
-from .trajectory import JigSettings, JigTrajectory, Motion, WalkSettings, WalkTrajectory, _smooth
+from .trajectory import (
+    JigSettings,
+    JigTrajectory,
+    Motion,
+    WalkSettings,
+    WalkTrajectory,
+    _smooth,
+)
 
 PLANE_NAMES = ("XY", "YZ", "ZX")
 

@@ -15,7 +15,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..wire import DEFAULT_SCALES, SAMPLE_FRAME_BYTES, DeviceInfo, Scales, encode_info, encode_samples
+from ..wire import (
+    DEFAULT_SCALES,
+    SAMPLE_FRAME_BYTES,
+    DeviceInfo,
+    Scales,
+    encode_info,
+    encode_samples,
+)
 from .faults import FaultReport, FaultSpec, apply_faults
 
 DEFAULT_FIRMWARE = (1, 4, 2)  #: firmware version the synthetic device reports

@@ -16,7 +16,20 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
-from .rotations import EX, EY, EZ, accel_of_body_point, append, axis_angle, chain, qconj, qmul, qrot, smoothstep5, to_wxyz
+from .rotations import (
+    EX,
+    EY,
+    EZ,
+    accel_of_body_point,
+    append,
+    axis_angle,
+    chain,
+    qconj,
+    qmul,
+    qrot,
+    smoothstep5,
+    to_wxyz,
+)
 
 Signal = tuple  # (value, d/dt, d2/dt2), arrays of the shape of t
 

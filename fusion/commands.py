@@ -27,6 +27,12 @@ KNEE_DECIMALS = 6  # knee.csv: knee_deg rounded to 1e-6 deg, far below the estim
 OPENSIM_FILES = ("orientations.sto", "knee.mot")  # --opensim (fusion/opensim.py)
 
 
+def add_knee_id_options(p: argparse.ArgumentParser) -> None:
+    """--thigh ID --shank ID, as process, live and replay take them."""
+    p.add_argument("--thigh", type=int, default=None, metavar="ID", help="thigh sensor id (default: the lowest id)")
+    p.add_argument("--shank", type=int, default=None, metavar="ID", help="shank sensor id (default: the second-lowest id)")
+
+
 def register(sub) -> None:
     """Called once by viz.cli.build_parser to add this package's subcommands."""
     p = sub.add_parser(
@@ -43,8 +49,7 @@ def register(sub) -> None:
                         "shank.csv (vendor CSVs become sensors 1, 2, ... in that order)")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument("--calibration", default=None, help="calibration.json to apply (default: calibrate online)")
-    p.add_argument("--thigh", type=int, default=None, help="thigh sensor id (default: lowest id)")
-    p.add_argument("--shank", type=int, default=None, help="shank sensor id (default: second-lowest id)")
+    add_knee_id_options(p)
     p.add_argument("--side", choices=("right", "left"), default="right",
                    help="the leg the sensors are on: sets the signs of knee_adduction_deg and knee_rotation_deg "
                         "(docs/fusion.md; default right)")

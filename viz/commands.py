@@ -18,10 +18,9 @@ def register(sub) -> None:
 
 
 def _add_knee_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--thigh", type=int, default=None, metavar="ID",
-                   help="thigh sensor id (default: the lowest id seen)")
-    p.add_argument("--shank", type=int, default=None, metavar="ID",
-                   help="shank sensor id (default: the second-lowest id seen)")
+    from gyromag.fusion.commands import add_knee_id_options
+
+    add_knee_id_options(p)
 
 
 def _check_knee_ids(args) -> None:
@@ -43,6 +42,7 @@ def _add_sink_options(p: argparse.ArgumentParser) -> None:
 # --- live ----------------------------------------------------------------------------------
 def _register_live(sub) -> None:
     from gyromag.acquire.commands import baud_rate
+    from gyromag.acquire.sim.names import SCENARIOS
 
     p = sub.add_parser(
         "live",
@@ -55,7 +55,7 @@ def _register_live(sub) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--port", action="append", metavar="P", help="serial port (repeat for a second receiver)")
     src.add_argument("--simulate", metavar="SCENARIO",
-                     help="run the synthetic device on a pty: jig-park, jig-basement, jig-floor28, walk-park, walk-basement, walk-floor28, walk, static, session")
+                     help="run the synthetic device on a pty: " + ", ".join(SCENARIOS))
     p.add_argument("--record", metavar="SESSION.log", help="also record the raw bytes to this session log")
     _add_sink_options(p)
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until Ctrl-C)")

@@ -21,6 +21,7 @@ import time
 import numpy as np
 from gyromag.acquire.errors import UserError
 from gyromag.acquire.events import INFO
+from gyromag.acquire.progress import Progress
 
 QUAT_DECIMALS = 9  # orientation_<id>.csv: quaternion components rounded to 1e-9 (exact text, short lines)
 KNEE_DECIMALS = 6  # knee.csv: knee_deg rounded to 1e-6 deg, far below the estimate's accuracy
@@ -67,38 +68,6 @@ def _fs_estimate(t_s: np.ndarray) -> float:
     d = np.diff(t_s)
     d = d[d > 0]
     return float(1.0 / np.median(d)) if len(d) else 100.0
-
-
-class _Progress:
-    """A one-line progress bar on stderr, only when stderr is a terminal, over one or more passes
-    of ``total`` samples each."""
-
-    def __init__(self, total: int, passes: int = 1):
-        self.per_pass = max(1, total)
-        self.total = self.per_pass * max(1, passes)
-        self.tty = sys.stderr.isatty()
-        self.last = -1
-        self.passes_done = -1  # next_pass not called yet: one pass, no label
-        self.label = "processing"
-
-    def next_pass(self, label: str) -> None:
-        """Called as each pass over the recording begins."""
-        self.passes_done += 1
-        self.label = label
-
-    def show(self, done: int) -> None:
-        if not self.tty:
-            return
-        pct = int(100 * (max(0, self.passes_done) * self.per_pass + done) / self.total)
-        if pct != self.last:
-            self.last = pct
-            bar = "#" * (pct // 4)
-            sys.stderr.write(f"\r{self.label:<24} [{bar:<25}] {pct:3d}%")
-            sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.tty:
-            sys.stderr.write("\n")
 
 
 def _write_rows(path: str, header: str, cols: list[np.ndarray]) -> None:
@@ -158,7 +127,7 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
                 kd.append(o.knee.knee_deg)
             events += o.events
             if progress:
-                progress.show(min(n, i + batch))
+                progress.update(min(n, i + batch))
         fin = proc.finish()
     finally:
         proc.close()
@@ -267,7 +236,7 @@ def _process_into(args: argparse.Namespace, rec, cal, outs):
 
     s = rec.samples
     out = lambda name: outs.add(os.path.join(args.out, name))  # noqa: E731
-    bar = _Progress(len(s), passes=1 if cal is not None else 2)
+    bar = Progress(len(s), label="processing", unit="samples", passes=1 if cal is not None else 2)
     # samples.csv depends on the input only: written by a thread while the pipeline runs (most of
     # both is numpy or compiled code, which releases the GIL)
     csv_job = _Background(_write_samples, out("samples.csv"), s)
@@ -276,7 +245,7 @@ def _process_into(args: argparse.Namespace, rec, cal, outs):
         res = process_offline(s, cal, args.thigh, args.shank, bar, settings=ps, side=args.side)
     finally:
         csv_job.join()
-    bar.close()
+    bar.done()
     try:
         csv_job.result()
         kn, extra = write_results(out, args.out, s, res, ps, args.opensim, args.side)

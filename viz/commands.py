@@ -419,12 +419,12 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
 
     from gyromag.acquire.importers import detect_kind
     from gyromag.acquire.outputs import OutputSet
+    from gyromag.acquire.progress import Progress
     from gyromag.fusion.clock import recording_timeline_s
 
     from .blueprint import build_blueprint
     from .boundary import signals_ignored
     from .pipeline import PipelineSettings, Step, replay
-    from .progress import Progress
     from .recording import close_recording, open_recording
     from .rerun_sink import RerunSink, SinkSettings
 

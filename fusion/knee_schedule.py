@@ -99,7 +99,8 @@ class KneeSchedule:
         self.n_settle = max(1, int(round(ps.heading_settle_s * fs_hz)))  # knee samples a re-opened heading settles
         self.no_zero_said = False
         self.no_shank = np.zeros(0, bool)  # this batch's thigh samples the shank's data does not cover
-        self.gap_open = False  # the last batch ended inside such a gap
+        self.gap_start = None  # (timeline, thigh device time) where the current stretch without shank began
+        self.gap_said = False
         self.reopen_c = -np.inf  # the latest one reached: relative-heading fits use no older pairs
         self.moving = 0
         self.stride = max(1, int(round(fs_hz / ps.axis_pairs_hz)))
@@ -181,14 +182,22 @@ class KneeSchedule:
         return KneeOutput(tt.copy(), out, np.isfinite(out), th.copy())
 
     def _shank_gap_events(self, gap, th, tt, events):
-        """One event where the shank's data stops covering the thigh's samples (a gap, or its end)."""
-        starts = np.flatnonzero(gap & ~np.r_[self.gap_open, gap[:-1]]) if len(gap) else []
-        for i in starts:
-            events.append(self._event("knee-no-shank", f"knee: no shank data from {tt[i]:.2f} s (thigh clock) for more "
-                                      f"than {self.ps.knee_max_shank_gap_s:g} s: no knee until it is back",
-                                      (th[i], tt[i]), "WARN"))
-        if len(gap):
-            self.gap_open = bool(gap[-1])
+        """One event per stretch of thigh samples the shank's data does not cover (a gap, or its
+        end), once the stretch is longer than knee_max_shank_gap_s (a sample or two past the
+        shank's last one at the end of a stream is not worth one)."""
+        if not gap.any():  # the usual batch
+            self.gap_start = None
+            return
+        for i in range(len(gap)):  # written as a loop: stretches are rare, and span batches
+            if not gap[i]:
+                self.gap_start = None
+                continue
+            if self.gap_start is None:
+                self.gap_start, self.gap_said = (th[i], tt[i]), False
+            if not self.gap_said and tt[i] - self.gap_start[1] > self.ps.knee_max_shank_gap_s:
+                self.gap_said = True
+                events.append(self._event("knee-no-shank", f"knee: no shank data from {self.gap_start[1]:.2f} s "
+                                          "(thigh clock): no knee until it is back", self.gap_start, "WARN"))
 
     def _no_knee_event(self, at, events):
         """At the end of a stream that never gave a knee: why (the viewer's event log and stderr)."""

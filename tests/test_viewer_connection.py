@@ -161,10 +161,10 @@ def test_replay_survives_a_viewer_that_goes_away(tmp_path, rerun_server):
     walk = tmp_path / "w.bin"
     subprocess.run([GYROMAG, "simulate", "walk", "--duration", "20", "--speed", "max", "--out", str(walk)],
                    check=True, capture_output=True, timeout=60)
-    p = subprocess.Popen([GYROMAG, "replay", str(walk), "--speed", "2", "--connect", _url(port)],
+    p = subprocess.Popen([GYROMAG, "replay", str(walk), "--speed", "1", "--connect", _url(port)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(4.0)  # start-up, then a few seconds of the 10 s replay
+        time.sleep(8.0)  # start-up (with the clocks aligned from the motion), then a few s of the 20 s replay
         server.kill()  # the viewer goes away mid-replay
         server.wait(timeout=10)
         out, err = p.communicate(timeout=60)

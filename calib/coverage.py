@@ -1,4 +1,4 @@
-"""Direction coverage: equal-area cells on the unit sphere (bands of equal z, equal azimuth sectors).
+"""Direction coverage (gyromag.calib.coverage): equal-area cells on the unit sphere (bands of equal z, equal azimuth sectors).
 
 Band i covers z in [-1 + 2i/NZ, -1 + 2(i+1)/NZ) (equal area by Archimedes' hat-box theorem),
 sector j covers azimuth atan2(y, x) in [2 pi j/NA - pi, ...). Cell id = i*NA + j.

@@ -1,4 +1,4 @@
-"""Magnetometer latency behind the gyro, learnt online from the data (no device profile).
+"""Magnetometer latency behind the gyro (gyromag.calib.latency), learnt online from the data (no device profile).
 
 A rotating sensor sees the field turn: dM/dt = -A (w x m) = -w x (M - B) when the gains are
 alike (A ~ g I; unequal gains only add the same small error at every lag). A magnetometer that

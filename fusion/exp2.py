@@ -63,8 +63,8 @@ def _identity(sid, norm):
 
 def _run(s, fs, **kw):
     """The causal pipeline over the walk: knee (thigh device time, deg, published?), per-sensor
-    orientations and the device time from which each sensor's field was calibrated (NaN: never
-    within the walk; 0: from the start, a fixed calibration)."""
+    orientations, the device time from which each sensor's field was calibrated (NaN: never
+    within the walk; 0: from the start, a fixed calibration), and the final calibrations."""
     proc = Processor(fs_hz=fs, **kw)
     outs = [proc.update(s[i:i + 1000]) for i in range(0, len(s), 1000)] + [proc.finish()]
     kt = np.concatenate([o.knee.time_s for o in outs if o.knee is not None])
@@ -78,8 +78,7 @@ def _run(s, fs, **kw):
             cal_from.setdefault(sid, 0.0 if fixed else np.nan)
             if np.isnan(cal_from[sid]) and so.heading_reopened_s == so.heading_reopened_s:
                 cal_from[sid] = float(np.interp(so.heading_reopened_s, so.common_time_s, so.device_time_s))
-    _run.calibrations = proc.calibrations()  # the final ones (the offline column applies them from the start)
-    return kt, kd, kk, {k: np.concatenate(v) for k, v in qs.items()}, cal_from
+    return kt, kd, kk, {k: np.concatenate(v) for k, v in qs.items()}, cal_from, proc.calibrations()
 
 
 def _safe(r, s, sid):
@@ -123,20 +122,19 @@ def run_site(site: str, quick: bool):
     rms = lambda x: float(np.sqrt(np.mean(x ** 2))) if len(x) else float("nan")  # noqa: E731
     for name, kw in cfg.items():
         t0 = time.perf_counter()
-        kt, kd, kk, qs, cal_from = _run(s, fs, **kw)
+        kt, kd, kk, qs, cal_from, final = _run(s, fs, **kw)
         truth = np.interp(kt, sim.knee["t_s"], sim.knee["knee_deg"])
         # the seed's pipeline: the knee from each sensor's own 9-axis orientation (both headings
         # trusted as they are, no relative heading from the joint)
         ps = kw.get("settings") or ProcessorSettings()
         kw2 = dict(kw, settings=ProcessorSettings(use_magnetometer=ps.use_magnetometer, align_relative_heading=False))
-        final = _run.calibrations
-        kt2, kd2, kk2, _, _ = _run(s, fs, **kw2)
+        kt2, kd2, kk2, _, _, _ = _run(s, fs, **kw2)
         both = max(cal_from.values())  # NaN if a sensor never calibrated
         cal2 = kk2 & (kt2 >= both) if both == both else np.zeros(len(kt2), bool)
         # the seed's pipeline offline: the method's final calibration applied from the first sample
         given = kw.get("calibration")  # a fixed calibration is the final one
         kw3 = dict(settings=kw2["settings"], calibration=given or {k: _safe(r, s, k) for k, r in final.items()})
-        kt3, kd3, kk3, _, _ = _run(s, fs, **kw3)
+        kt3, kd3, kk3, _, _, _ = _run(s, fs, **kw3)
         rmse = (rms((kd - truth)[kk]), float(np.mean(kk)), rms((kd2 - truth)[kk2]), rms((kd2 - truth)[cal2]),
                 rms((kd3 - truth)[kk3]))
         head = {}

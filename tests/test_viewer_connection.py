@@ -3,7 +3,6 @@
 Real parts: the console script in a subprocess, the synthetic device on a pty, a real rerun
 server (rerun's own binary, --serve-grpc) that the test starts and kills.
 """
-import os
 import signal
 import socket
 import subprocess
@@ -13,22 +12,9 @@ from pathlib import Path
 
 import pytest
 from gyromag.acquire.sessionlog import read_session_log
+from rerun_server import free_port, native_rerun
 
 GYROMAG = str(Path(sys.executable).with_name("gyromag"))
-
-def _rerun_binary() -> str:
-    """rerun's own binary (.venv/bin/rerun is a Python wrapper that runs it as a child, which
-    would outlive a kill of the wrapper)."""
-    import rerun_cli
-
-    return os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def _url(port: int) -> str:
     return f"rerun+http://127.0.0.1:{port}/proxy"
@@ -64,7 +50,7 @@ def test_live_to_a_dead_url_ends_at_duration_with_one_warning_and_a_full_log(tmp
     log = tmp_path / "s.log"
     t = time.monotonic()
     r = subprocess.run([GYROMAG, "live", "--simulate", "walk", "--duration", "3", "--record", str(log),
-                        "--connect", _url(_free_port())], capture_output=True, text=True, timeout=90)
+                        "--connect", _url(free_port())], capture_output=True, text=True, timeout=90)
     wall = time.monotonic() - t
     assert r.returncode == 0, r.stderr
     lines = _stderr_lines(r.stderr)
@@ -79,7 +65,7 @@ def test_sigterm_and_sigint_end_live_on_a_dead_url_with_exit_130(tmp_path):
     for sig in (signal.SIGTERM, signal.SIGINT):
         log = tmp_path / f"s{int(sig)}.log"
         p = subprocess.Popen([GYROMAG, "live", "--simulate", "walk", "--record", str(log),
-                              "--connect", _url(_free_port())], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              "--connect", _url(free_port())], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             _wait(lambda: "device-info" in _events(log), 60, "the live session to record")
             time.sleep(1.0)
@@ -95,8 +81,8 @@ def test_sigterm_and_sigint_end_live_on_a_dead_url_with_exit_130(tmp_path):
 
 @pytest.fixture
 def rerun_server():
-    port = _free_port()
-    p = subprocess.Popen([_rerun_binary(), "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL,
+    port = free_port()
+    p = subprocess.Popen([native_rerun(), "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
 
     def listening():
@@ -140,7 +126,7 @@ def test_replay_to_a_dead_url_ends_with_one_warning(tmp_path):
     walk = tmp_path / "w.bin"
     subprocess.run([GYROMAG, "simulate", "walk", "--duration", "10", "--speed", "max", "--out", str(walk)],
                    check=True, capture_output=True, timeout=60)
-    r = subprocess.run([GYROMAG, "replay", str(walk), "--speed", "max", "--connect", _url(_free_port())],
+    r = subprocess.run([GYROMAG, "replay", str(walk), "--speed", "max", "--connect", _url(free_port())],
                        capture_output=True, text=True, timeout=90)
     assert r.returncode == 0, r.stderr
     lines = [x for x in _stderr_lines(r.stderr) if "clocks:" not in x]  # (a 10 s .bin: too short to align)

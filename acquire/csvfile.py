@@ -31,31 +31,49 @@ def _arrow_column(x):
     return pa.array(np.asarray(x, dtype=np.float64), from_pandas=True)  # from_pandas: NaN -> null (empty)
 
 
-def write_csv(f, names: list[str], columns: list, block_rows: int = BLOCK_ROWS, delimiter: str = ",") -> None:
-    """Write equal-length numpy (or Arrow) columns under ``names`` to ``f`` (a binary file, or a
-    text file with a ``buffer``, such as sys.stdout or ``open(path, "w")``)."""
-    import pyarrow as pa
-    import pyarrow.csv as pc
+class CsvWriter:
+    """A CSV written in chunks: the header line once, then ``write(columns)`` for each chunk of
+    equal-length numpy (or Arrow) columns under ``names``; ``f`` a binary file, or a text file
+    with a ``buffer`` (sys.stdout, ``open(path, "w")``). ``close`` flushes; the file stays open."""
 
-    header = (delimiter.join(names) + "\n").encode("ascii")
-    raw = getattr(f, "buffer", None)
-    if raw is None:
-        f.write(header)
-        raw = f
-    else:
-        f.write(header.decode("ascii"))
-        f.flush()
-    n = len(columns[0]) if columns else 0
-    opts = pc.WriteOptions(include_header=False, quoting_style="none", delimiter=delimiter)
-    writer = None
-    for b in range(0, n, block_rows):
-        table = pa.table([_arrow_column(c[b:b + block_rows]) for c in columns], names=names)
-        if writer is None:
-            writer = pc.CSVWriter(raw, table.schema, write_options=opts)
-        writer.write_table(table)
-    if writer is not None:
-        writer.close()  # flushes; the file itself stays open (the caller's)
-    raw.flush()
+    def __init__(self, f, names: list[str], block_rows: int = BLOCK_ROWS, delimiter: str = ",") -> None:
+        import pyarrow.csv as pc
+
+        self.names, self.block_rows = list(names), block_rows
+        header = (delimiter.join(names) + "\n").encode("ascii")
+        self.raw = getattr(f, "buffer", None)
+        if self.raw is None:
+            f.write(header)
+            self.raw = f
+        else:
+            f.write(header.decode("ascii"))
+            f.flush()
+        self.opts = pc.WriteOptions(include_header=False, quoting_style="none", delimiter=delimiter)
+        self.writer = None
+
+    def write(self, columns: list) -> None:
+        import pyarrow as pa
+        import pyarrow.csv as pc
+
+        n = len(columns[0]) if columns else 0
+        for b in range(0, n, self.block_rows):
+            table = pa.table([_arrow_column(c[b:b + self.block_rows]) for c in columns], names=self.names)
+            if self.writer is None:
+                self.writer = pc.CSVWriter(self.raw, table.schema, write_options=self.opts)
+            self.writer.write_table(table)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()  # flushes; the file itself stays open (the caller's)
+            self.writer = None
+        self.raw.flush()
+
+
+def write_csv(f, names: list[str], columns: list, block_rows: int = BLOCK_ROWS, delimiter: str = ",") -> None:
+    """Write equal-length numpy (or Arrow) columns under ``names`` to ``f`` at once (CsvWriter)."""
+    w = CsvWriter(f, names, block_rows, delimiter)
+    w.write(columns)
+    w.close()
 
 
 def read_header(path: str) -> list[str]:

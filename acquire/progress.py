@@ -26,6 +26,12 @@ class Progress:
         self.passes_done = -1  # next_pass not called yet: one pass
         self._last = 0.0
 
+    def set_total(self, total: float) -> None:
+        """The amount per pass, once known (a job whose first pass counts its input)."""
+        passes = self.total / self.per_pass
+        self.per_pass = max(float(total), 1e-9)
+        self.total = self.per_pass * passes
+
     def next_pass(self, label: str) -> None:
         """Called as each pass over the input begins."""
         self.passes_done += 1

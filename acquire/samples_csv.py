@@ -19,13 +19,17 @@ def is_samples_csv(head: bytes) -> bool:
     return first == ",".join(CSV_COLUMNS).encode("ascii")
 
 
+def sample_columns(samples: np.ndarray) -> list[np.ndarray]:
+    """A sample table's CSV_COLUMNS, in order (for csvfile.CsvWriter)."""
+    cols = [samples["sensor_id"], samples["seq"], samples["device_time_s"], samples["host_time_s"]]
+    return cols + [samples[field][:, a] for field, _ in _VECTORS for a in range(3)]
+
+
 def write_samples_csv(f, samples: np.ndarray, block_rows: int = 200_000) -> None:
     """Write a sample table with exactly CSV_COLUMNS to ``f`` (text or binary file)."""
     from .csvfile import write_csv
 
-    cols = [samples["sensor_id"], samples["seq"], samples["device_time_s"], samples["host_time_s"]]
-    cols += [samples[field][:, a] for field, _ in _VECTORS for a in range(3)]
-    write_csv(f, CSV_COLUMNS, cols, block_rows)
+    write_csv(f, CSV_COLUMNS, sample_columns(samples), block_rows)
 
 
 def read_samples_csv(path: str) -> np.ndarray:

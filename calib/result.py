@@ -79,9 +79,11 @@ def apply_calibration(res: CalibrationResult, mag_uT: np.ndarray, normalize: boo
 def no_correction(mag_uT: np.ndarray | None = None, **kw) -> CalibrationResult:
     """The calibration that changes nothing: every gain the raw field's mean norm (1 uT without
     samples) and a zero offset, so ``matrix @ (M - offset)`` is the raw direction (at |m| about 1
-    when the samples are given)."""
+    when the samples are given). ``mag_uT``: the raw field's samples (n, 3), or their mean norm (uT)."""
     g = 1.0
-    if mag_uT is not None:
+    if np.ndim(mag_uT) == 0 and mag_uT is not None:
+        g = float(mag_uT) if np.isfinite(mag_uT) and mag_uT > 0 else 1.0
+    elif mag_uT is not None:
         n = np.linalg.norm(np.asarray(mag_uT, dtype=np.float64).reshape(-1, 3), axis=1)
         n = n[np.isfinite(n) & (n > 0)]
         g = float(np.mean(n)) if len(n) else 1.0

@@ -130,6 +130,28 @@ def map_times(t_from_device_s: np.ndarray, fit_from: ClockFit, fit_to: ClockFit)
     return fit_to.to_device(fit_from.to_common(t_from_device_s))
 
 
+class WindowMinima:
+    """Window minima of one sensor (window_minima) gathered batch by batch; ``fit`` is fit_clock's
+    line through all of them (a window split across batches keeps its lower minimum)."""
+
+    def __init__(self, window_s: float = 1.0) -> None:
+        self.window_s = window_s
+        self.minima: dict[int, tuple[float, float]] = {}  # window -> (device time, host - device)
+
+    def add(self, device_time_s: np.ndarray, host_time_s: np.ndarray) -> None:
+        w, d, lag = window_minima(device_time_s, host_time_s, self.window_s)
+        for wi, di, li in zip(w.tolist(), d.tolist(), lag.tolist()):
+            old = self.minima.get(wi)
+            if old is None or li < old[1]:
+                self.minima[wi] = (di, li)
+
+    def fit(self) -> ClockFit:
+        if not self.minima:
+            return IDENTITY
+        v = np.array([self.minima[w] for w in sorted(self.minima)])
+        return fit_minima(v[:, 0], v[:, 1])
+
+
 class ClockTracker:
     """One sensor's clock fit, online: every sample gets its common time from the fit in force at
     that sample, and the fit is refreshed every ``refit_n`` of this sensor's own samples from the
@@ -139,7 +161,7 @@ class ClockTracker:
         self.refit_n = max(1, int(refit_n))
         self.window_s = window_s
         self.n = 0  # samples seen
-        self.minima: dict[int, tuple[float, float]] = {}  # window -> (device time, host - device)
+        self.minima = WindowMinima(window_s)
         self.fit: ClockFit | None = None  # None until the first sample
 
     def common_time(self, dev: np.ndarray, host: np.ndarray) -> np.ndarray:
@@ -152,15 +174,10 @@ class ClockTracker:
             nxt = (self.n // self.refit_n + 1) * self.refit_n
             k = min(len(dev), i + (nxt - self.n))
             out[i:k] = self.fit.to_common(dev[i:k])
-            w, d, lag = window_minima(dev[i:k], host[i:k], self.window_s)
-            for wi, di, li in zip(w.tolist(), d.tolist(), lag.tolist()):
-                old = self.minima.get(wi)
-                if old is None or li < old[1]:
-                    self.minima[wi] = (di, li)
+            self.minima.add(dev[i:k], host[i:k])
             self.n += k - i
             i = k
-            if self.n % self.refit_n == 0 and self.minima:
-                v = np.array([self.minima[w] for w in sorted(self.minima)])
-                self.fit = fit_minima(v[:, 0], v[:, 1])
+            if self.n % self.refit_n == 0 and self.minima.minima:
+                self.fit = self.minima.fit()
         return out
 

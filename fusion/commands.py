@@ -4,10 +4,10 @@ Output files (quaternions scalar-first w, x, y, z, sensor-to-ENU; see fusion/ori
 - DIR/samples.csv: the input's sample table, the columns of ``gyromag export``;
 - DIR/calibration.json: the calibration used per sensor (given, or the online one at the end);
 - DIR/orientation_<id>.csv: device_time_s,qw,qx,qy,qz, one row per sample of that sensor
-  (components rounded to QUAT_DECIMALS), then mag_calibrated,mag_used,heading_settled (0/1,
+  (components rounded to process_files.QUAT_DECIMALS), then mag_calibrated,mag_used,heading_settled (0/1,
   fusion/quality.py);
 - DIR/knee.csv: time_s,knee_deg on the thigh's device_time_s (only with two sensors; knee_deg
-  rounded to KNEE_DECIMALS); knee_deg is
+  rounded to process_files.KNEE_DECIMALS); knee_deg is
   empty until the flexion axis has been estimated (fusion/processor.py);
 - with --opensim, DIR/orientations.sto and DIR/knee.mot (fusion/opensim.py: OpenSim's Y-up ground).
 """
@@ -23,8 +23,6 @@ from gyromag.acquire.errors import UserError
 from gyromag.acquire.events import INFO
 from gyromag.acquire.progress import Progress
 
-QUAT_DECIMALS = 9  # orientation_<id>.csv: quaternion components rounded to 1e-9 (exact text, short lines)
-KNEE_DECIMALS = 6  # knee.csv: knee_deg rounded to 1e-6 deg, far below the estimate's accuracy
 OPENSIM_FILES = ("orientations.sto", "knee.mot")  # --opensim (fusion/opensim.py)
 
 
@@ -68,25 +66,6 @@ def _fs_estimate(t_s: np.ndarray) -> float:
     d = np.diff(t_s)
     d = d[d > 0]
     return float(1.0 / np.median(d)) if len(d) else 100.0
-
-
-def _write_rows(path: str, header: str, cols: list[np.ndarray]) -> None:
-    """CSV through acquire/csvfile.py (shortest exact floats, NaN as empty); time columns match samples.csv."""
-    from gyromag.acquire.csvfile import write_csv
-
-    with open(path, "wb") as f:
-        write_csv(f, header.split(","), cols)
-
-
-def _write_orientation(path: str, t, q, flags, calibrated: bool, ps) -> None:
-    """orientation_<id>.csv: device_time_s,qw,qx,qy,qz (components rounded to QUAT_DECIMALS), then
-    the quality columns of fusion/quality.py."""
-    from .quality import COLUMNS, orientation_quality
-
-    qr = np.round(q, QUAT_DECIMALS)
-    qual = orientation_quality(t, flags, calibrated, ps.heading_settle_s, ps.orientation.mag_recovery_s)
-    _write_rows(path, ",".join(("device_time_s", "qw", "qx", "qy", "qz") + COLUMNS),
-                [t, qr[:, 0], qr[:, 1], qr[:, 2], qr[:, 3]] + [qual[c] for c in COLUMNS])
 
 
 def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shank_id=None, progress=None,
@@ -148,32 +127,6 @@ def _write_samples(path: str, samples: np.ndarray) -> None:
         write_samples_csv(f, samples)
 
 
-class _Background:
-    """Run fn(*args) in a thread; ``result`` re-raises its exception in the caller."""
-
-    def __init__(self, fn, *args):
-        import threading
-
-        self.exc = None
-
-        def target():
-            try:
-                fn(*args)
-            except BaseException as e:  # handed to the caller by result()
-                self.exc = e
-
-        self.thread = threading.Thread(target=target, name="gyromag-write", daemon=True)
-        self.thread.start()
-
-    def join(self) -> None:
-        self.thread.join()
-
-    def result(self) -> None:
-        self.join()
-        if self.exc is not None:
-            raise self.exc
-
-
 def _check_process_outputs(args: argparse.Namespace, sensor_ids=()) -> None:
     """The output rule (acquire/outputs.py) for every file process writes into --out."""
     import glob
@@ -190,107 +143,119 @@ def _check_process_outputs(args: argparse.Namespace, sensor_ids=()) -> None:
 
 
 def cmd_process(args: argparse.Namespace) -> int:
-    """gyromag process INPUT --out DIR."""
-    from gyromag.acquire.importers import load
+    """gyromag process INPUT --out DIR: the offline job (fusion/offline.py) over the input read
+    in chunks, its files written as they come (fusion/process_files.py)."""
     from gyromag.acquire.outputs import OutputSet
+    from gyromag.acquire.source import open_input
     from gyromag.calib.storage import load_for_use
-
-    t0 = time.perf_counter()
-    _check_process_outputs(args)
-    cal = load_for_use(args.calibration, lambda line: sys.stderr.write(f"gyromag: {line}\n")) if args.calibration else None
-    rec = load(args.input)
-    s = rec.samples
-    if len(s) == 0:
-        raise UserError(f"{' + '.join(args.input)}: no samples to process")
-    _check_process_outputs(args, np.unique(s["sensor_id"]).tolist())
-    try:
-        os.makedirs(args.out, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"cannot create {args.out}: {e.strerror}") from None
-    if cal is not None:
-        missing = sorted(set(np.unique(s["sensor_id"]).tolist()) - set(cal))
-        if missing:
-            raise UserError(f"{args.calibration} has no calibration for sensor(s) {missing}; "
-                            "process without --calibration to calibrate online")
-    with OutputSet() as outs:  # every file under a temporary name until all are complete
-        orient, kn, events, extra = _process_into(args, rec, cal, outs)
-    rec.print_notes(args.input)
-    for e in events[:20]:
-        sys.stderr.write(f"gyromag: {'warning: ' if e.level != INFO else ''}{e.text}\n")
-    if len(events) > 20:
-        sys.stderr.write(f"gyromag: ... and {len(events) - 20} more event(s)\n")
-    files = ["samples.csv", "calibration.json"] + [f"orientation_{sid}.csv" for sid in orient]
-    if kn is not None:
-        files.append("knee.csv")
-    files += extra
-    print(f"processed {len(s)} samples of sensor(s) {', '.join(map(str, sorted(orient)))} "
-          f"in {time.perf_counter() - t0:.1f} s; wrote {', '.join(files)} to {args.out}")
-    return 0
-
-
-def _process_into(args: argparse.Namespace, rec, cal, outs):
-    """Run the pipeline over rec and write its files under ``outs``' temporary names."""
 
     from .offline import process_offline
     from .profiles import settings_for
 
-    s = rec.samples
-    out = lambda name: outs.add(os.path.join(args.out, name))  # noqa: E731
-    bar = Progress(len(s), label="processing", unit="samples", passes=1 if cal is not None else 2)
-    # samples.csv depends on the input only: written by a thread while the pipeline runs (most of
-    # both is numpy or compiled code, which releases the GIL)
-    csv_job = _Background(_write_samples, out("samples.csv"), s)
-    try:
-        ps = settings_for(args.sensor_profile)
-        res = process_offline(s, cal, args.thigh, args.shank, bar, settings=ps, side=args.side)
-    finally:
-        csv_job.join()
+    t0 = time.perf_counter()
+    _check_process_outputs(args)
+    cal = load_for_use(args.calibration, lambda line: sys.stderr.write(f"gyromag: {line}\n")) if args.calibration else None
+    src = open_input(args.input)
+    ps = settings_for(args.sensor_profile)
+    bar = Progress(1, label="processing", unit="samples", passes=2 if cal is not None else 3)
+    made = {}
+    with OutputSet() as outs:  # every file under a temporary name until all are complete
+        made["out"] = lambda name: outs.add(os.path.join(args.out, name))
+        try:
+            res = process_offline(src, cal, args.thigh, args.shank, bar, settings=ps, side=args.side,
+                                  files=lambda rs: _start_files(args, rs, cal, ps, made))
+            extra = made["files"].close()
+            _finish_files(args, res, made["out"], extra)
+        except BaseException as e:
+            if "files" in made:
+                made["files"].abort()  # the OutputSet removes the partial files
+            if isinstance(e, OSError):
+                raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
+            raise
     bar.done()
+    src.print_notes(args.input)
+    events = res.events
+    for e in events[:20]:
+        sys.stderr.write(f"gyromag: {'warning: ' if e.level != INFO else ''}{e.text}\n")
+    if len(events) > 20:
+        sys.stderr.write(f"gyromag: ... and {len(events) - 20} more event(s)\n")
+    kn = res.knee if res.knee is not None and not res.knee.reason else None
+    files = ["samples.csv", "calibration.json"] + [f"orientation_{sid}.csv" for sid in res.sensor_ids]
+    files += (["knee.csv"] if kn is not None else []) + extra
+    print(f"processed {res.n_samples} samples of sensor(s) {', '.join(map(str, res.sensor_ids))} "
+          f"in {time.perf_counter() - t0:.1f} s; wrote {', '.join(files)} to {args.out}")
+    return 0
+
+
+def _start_files(args: argparse.Namespace, rs, cal, ps, made):
+    """Once the scan knows the sensors: the output checks, DIR, and the ProcessFiles sink."""
+    from .offline import knee_ids
+    from .process_files import ProcessFiles
+
+    ids = rs.ids()
+    if rs.n == 0:
+        raise UserError(f"{' + '.join(args.input)}: no samples to process")
+    _check_process_outputs(args, ids)
+    if cal is not None:
+        missing = sorted(set(ids) - set(cal))
+        if missing:
+            raise UserError(f"{args.calibration} has no calibration for sensor(s) {missing}; "
+                            "process without --calibration to calibrate online")
     try:
-        csv_job.result()
-        kn, extra = write_results(out, args.out, s, res, ps, args.opensim, args.side)
+        os.makedirs(args.out, exist_ok=True)
     except OSError as e:
-        raise UserError(f"cannot write to {args.out}: {e.strerror}") from None
-    return res.orient, kn, res.events, extra
+        raise UserError(f"cannot create {args.out}: {e.strerror}") from None
+    th, _ = knee_ids(ids, args.thigh, args.shank)
+    opensim = (args.side, rs.sensors[th].fs_hz) if args.opensim and th is not None else None
+    made["files"] = ProcessFiles(made["out"], {}, ps, opensim=opensim)
+    return made["files"]
 
 
-def write_results(out, out_dir: str, samples, res, ps, opensim: bool = False, side: str = "right"):
-    """The files of ``gyromag process`` for an offline result (fusion.offline.OfflineResult) but
-    samples.csv: calibration.json, orientation_<id>.csv, knee.csv and, with ``opensim``, the
-    OpenSim files; ``out(name)`` gives the path to write each (a temporary name until an
-    acquire.outputs.OutputSet commits them). A knee.csv left in ``out_dir`` from before is removed
-    when there is no knee now. Returns (the knee written or None, the OpenSim files written)."""
+def _finish_files(args: argparse.Namespace, res, out, extra) -> None:
+    """calibration.json, and no stale knee.csv or OpenSim file from an earlier run (--overwrite)."""
     from gyromag.calib import save_calibration
     from gyromag.calib.result import problem, safe_to_apply
 
-    kn = res.knee if res.knee is not None and not res.knee.reason else None
     save_calibration(out("calibration.json"),  # the raw field's norm only where needed
-                     {sid: r if r.converged and problem(r) is None else safe_to_apply(r, samples["mag_uT"][samples["sensor_id"] == sid])
+                     {sid: r if r.converged and problem(r) is None else safe_to_apply(r, res.field_norm_uT[sid])
                       for sid, r in res.calibrations.items()})
+    kn = res.knee if res.knee is not None and not res.knee.reason else None
+    stale = ["knee.csv"] if kn is None else []
+    if args.opensim:
+        stale += [n for n in OPENSIM_FILES if n not in extra]
+        if res.knee is None:
+            sys.stderr.write("gyromag: --opensim: no orientations.sto or knee.mot: it needs two sensors on one time "
+                             "base (a thigh and a shank whose clocks are aligned)\n")
+        elif "knee.mot" not in extra:
+            sys.stderr.write("gyromag: --opensim: no knee.mot: there is no knee (its reason is among the lines below)\n")
+    for name in stale:
+        p = os.path.join(args.out, name)
+        if os.path.exists(p):  # --overwrite (checked): none now, so none from before
+            os.remove(p)
+
+
+def write_results(out, out_dir: str, samples, res, ps, opensim: bool = False, side: str = "right"):
+    """The files of ``gyromag process`` but samples.csv for an offline result held in memory
+    (fusion.offline.OfflineResult from the notebook API's ``process``), through the same writers
+    as the command; ``out(name)`` gives the path to write each (a temporary name until an
+    acquire.outputs.OutputSet commits them). Returns (the knee written or None, the OpenSim files written)."""
+    from .pairing import PAIR_DTYPE
+    from .process_files import ProcessFiles
+
+    kn = res.knee if res.knee is not None and not res.knee.reason else None
+    rate = 1.0 / float(np.median(np.diff(res.pairing.time_s))) if res.pairing is not None and len(res.pairing.time_s) > 1 else 0.0
+    files = ProcessFiles(out, res.heading_calibrated, ps, write_samples=False, opensim=(side, rate) if opensim else None)
     for sid, (t, q, flags) in res.orient.items():
-        _write_orientation(out(f"orientation_{sid}.csv"), t, q, flags, res.heading_calibrated.get(sid, False), ps)
-    stale = os.path.join(out_dir, "knee.csv")
-    if kn is None and os.path.exists(stale):  # --overwrite (checked): no knee now, so none from before
-        os.remove(stale)
-    if kn is not None:
-        _write_rows(out("knee.csv"), "time_s,knee_deg,knee_adduction_deg,knee_rotation_deg",
-                    [kn.time_s] + [np.round(a, KNEE_DECIMALS) for a in (kn.flexion_deg, kn.adduction_deg, kn.rotation_deg)])
-    extra = _write_opensim(out_dir, side, out, res.pairing, kn) if opensim else []
+        files.orientation(sid, t, q, flags)
+    p = res.pairing
+    if p is not None:
+        rows = np.zeros(len(p.time_s), PAIR_DTYPE)
+        rows["t_s"], rows["common_s"], rows["q1"], rows["q2"], rows["inside"] = (p.time_s, p.common_thigh_s, p.q_thigh,
+                                                                                p.q_shank, p.inside)
+        files.paired(rows, (kn.flexion_deg, kn.adduction_deg, kn.rotation_deg) if kn is not None else None)
+    extra = files.close()
+    args = argparse.Namespace(out=out_dir, opensim=opensim)
+    _finish_files(args, res, out, extra)
     return kn, extra
 
 
-def _write_opensim(out_dir: str, side: str, out, pairing, kn) -> list[str]:
-    """--opensim: orientations.sto (and knee.mot with a knee); one line on stderr for what is not written."""
-    from .opensim import export
-
-    names = export(out, pairing, kn, side) if pairing is not None else []
-    for name in OPENSIM_FILES:
-        stale = os.path.join(out_dir, name)
-        if name not in names and os.path.exists(stale):  # --overwrite (checked): none now, so none from before
-            os.remove(stale)
-    if pairing is None:
-        sys.stderr.write("gyromag: --opensim: no orientations.sto or knee.mot: it needs two sensors on one time base "
-                         "(a thigh and a shank whose clocks are aligned)\n")
-    elif "knee.mot" not in names:
-        sys.stderr.write("gyromag: --opensim: no knee.mot: there is no knee (its reason is among the lines below)\n")
-    return names

@@ -1,17 +1,24 @@
-"""``gyromag process``: the pipeline as an offline job over the whole recording. Live and
-replay stay causal (processor.py); docs/fusion.md says which does what.
+"""``gyromag process``: the pipeline as an offline job over the whole recording. Live and replay
+stay causal (processor.py); docs/fusion.md says which does what.
 
+The input is read in chunks, several times (an acquire.source.Source, or a table in memory),
+so memory is bounded by a chunk and the knee's windows, not by the recording's length:
+
+0. scan (fusion/scan.py): each sensor's rate, host times, gait and field norm, and its gyro
+   at 200 Hz for the clocks;
 1. clocks: where a sensor has no host times (a .bin dump, vendor CSVs), the shank's clock is
-   aligned to the thigh's from the motion (motion_align); when that fails the knee is left out,
-   with the reason, rather than written from misaligned clocks;
+   aligned to the thigh's from the motion (motion_align), and every chunk gets host-time
+   stand-ins from it; when that fails the knee is left out, with the reason, rather than written
+   from misaligned clocks;
 2. pass 1: the online pipeline (Processor) over everything gives each sensor's final
    calibration;
 3. pass 2: the Processor again with that calibration applied from the first sample, so every
    orientation has the calibrated heading throughout (an unconverged sensor gets the file's
-   safe stand-in: the prior or no correction, calib.result.safe_to_apply);
-4. the shank paired with the thigh's samples on the common time axis (``Pairing``: the knee's
-   and the OpenSim export's one time base), and the knee from pass 2's orientations over the
-   whole recording (knee_offline).
+   safe stand-in: the prior or no correction, calib.result.safe_to_apply); the orientations are
+   written as they come, and the thigh's and shank's kept in temporary files (fusion/spill.py);
+4. the shank paired with the thigh's samples on the common time axis (fusion/pairing.py: the
+   knee's and the OpenSim export's one time base), and the knee from pass 2's orientations over
+   the whole recording (knee_offline.solve), written pair chunk by pair chunk.
 """
 from __future__ import annotations
 
@@ -22,20 +29,55 @@ from gyromag.acquire.errors import UserError
 from gyromag.acquire.events import INFO, WARN, Event
 from gyromag.acquire.samples import by_sensor
 
-from .knee_offline import OfflineKnee, OfflineKneeSettings, whole_recording_knee
-from .motion_align import MotionAlignment, align_from_motion
+from .knee_offline import OfflineKnee, OfflineKneeSettings
+from .motion_align import MotionAlignment, MotionAlignmentSettings, align_from_motion
 from .processor import ProcessorSettings
+
+BATCH_S = 30.0  # the Processor's batch (s of samples): fewer per-batch costs; the output does not depend on it
+
+
+@dataclass
+class Pairing:
+    """The shank on the thigh's samples (fusion/pairing.py), in memory: the common time axis of
+    the clock fit (host times, or their stand-ins from the motion) pairs each thigh sample with
+    the shank slerped to it."""
+
+    thigh_id: int
+    shank_id: int
+    time_s: np.ndarray  # the thigh's device time
+    q_thigh: np.ndarray  # (n, 4) sensor-to-ENU, scalar first
+    q_shank: np.ndarray  # (n, 4) the shank's, slerped to the thigh's samples
+    common_thigh_s: np.ndarray  # the thigh's samples on the common axis
+    inside: np.ndarray  # bool: the shank's data covers this thigh sample (knee.unpaired; elsewhere q_shank is held or interpolated, not real)
 
 
 @dataclass
 class OfflineResult:
-    orient: dict  # sid -> (device_time_s, q, flags) from pass 2 (flags: orientation.FLAG_* per sample)
+    orient: dict  # sid -> (device_time_s, q, flags) from pass 2 (flags: orientation.FLAG_* per sample); empty when written to files
     knee: OfflineKnee | None  # None with fewer than two sensors
     calibrations: dict  # sid -> CalibrationResult (pass 1's, or the one given)
     events: list = field(default_factory=list)
     alignment: MotionAlignment | None = None  # set when the clocks were aligned from the motion
     heading_calibrated: dict = field(default_factory=dict)  # sid -> bool: pass 2 applied a converged calibration
-    pairing: "Pairing | None" = None  # thigh and shank on the thigh's samples (None: fewer than two, or clocks not aligned)
+    pairing: Pairing | None = None  # in memory only: thigh and shank on the thigh's samples
+    n_samples: int = 0
+    field_norm_uT: dict = field(default_factory=dict)  # sid -> the raw field's mean norm (no_correction's gain)
+
+    @property
+    def sensor_ids(self) -> list[int]:
+        return sorted(self.field_norm_uT)
+
+
+class TableSource:
+    """A sample table in memory, read as an acquire.source.Source is (``samples(chunk_rows)``)."""
+
+    def __init__(self, samples: np.ndarray) -> None:
+        self.table = samples
+        self.n_samples = len(samples)
+
+    def samples(self, chunk_rows: int = 1 << 16):
+        for i in range(0, len(self.table), chunk_rows):
+            yield self.table[i:i + chunk_rows]
 
 
 def knee_ids(sensor_ids, thigh_id=None, shank_id=None):
@@ -46,27 +88,36 @@ def knee_ids(sensor_ids, thigh_id=None, shank_id=None):
     return th, sh
 
 
-def _no_host_times(per, sid) -> bool:
-    return not np.isfinite(per[sid]["host_time_s"]).any()
+def clock_stand_ins(rs, th, sh):
+    """(prepare, alignment) for a RecordingScan: where the thigh or the shank has no host times,
+    ``prepare(chunk)`` gives both host-time stand-ins from the motion, the thigh's device time
+    since its first sample and the shank's minus the offset found, on the same origin (so the
+    Processor's clock fit pairs them). (None, None): no alignment needed; (None, alignment):
+    needed, not found."""
+    if th is None or sh is None or (rs.sensors[th].has_host_times and rs.sensors[sh].has_host_times):
+        return None, None
+    a = align_from_motion(*rs.sensors[th].alignment_series(), *rs.sensors[sh].alignment_series())
+    if not a.found:
+        return None, a
+    t0 = rs.sensors[th].first_device_time_s
+
+    def prepare(chunk: np.ndarray) -> np.ndarray:
+        out = chunk.copy()
+        for sid, off in ((th, 0.0), (sh, a.offset_s)):
+            m = out["sensor_id"] == sid
+            out["host_time_s"][m] = out["device_time_s"][m] - off - t0
+        return out
+
+    return prepare, a
 
 
 def align_clocks(samples, th, sh):
-    """The table with host-time stand-ins from the motion when the thigh or the shank has no
-    host times: the thigh's device time since its first sample, and the shank's device time
-    minus the offset found, on the same origin (so the Processor's clock fit pairs them).
-    Returns (table, alignment or None: no alignment was needed)."""
-    per = by_sensor(samples)
-    if th is None or sh is None or not (_no_host_times(per, th) or _no_host_times(per, sh)):
-        return samples, None
-    a = align_from_motion(per[th]["device_time_s"], per[th]["gyro_dps"], per[sh]["device_time_s"], per[sh]["gyro_dps"])
-    if not a.found:
-        return samples, a
-    out = samples.copy()
-    t0 = float(per[th]["device_time_s"][0])
-    for sid, off in ((th, 0.0), (sh, a.offset_s)):
-        m = out["sensor_id"] == sid
-        out["host_time_s"][m] = out["device_time_s"][m] - off - t0
-    return out, a
+    """clock_stand_ins on a table in memory: (the table with the stand-ins, alignment or None)."""
+    from .scan import scan
+
+    rs = scan(TableSource(samples).samples(), grid_hz=MotionAlignmentSettings().grid_hz)
+    prepare, a = clock_stand_ins(rs, th, sh)
+    return (prepare(samples) if prepare else samples), a
 
 
 def alignment_event(a: MotionAlignment, th, sh) -> Event:
@@ -78,65 +129,13 @@ def alignment_event(a: MotionAlignment, th, sh) -> Event:
                  f"from the motion ({a.reason}): no knee", WARN)
 
 
-def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, progress=None, settings=None,
-                    threads=None, side: str = "right", knee_settings: OfflineKneeSettings | None = None,
-                    safe_calibration=None) -> OfflineResult:
-    """The offline job (module docstring). ``safe_calibration(sid, result)``: the calibration pass 2
-    applies for pass 1's result (default: calib.result.safe_to_apply with that sensor's field)."""
-    from gyromag.calib.result import problem, safe_to_apply
-
-    from .commands import process_recording
-
-    ids = np.unique(samples["sensor_id"]).tolist()
-    for sid in (thigh_id, shank_id):
-        if sid is not None and sid not in ids:
-            raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, ids))})")
-    th, sh = knee_ids(ids, thigh_id, shank_id)
-    events: list = []
-    ks = knee_settings or OfflineKneeSettings()
-    no_gait = _no_gait(samples, th, sh, ks)
-    aligned, alignment = (samples, None) if no_gait else align_clocks(samples, th, sh)
-    if alignment is not None:
-        events.append(alignment_event(alignment, th, sh))
-    cals = calibration
-    if cals is None:  # pass 1: the online calibration over the whole recording
-        _pass(progress, "pass 1/2: calibrating")
-        _, _, cals, ev1 = process_recording(aligned, None, thigh_id, shank_id, progress, settings, threads, knee=False)
-        events += ev1
-    usable = {}
-    for sid, r in cals.items():
-        ok = r.converged and problem(r) is None
-        usable[sid] = r if ok else (safe_calibration(sid, r) if safe_calibration else
-                                    safe_to_apply(r, samples["mag_uT"][samples["sensor_id"] == sid]))
-    # pass 2: every sample with the final calibration (the knee is the whole-recording one below)
-    _pass(progress, "pass 2/2: orientation" if calibration is None else "orientation")
-    orient, _, _, _ = process_recording(aligned, usable, thigh_id, shank_id, progress, settings, threads, knee=False)
-    result = OfflineResult(orient, None, cals, events, alignment,
-                           {sid: bool(r.converged and problem(r) is None) for sid, r in cals.items()})
-    if th is None or sh is None or (alignment is not None and not alignment.found):
-        return result
-    max_gap = (settings or ProcessorSettings()).knee_max_shank_gap_s
-    result.pairing = pair_shank_on_thigh(aligned, orient, th, sh, max_gap)
-    result.knee = OfflineKnee(reason=no_gait) if no_gait else _knee(aligned, result.pairing, side, ks, max_gap)
-    if result.knee.reason:
-        events.append(Event("knee-none", f"knee: {result.knee.reason}", WARN))
-    events += [Event("knee-quality", w, WARN) for w in result.knee.warnings]
-    events += [Event("knee-gap", n, INFO) for n in result.knee.notes]
-    return result
-
-
-def _no_gait(samples, th, sh, ks: OfflineKneeSettings) -> str:
+def _no_gait(rs, th, sh, ks: OfflineKneeSettings) -> str:
     """The reason there can be no knee for want of gait ("" when either sensor has enough)."""
     if th is None or sh is None:
         return ""
-    per = by_sensor(samples)
-    gait_s = []
-    for sid in (th, sh):
-        t = per[sid]["device_time_s"]
-        fs = 1.0 / float(np.median(np.diff(t))) if len(t) > 1 else 100.0
-        gait_s.append(float((np.linalg.norm(per[sid]["gyro_dps"], axis=1) > ks.gait_dps).sum()) / fs)
-    if max(gait_s) < ks.min_gait_s:
-        return f"the recording has {max(gait_s):.1f} s of gait (at least {ks.min_gait_s:g} s needed): no knee"
+    gait_s = max(rs.sensors[th].gait_s(), rs.sensors[sh].gait_s())
+    if gait_s < ks.min_gait_s:
+        return f"the recording has {gait_s:.1f} s of gait (at least {ks.min_gait_s:g} s needed): no knee"
     return ""
 
 
@@ -146,51 +145,197 @@ def _pass(progress, label: str) -> None:
 
 
 @dataclass
-class Pairing:
-    """The shank on the thigh's samples: the common time axis of the clock fit (the samples' host
-    times, or their stand-ins from the motion) pairs each thigh sample with the shank slerped to it."""
+class _Job:
+    """One offline job's inputs, settings and what the scan found."""
 
-    thigh_id: int
-    shank_id: int
-    time_s: np.ndarray  # the thigh's device time
-    q_thigh: np.ndarray  # (n, 4) sensor-to-ENU, scalar first
-    q_shank: np.ndarray  # (n, 4) the shank's, slerped to the thigh's samples
-    common_thigh_s: np.ndarray  # the thigh's samples on the common axis
-    common_shank_s: np.ndarray  # the shank's samples on the common axis
-    inside: np.ndarray  # bool: the shank's data covers this thigh sample (knee.unpaired; elsewhere q_shank is held or interpolated, not real)
+    source: object
+    rs: object  # fusion.scan.RecordingScan
+    th: int | None
+    sh: int | None
+    prepare: object  # chunk -> chunk with host-time stand-ins, or None
+    settings: ProcessorSettings
+    threads: int | None
+    progress: object
+    thigh_id: int | None
+    shank_id: int | None
 
-
-def pair_shank_on_thigh(samples, orient, th, sh, max_gap_s: float = 0.1) -> Pairing:
-    """Both sensors' orientations on the thigh's samples (Pairing); ``max_gap_s``: a longer gap
-    between two shank samples (its own clock) does not cover the thigh samples in it."""
-    from . import clock, knee
-
-    per = by_sensor(samples)
-    common = {}
-    for sid in (th, sh):
-        fit = clock.fit_clock(per[sid]["device_time_s"], per[sid]["host_time_s"])
-        common[sid] = fit.to_common(per[sid]["device_time_s"])
-    q2 = knee.interp_compiled(common[sh], orient[sh][1], common[th])
-    inside = ~knee.unpaired(common[sh], per[sh]["device_time_s"], common[th], max_gap_s)
-    return Pairing(th, sh, orient[th][0], orient[th][1], q2, common[th], common[sh], inside)
+    def batch_rows(self) -> int:
+        return max(256, int(BATCH_S * sum(s.fs_hz for s in self.rs.sensors.values())))
 
 
-def _knee(samples, pair: Pairing, side, knee_settings, max_gap_s: float) -> OfflineKnee:
-    """The whole-recording knee on the pairing's samples (the shank's gyro and acc interpolated
-    onto them on the common time axis as its orientation was)."""
-    per = by_sensor(samples)
-    th, sh, ct, cs = pair.thigh_id, pair.shank_id, pair.common_thigh_s, pair.common_shank_s
-    g2 = np.stack([np.interp(ct, cs, per[sh]["gyro_dps"][:, i].astype(np.float64)) for i in range(3)], 1)
-    a2 = np.stack([np.interp(ct, cs, per[sh]["acc_g"][:, i].astype(np.float64)) for i in range(3)], 1)
-    t1 = pair.time_s
-    fs = 1.0 / float(np.median(np.diff(t1))) if len(t1) > 1 else 100.0
-    k = whole_recording_knee(t1, pair.q_thigh, pair.q_shank, per[th]["gyro_dps"].astype(np.float64), g2,
-                             per[th]["acc_g"].astype(np.float64), a2, fs, knee_settings, side)
-    gap = ~pair.inside
-    if len(k.time_s) and gap.any():  # no shank there: no knee (never an interpolated or held shank)
-        for a in (k.flexion_deg, k.adduction_deg, k.rotation_deg):
-            a[gap] = np.nan
-        k.notes.append(f"knee: {int(gap.sum())} thigh sample(s) have no value: the shank's data does not cover "
-                       f"them ({float(np.mean(gap)) * 100:.2f} % of the recording: its ends, or gaps over "
-                       f"{max_gap_s:g} s)")
-    return k
+def _run(job: _Job, calibration, on_batch=None):
+    """The Processor (no online knee) over the recording; ``on_batch(raw chunk, chunk by sensor,
+    output)`` after each batch. Returns (calibrations, events)."""
+    from .processor import Processor
+
+    fs = {sid: s.fs_hz for sid, s in job.rs.sensors.items()}
+    threads = job.threads if job.threads is not None else min(2, len(fs))
+    proc = Processor(calibration=calibration, thigh_id=job.thigh_id, shank_id=job.shank_id, fs_hz=fs,
+                     settings=job.settings, threads=threads, knee=False)
+    events, done = [], 0
+    try:
+        for raw in job.source.samples(job.batch_rows()):
+            split = by_sensor(job.prepare(raw) if job.prepare else raw)
+            o = proc.update(split)
+            events += o.events
+            if on_batch is not None:
+                on_batch(raw, split, o)
+            done += len(raw)
+            if job.progress is not None:
+                job.progress.update(done)
+        events += proc.finish().events
+        return proc.calibrations(), events
+    finally:
+        proc.close()
+
+
+def _usable(cals, rs, safe_calibration):
+    """The calibration pass 2 applies per sensor, and whether it is a converged one."""
+    from gyromag.calib.result import problem, safe_to_apply
+
+    usable, ok = {}, {}
+    for sid, r in cals.items():
+        ok[sid] = bool(r.converged and problem(r) is None)
+        usable[sid] = r if ok[sid] else (safe_calibration(sid, r) if safe_calibration else
+                                         safe_to_apply(r, rs.sensors[sid].field_norm_uT))
+    return usable, ok
+
+
+def _pass2(job: _Job, usable, files):
+    """Pass 2: orientations to ``files``, and the thigh's and shank's rows kept (fusion/spill.py).
+    Returns ({sid: Spill}, {sid: clock.WindowMinima})."""
+    from .clock import WindowMinima
+    from .pairing import ORIENT_DTYPE
+    from .spill import Spill
+
+    keep = [sid for sid in (job.th, job.sh) if sid is not None] if job.sh is not None else []
+    spills = {sid: Spill(ORIENT_DTYPE) for sid in keep}
+    minima = {sid: WindowMinima(1.0) for sid in keep}
+
+    def on_batch(raw, split, o):
+        files.samples(raw)
+        for sid, so in o.sensors.items():
+            files.orientation(sid, so.device_time_s, so.q_world_sensor, so.flags.astype(np.uint8))
+            if sid in spills:
+                s = split[sid]
+                rows = np.zeros(len(s), ORIENT_DTYPE)
+                rows["t_s"], rows["host_s"], rows["q"] = so.device_time_s, s["host_time_s"], so.q_world_sensor
+                rows["gyro_dps"], rows["acc_g"] = s["gyro_dps"], s["acc_g"]
+                spills[sid].append(rows)
+                minima[sid].add(so.device_time_s, s["host_time_s"])
+
+    try:
+        _run(job, usable, on_batch)
+    except BaseException:
+        for sp in spills.values():
+            sp.close()
+        raise
+    return spills, minima
+
+
+def _knee(job: _Job, spills, minima, files, ks: OfflineKneeSettings, side: str, no_gait: str, events: list):
+    """Step 4: the pairing and the knee, written to ``files``; returns the OfflineKnee."""
+    from . import knee_offline, pairing
+    from .spill import Spill
+
+    max_gap = job.settings.knee_max_shank_gap_s
+    fit_th, fit_sh = minima[job.th].fit(), minima[job.sh].fit()
+    with Spill(pairing.PAIR_DTYPE) as paired:
+        for rows in pairing.pair(spills[job.th], spills[job.sh], fit_th, fit_sh, max_gap):
+            paired.append(rows)
+        for sp in spills.values():
+            sp.close()
+        kn = OfflineKnee(reason=no_gait) if no_gait else knee_offline.solve(paired, job.rs.sensors[job.th].fs_hz, ks, side)
+        sol, gaps = kn.solution, 0
+        for _, rows in paired.chunks():
+            files.paired(rows, sol.angles(rows) if sol is not None else None)
+            gaps += int((~rows["inside"]).sum())
+    if sol is not None and gaps:
+        kn.notes.append(f"knee: {gaps} thigh sample(s) have no value: the shank's data does not cover "
+                        f"them ({gaps / max(1, paired.n) * 100:.2f} % of the recording: its ends, or gaps over "
+                        f"{max_gap:g} s)")
+    if kn.reason:
+        events.append(Event("knee-none", f"knee: {kn.reason}", WARN))
+    events += [Event("knee-quality", w, WARN) for w in kn.warnings]
+    events += [Event("knee-gap", n, INFO) for n in kn.notes]
+    return kn
+
+
+def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, progress=None, settings=None,
+                    threads=None, side: str = "right", knee_settings: OfflineKneeSettings | None = None,
+                    safe_calibration=None, files=None) -> OfflineResult:
+    """The offline job (module docstring) over ``samples``: a sample table, or an
+    acquire.source.Source (read in chunks). ``files``: a fusion.process_files.ProcessFiles-like
+    sink that takes the orientations and the paired knee chunk by chunk, made by ``files(scan)``
+    once the scan (fusion.scan.RecordingScan) knows the sensors; its ``calibrated`` is set before
+    pass 2. None: everything is collected in the result's arrays. ``safe_calibration(sid, result)``: the calibration pass 2 applies for
+    pass 1's result (default: calib.result.safe_to_apply with that sensor's field)."""
+    from .scan import scan
+
+    source = samples if hasattr(samples, "samples") else TableSource(samples)
+    ks = knee_settings or OfflineKneeSettings()
+    _pass(progress, "reading")
+    rs = scan(source.samples(), ks.gait_dps, MotionAlignmentSettings().grid_hz)
+    if progress is not None and hasattr(progress, "set_total"):
+        progress.set_total(rs.n)
+    sink = files(rs) if files is not None else _Collected()
+    ids = rs.ids()
+    for sid in (thigh_id, shank_id):
+        if sid is not None and sid not in ids:
+            raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, ids))})")
+    th, sh = knee_ids(ids, thigh_id, shank_id)
+    no_gait = _no_gait(rs, th, sh, ks)
+    prepare, alignment = (None, None) if no_gait else clock_stand_ins(rs, th, sh)
+    events: list = [alignment_event(alignment, th, sh)] if alignment is not None else []
+    job = _Job(source, rs, th, sh, prepare, settings or ProcessorSettings(), threads, progress, thigh_id, shank_id)
+    cals = calibration
+    if cals is None:  # pass 1: the online calibration over the whole recording
+        _pass(progress, "pass 1/2: calibrating")
+        cals, ev1 = _run(job, None)
+        events += ev1
+    usable, ok = _usable(cals, rs, safe_calibration)
+    result = OfflineResult({}, None, cals, events, alignment, ok, n_samples=rs.n,
+                           field_norm_uT={sid: s.field_norm_uT for sid, s in rs.sensors.items()})
+    sink.calibrated = ok
+    _pass(progress, "pass 2/2: orientation" if calibration is None else "orientation")
+    if alignment is not None and not alignment.found:
+        job.sh = None  # clocks not aligned: no pairing, no knee
+    spills, minima = _pass2(job, usable, sink)
+    if job.sh is not None:
+        result.knee = _knee(job, spills, minima, sink, ks, side, no_gait, events)
+    if files is None:
+        sink.into(result, th, sh)
+    return result
+
+
+class _Collected:
+    """The sink that keeps the job's chunks in memory (the notebook API's ``process``)."""
+
+    def __init__(self) -> None:
+        self.calibrated: dict = {}
+        self.orient: dict = {}
+        self.pairs: list = []
+        self.angles: list = []
+
+    def samples(self, chunk) -> None:
+        pass  # the caller has the table
+
+    def orientation(self, sid, t_s, q, flags) -> None:
+        self.orient.setdefault(sid, []).append((t_s, q, flags))
+
+    def paired(self, rows, angles) -> None:
+        self.pairs.append(rows[["t_s", "common_s", "q1", "q2", "inside"]])
+        if angles is not None:
+            self.angles.append(angles)
+
+    def into(self, result: OfflineResult, th, sh) -> None:
+        result.orient = {sid: tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+                         for sid, parts in self.orient.items()}
+        if self.pairs:
+            p = np.concatenate(self.pairs)
+            result.pairing = Pairing(th, sh, p["t_s"], p["q1"], p["q2"], p["common_s"], p["inside"])
+        kn = result.knee
+        if kn is not None and self.angles:
+            kn.time_s = result.pairing.time_s
+            kn.flexion_deg, kn.adduction_deg, kn.rotation_deg = (np.concatenate([a[i] for a in self.angles])
+                                                                 for i in range(3))

@@ -59,13 +59,7 @@ def imu_labels(side: str) -> tuple[str, str]:
     return f"femur_{s}_imu", f"tibia_{s}_imu"
 
 
-def _rate_hz(t_s: np.ndarray) -> float:
-    d = np.diff(t_s)
-    d = d[d > 0]
-    return float(1.0 / np.median(d)) if len(d) else 0.0
-
-
-def _quat_cells(q: np.ndarray):
+def quat_cells(q: np.ndarray):
     """'w,x,y,z' text per row (shortest exact decimals of the rounded components)."""
     import pyarrow as pa
     import pyarrow.compute as pc
@@ -74,40 +68,12 @@ def _quat_cells(q: np.ndarray):
     return pc.binary_join_element_wise(*[pa.array(qr[:, i]).cast(pa.string()) for i in range(4)], ",")
 
 
-def write_orientations_sto(f, t_s: np.ndarray, quats: dict[str, np.ndarray]) -> None:
-    """OpenSense orientations file: ``quats`` maps an IMU label to (n, 4) sensor-to-ground quaternions."""
-    from gyromag.acquire.csvfile import write_csv
-
-    head = (f"DataRate={_rate_hz(t_s):.6f}\nDataType=Quaternion\nversion=3\n"
-            f"OpenSimVersion={OPENSIM_VERSION}\nendheader\n")
-    f.write(head.encode("ascii"))
-    write_csv(f, ["time"] + list(quats), [t_s] + [_quat_cells(q) for q in quats.values()], delimiter="\t")
+def sto_header(rate_hz: float) -> bytes:
+    """The orientations file's header lines (up to ``endheader``)."""
+    return (f"DataRate={rate_hz:.6f}\nDataType=Quaternion\nversion=3\n"
+            f"OpenSimVersion={OPENSIM_VERSION}\nendheader\n").encode("ascii")
 
 
-def write_knee_mot(f, t_s: np.ndarray, angles_deg: dict[str, np.ndarray], name: str = "knee") -> None:
-    """OpenSim motion (Storage version 1) file of angle columns in degrees."""
-    from gyromag.acquire.csvfile import write_csv
-
-    head = f"{name}\nversion=1\nnRows={len(t_s)}\nnColumns={1 + len(angles_deg)}\ninDegrees=yes\nendheader\n"
-    f.write(head.encode("ascii"))
-    write_csv(f, ["time"] + list(angles_deg), [t_s] + [np.round(a, 6) for a in angles_deg.values()], delimiter="\t")
-
-
-def export(out, pairing, knee, side: str) -> list[str]:
-    """Write DIR/orientations.sto (and DIR/knee.mot when there is a knee) through ``out(name) ->
-    path``; returns the names written."""
-    th, sh = imu_labels(side)
-    keep = pairing.inside
-    t = pairing.time_s[keep]
-    with open(out("orientations.sto"), "wb") as f:
-        write_orientations_sto(f, t, {th: to_ground(pairing.q_thigh[keep]), sh: to_ground(pairing.q_shank[keep])})
-    names = ["orientations.sto"]
-    if knee is not None:
-        s = "r" if side == "right" else "l"
-        ok = keep & np.isfinite(knee.flexion_deg)
-        with open(out("knee.mot"), "wb") as f:
-            write_knee_mot(f, knee.time_s[ok], {f"knee_flexion_{s}": knee.flexion_deg[ok],
-                                                f"knee_adduction_{s}": knee.adduction_deg[ok],
-                                                f"knee_rotation_{s}": knee.rotation_deg[ok]})
-        names.append("knee.mot")
-    return names
+def mot_header(n_rows: int, n_columns: int, name: str = "knee") -> bytes:
+    """A motion file's header lines (up to ``endheader``); the columns include time."""
+    return f"{name}\nversion=1\nnRows={n_rows}\nnColumns={n_columns}\ninDegrees=yes\nendheader\n".encode("ascii")

@@ -1,0 +1,117 @@
+"""One cheap pass over a recording before ``process`` runs (fusion/offline.py): what the passes
+after it must know about every sensor in advance, in memory that does not grow with the
+recording, bar the gyro kept for aligning clocks (at most ``MotionAlignmentSettings.grid_hz``,
+float32: 24 bytes per kept sample, 17 MB per sensor for an hour at 200 Hz).
+
+Per sensor: the sample count, the median device-time step (the rate the calibrator is built
+for, as ``fusion.commands._fs_estimate`` gives it from the whole table), whether any host times
+exist, the seconds of gait, the raw field's mean norm (``calib.result.no_correction``'s gain) and
+the first device time.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_MAX_STEPS = 4096  # distinct device-time steps kept exactly; beyond it steps are counted in 10 us bins
+
+
+@dataclass
+class SensorScan:
+    """What the scan learnt about one sensor (units in the names)."""
+
+    n: int = 0
+    first_device_time_s: float = float("nan")
+    has_host_times: bool = False
+    gait_samples: int = 0  # samples with |w| above the scan's gait threshold
+    field_norm_sum_uT: float = 0.0
+    field_norm_n: int = 0
+    steps_us: dict = field(default_factory=dict)  # positive device-time step (us) -> count
+    keep_every: int = 1  # the alignment series keeps every keep_every-th sample
+    align_t_s: list = field(default_factory=list)  # device times of the kept samples (chunks)
+    align_gyro_dps: list = field(default_factory=list)  # their gyro (float32 chunks)
+
+    @property
+    def fs_hz(self) -> float:
+        """1 / the median positive device-time step (100 Hz without one), as _fs_estimate."""
+        if not self.steps_us:
+            return 100.0
+        k = np.array(sorted(self.steps_us), dtype=np.float64)
+        c = np.cumsum([self.steps_us[int(v)] for v in k])
+        n = int(c[-1])
+        lo, hi = (k[int(np.searchsorted(c, r, side="right"))] for r in ((n - 1) // 2, n // 2))  # np.median's ranks
+        return float(1e6 / ((lo + hi) / 2.0))
+
+    @property
+    def field_norm_uT(self) -> float:
+        """The raw field's mean norm (uT; NaN without a usable sample)."""
+        return self.field_norm_sum_uT / self.field_norm_n if self.field_norm_n else float("nan")
+
+    def gait_s(self) -> float:
+        return self.gait_samples / self.fs_hz
+
+    def alignment_series(self) -> tuple[np.ndarray, np.ndarray]:
+        """(device time s, gyro deg/s float32) of the kept samples."""
+        if not self.align_t_s:
+            return np.zeros(0), np.zeros((0, 3), np.float32)
+        return np.concatenate(self.align_t_s), np.concatenate(self.align_gyro_dps)
+
+
+@dataclass
+class RecordingScan:
+    sensors: dict = field(default_factory=dict)  # sensor id -> SensorScan
+    n: int = 0
+
+    def ids(self) -> list[int]:
+        return sorted(self.sensors)
+
+
+def _add_steps(sc: SensorScan, t_us: np.ndarray) -> None:
+    d = np.diff(t_us)
+    d = d[d > 0]
+    if len(sc.steps_us) > _MAX_STEPS:
+        d = (d + 5) // 10 * 10
+    v, c = np.unique(d, return_counts=True)
+    for vi, ci in zip(v.tolist(), c.tolist()):
+        sc.steps_us[vi] = sc.steps_us.get(vi, 0) + ci
+
+
+def _add(sc: SensorScan, s: np.ndarray, prev_us, gait_dps: float, grid_hz: float) -> None:
+    if sc.n == 0:
+        sc.first_device_time_s = float(s["device_time_s"][0])
+    t_us = s["device_time_us"]
+    _add_steps(sc, t_us if prev_us is None else np.concatenate(([prev_us], t_us)))
+    sc.has_host_times = sc.has_host_times or bool(np.isfinite(s["host_time_s"]).any())
+    sc.gait_samples += int((np.linalg.norm(s["gyro_dps"], axis=1) > gait_dps).sum())
+    nm = np.linalg.norm(s["mag_uT"], axis=1)
+    nm = nm[np.isfinite(nm) & (nm > 0)]
+    sc.field_norm_sum_uT += float(nm.sum())
+    sc.field_norm_n += len(nm)
+    if sc.n == 0 and len(s) > 1:  # the rate from the first chunk decides the alignment series' stride
+        d = np.diff(s["device_time_s"])
+        d = d[d > 0]
+        fs = 1.0 / float(np.median(d)) if len(d) else grid_hz
+        sc.keep_every = max(1, int(fs // grid_hz))
+    k = (-sc.n) % sc.keep_every  # the index of the first kept sample in this chunk
+    sc.align_t_s.append(s["device_time_s"][k::sc.keep_every].copy())
+    sc.align_gyro_dps.append(s["gyro_dps"][k::sc.keep_every].astype(np.float32))
+    sc.n += len(s)
+
+
+def scan(chunks, gait_dps: float = 30.0, grid_hz: float = 200.0) -> RecordingScan:
+    """The RecordingScan of an iterable of sample tables (acquire.samples.SAMPLE_DTYPE) in
+    arrival order; ``gait_dps``: the |w| over which a sample counts as gait
+    (knee_offline.OfflineKneeSettings.gait_dps); ``grid_hz``: the alignment series' rate
+    (motion_align.MotionAlignmentSettings.grid_hz)."""
+    out = RecordingScan()
+    last_us: dict[int, int] = {}
+    for chunk in chunks:
+        out.n += len(chunk)
+        sid = chunk["sensor_id"]
+        for s in np.unique(sid).tolist():
+            part = chunk[sid == s]
+            sc = out.sensors.setdefault(int(s), SensorScan())
+            _add(sc, part, last_us.get(s), gait_dps, grid_hz)
+            last_us[s] = int(part["device_time_us"][-1])
+    return out

@@ -69,6 +69,19 @@ def read_csv(path: str, names: list[str], int_names: tuple[str, ...] = ()) -> di
     """Columns of a CSV whose header is exactly ``names``: int64 for ``int_names``, float64 (empty
     cells NaN) for the rest. A different header, a cell that is not a number, or an empty integer
     cell is a UserError naming the file."""
+    parts = list(iter_csv(path, names, int_names))
+    if not parts:
+        return {c: np.zeros(0, np.int64 if c in int_names else np.float64) for c in names}
+    return {c: np.concatenate([p[c] for p in parts]) for c in names}
+
+
+READ_BLOCK_BYTES = 1 << 22  # bytes of CSV text parsed at a time by ``iter_csv``
+
+
+def iter_csv(path: str, names: list[str], int_names: tuple[str, ...] = (), block_bytes: int = READ_BLOCK_BYTES):
+    """``read_csv``'s columns a block of rows at a time (pyarrow's streaming reader): memory is
+    one block, whatever the file's length. The same rules and one-line errors as ``read_csv``
+    (an error in a later block comes when that block is read)."""
     import pyarrow as pa
     import pyarrow.csv as pc
 
@@ -76,16 +89,22 @@ def read_csv(path: str, names: list[str], int_names: tuple[str, ...] = ()) -> di
         raise UserError(f"{path}: expected the columns {','.join(names)}")
     types = {c: (pa.int64() if c in int_names else pa.float64()) for c in names}
     try:
-        t = pc.read_csv(path, read_options=pc.ReadOptions(skip_rows=1, column_names=list(names)),
-                        parse_options=pc.ParseOptions(newlines_in_values=False),
-                        convert_options=pc.ConvertOptions(column_types=types, null_values=["", "nan", "NaN"],
-                                                          strings_can_be_null=False))
+        reader = pc.open_csv(path, read_options=pc.ReadOptions(skip_rows=1, column_names=list(names),
+                                                               block_size=block_bytes),
+                             parse_options=pc.ParseOptions(newlines_in_values=False),
+                             convert_options=pc.ConvertOptions(column_types=types, null_values=["", "nan", "NaN"],
+                                                               strings_can_be_null=False))
+        for batch in reader:
+            yield _columns(batch, names, int_names, path)
     except (pa.ArrowInvalid, OSError) as e:
         raise UserError(f"{path}: not a CSV of numbers: {str(e).splitlines()[0]}") from None
+
+
+def _columns(batch, names, int_names, path) -> dict[str, np.ndarray]:
     out = {}
     for c in names:
-        col = t.column(c)
+        col = batch.column(c)
         if c in int_names and col.null_count:
             raise UserError(f"{path}: column {c} has empty cells")
-        out[c] = col.to_numpy() if c in int_names else col.to_numpy().astype(np.float64, copy=False)
+        out[c] = col.to_numpy() if c in int_names else col.to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
     return out

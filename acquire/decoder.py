@@ -294,6 +294,23 @@ class FrameDecoder:
         self._times.append(host_time_s)
         return self._run(final=False)
 
+    def feed_many(self, chunks: list[bytes], host_times_s) -> np.ndarray:
+        """``feed`` of each chunk in turn (each with its host time), in one call of the compiled
+        scan: the same samples and counters as feeding them one by one. For readers of files
+        (acquire/source.py), where a Python call per small chunk would dominate."""
+        lens = [len(c) for c in chunks]
+        keep = [i for i, n in enumerate(lens) if n]  # feed skips empty chunks
+        if not keep:
+            return np.zeros(0, SAMPLE_DTYPE)
+        base = len(self._buf)
+        self._buf += b"".join(chunks)
+        ends = np.cumsum([lens[i] for i in keep]) + base
+        self.counters.bytes_in += int(ends[-1]) - base
+        self._ends += ends.tolist()
+        times = np.asarray(host_times_s, dtype=np.float64)
+        self._times += times[keep].tolist() if len(keep) < len(lens) else times.tolist()
+        return self._run(final=False)
+
     def finish(self) -> np.ndarray:
         """Called once at the end of the stream: frames still pending are judged as they are."""
         return self._run(final=True)

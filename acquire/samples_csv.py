@@ -30,10 +30,21 @@ def write_samples_csv(f, samples: np.ndarray, block_rows: int = 200_000) -> None
 
 def read_samples_csv(path: str) -> np.ndarray:
     """The sample table of a samples CSV; device_time_us is rebuilt as round(device_time_s * 1e6)."""
-    from .csvfile import read_csv
+    parts = list(iter_samples_csv(path))
+    return np.concatenate(parts) if parts else empty(0)
+
+
+def iter_samples_csv(path: str, block_bytes: int | None = None):
+    """``read_samples_csv``'s table a block of rows at a time (memory: one block)."""
+    from .csvfile import READ_BLOCK_BYTES, iter_csv
+
+    for c in iter_csv(path, CSV_COLUMNS, _INT_COLUMNS, block_bytes or READ_BLOCK_BYTES):
+        yield _table(c, path)
+
+
+def _table(c: dict, path: str) -> np.ndarray:
     from .errors import UserError
 
-    c = read_csv(path, CSV_COLUMNS, _INT_COLUMNS)
     s = empty(len(c["seq"]))
     if len(s) and not ((c["sensor_id"] >= 0) & (c["sensor_id"] <= 255)).all():
         raise UserError(f"{path}: sensor_id must be 0..255")

@@ -20,6 +20,7 @@ import struct
 import threading
 import time
 import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 from .errors import UserError, read_input
@@ -230,7 +231,7 @@ def is_session_log(head: bytes) -> bool:
     return n > 0 and head[:n] == MAGIC[:n]
 
 
-def _parse_at(buf: memoryview, pos: int) -> tuple[int, int, float, bytes] | str | None:
+def _parse_at(buf, pos: int) -> tuple[int, int, float, bytes] | str | None:
     """Parse the record at pos: (type, port, t, payload) if valid, 'short' if cut by EOF, None if corrupt."""
     L = len(buf)
     if L - pos < _REC.size:
@@ -241,43 +242,107 @@ def _parse_at(buf: memoryview, pos: int) -> tuple[int, int, float, bytes] | str 
     end = pos + _REC.size + length + 4
     if end > L:
         return "short"
-    body = buf[pos:pos + _REC.size + length]
-    (crc,) = struct.unpack_from("<I", buf, end - 4)
-    if zlib.crc32(body) != crc:
-        return None
-    return rtype, port, t, bytes(buf[pos + _REC.size:pos + _REC.size + length])
+    with memoryview(buf) as mv:
+        (crc,) = struct.unpack_from("<I", mv, end - 4)
+        if zlib.crc32(mv[pos:pos + _REC.size + length]) != crc:
+            return None
+        return rtype, port, t, bytes(mv[pos + _REC.size:pos + _REC.size + length])
 
 
 # Where a record can start: a known type, any port, then a length of at most MAX_PAYLOAD (u32 LE:
 # top byte 0, next at most 0x10). A C-speed prefilter; _parse_at checks each candidate's CRC.
 _CANDIDATE = re.compile(rb"[\x00-\x03].{3}[\x00-\x10]\x00", re.DOTALL)
-
+_CANDIDATE_BYTES = 6  # what _CANDIDATE matches
 
 _NONZERO = re.compile(rb"[^\x00]")
 
+READ_BLOCK_BYTES = 4 << 20
+"""The reader reads the file in blocks of this size (memory: about one block plus one record)."""
 
-def _resync(buf: memoryview, pos: int) -> int | None:
+
+class _Window:
+    """The bytes of a file from absolute offset ``base`` to ``end``, read in blocks as they are
+    needed (``want``) and dropped once passed (``drop``); at most ``size`` bytes are read (the
+    file's size when it was opened)."""
+
+    def __init__(self, f, size: int, block: int = READ_BLOCK_BYTES) -> None:
+        self.f, self.size, self.block = f, size, block
+        self.buf = bytearray()
+        self.base = 0
+
+    @property
+    def end(self) -> int:
+        return self.base + len(self.buf)
+
+    @property
+    def eof(self) -> bool:
+        return self.end >= self.size
+
+    def want(self, abs_end: int) -> bool:
+        """Read until the window reaches ``abs_end`` (or the end of the file); True if it does."""
+        while self.end < abs_end and not self.eof:
+            b = self.f.read(min(self.size - self.end, max(self.block, abs_end - self.end)))
+            if not b:  # the file shrank since it was opened: it ends here
+                self.size = self.end
+                break
+            self.buf += b
+        return self.end >= abs_end
+
+    def drop(self, abs_pos: int) -> None:
+        """Bytes before ``abs_pos`` are no longer needed (dropped a block at a time)."""
+        n = abs_pos - self.base
+        if n > self.block:
+            del self.buf[:n]
+            self.base = abs_pos
+
+    def parse_at(self, pos: int):
+        """``_parse_at`` at absolute ``pos``, with the whole record its length field names in view."""
+        i = pos - self.base
+        if pos + _REC.size + MAX_PAYLOAD + 4 <= self.end or self.eof:  # (most records: far from the window's end)
+            return _parse_at(self.buf, i)
+        self.want(pos + _REC.size)
+        if self.end - pos >= _REC.size:
+            length = _REC.unpack_from(self.buf, pos - self.base)[2]
+            if length <= MAX_PAYLOAD:
+                self.want(pos + _REC.size + length + 4)
+        return _parse_at(self.buf, pos - self.base)
+
+
+def _resync(w: _Window, pos: int) -> int | None:
     """Next position after pos holding a CRC-valid record (None if none): skips a corrupt stretch."""
-    L = len(buf)
     p = pos + 1
-    while p + REC_OVERHEAD <= L:
-        m = _CANDIDATE.search(buf, p)
+    while w.want(p + REC_OVERHEAD):
+        w.drop(p)
+        m = _CANDIDATE.search(w.buf, p - w.base)
         if m is None:
-            return None
-        p = m.start()
-        if isinstance(_parse_at(buf, p), tuple):
+            if w.eof:
+                return None
+            p = max(p, w.end - _CANDIDATE_BYTES + 1)  # a candidate may begin in the last bytes
+            w.want(w.end + 1)
+            continue
+        p = m.start() + w.base
+        if isinstance(w.parse_at(p), tuple):
             return p
-        p = _after_zeros(buf, p + 1)
+        p = _after_zeros(w, p + 1)
     return None
 
 
-def _after_zeros(buf: memoryview, p: int) -> int:
+def _after_zeros(w: _Window, p: int) -> int:
     """The first position at or after p where a record can start, past a run of zero bytes
     (zero-filled blocks after a crash): an all-zero record is never valid (its CRC is not 0)."""
-    if buf[p:p + REC_OVERHEAD] != bytes(REC_OVERHEAD):
+    w.want(p + REC_OVERHEAD)
+    if w.buf[p - w.base:p - w.base + REC_OVERHEAD] != bytes(REC_OVERHEAD):
         return p
-    m = _NONZERO.search(buf, p)
-    return len(buf) if m is None else max(p, m.start() - REC_OVERHEAD + 1)
+    q = p
+    while True:
+        m = _NONZERO.search(w.buf, q - w.base)
+        if m is not None:
+            return max(p, m.start() + w.base - REC_OVERHEAD + 1)
+        if w.eof:
+            return w.end
+        q = w.end
+        w.drop(q)
+        w.want(q + 1)
 
 
 def read_session_log(path: str | os.PathLike) -> Session:
@@ -285,31 +350,55 @@ def read_session_log(path: str | os.PathLike) -> Session:
 
     Raises UserError (one line) if the file is missing, empty or not a session log.
     """
-    path = os.fspath(path)
-    return parse_session_log(read_input(path, what="a session log"), name=path)
+    sess = Session(header={})
+    with open_session_log(path) as (f, size):
+        sess.chunks = list(iter_session_log(f, size, os.fspath(path), sess))
+    return sess
 
 
 def parse_session_log(data: bytes, name: str = "<bytes>") -> Session:
     """``read_session_log`` on bytes already in memory."""
-    if not data:
+    import io
+
+    sess = Session(header={})
+    sess.chunks = list(iter_session_log(io.BytesIO(data), len(data), name, sess))
+    return sess
+
+
+@contextmanager
+def open_session_log(path):
+    """``with open_session_log(path) as (f, size):`` the open file and its size; a missing or
+    unreadable path is a one-line UserError."""
+    path = os.fspath(path)
+    read_input(path, 0, what="a session log")  # the one-line errors of a missing / unreadable path
+    with open(path, "rb") as f:
+        yield f, os.fstat(f.fileno()).st_size
+
+
+def iter_session_log(f, size: int, name: str, sess: Session, block: int = READ_BLOCK_BYTES):
+    """The (port, host_time_s, payload) of each data record of the log in ``f`` (``size`` bytes),
+    in file order, read block by block; ``sess`` receives the header, events, end and notes as
+    they are read (complete once the iteration has finished). Memory: about one block."""
+    if not size:
         raise UserError(f"{name} is empty: not a session log (nothing was recorded)")
-    if not is_session_log(data[:len(MAGIC)]):
+    w = _Window(f, size, block)
+    w.want(len(MAGIC))
+    if not is_session_log(bytes(w.buf[:len(MAGIC)])):
         raise UserError(f"{name} is not a gyromag session log (wrong magic bytes); record one with `gyromag record`")
-    L = len(data)
-    if L < len(MAGIC):
-        return Session(header={}, note=f"cut at byte {L}: inside the file magic (no header)", size_bytes=L)
-    buf = memoryview(data)
-    pos = len(MAGIC)
-    sess = Session(header={}, size_bytes=L)
+    sess.size_bytes = size
+    if size < len(MAGIC):
+        sess.note = f"cut at byte {size}: inside the file magic (no header)"
+        return
     notes: list[str] = []
-    first = True
-    while pos < L:
-        r = _parse_at(buf, pos)
+    pos, first = len(MAGIC), True
+    while pos < w.size:
+        w.drop(pos)
+        r = w.parse_at(pos)
         if not isinstance(r, tuple):  # corrupt, or cut by the end of the file: is there a valid record after it?
-            nxt = _resync(buf, pos)
+            cut = _cut_note(w, pos, first) if r == "short" else None
+            nxt = _resync(w, pos)
             if nxt is None:
-                notes.append(_cut_note(buf, pos, first) if r == "short" else
-                             f"bytes {pos}..{L} are not valid records (corrupt or cut); ignored")
+                notes.append(cut or f"bytes {pos}..{w.size} are not valid records (corrupt or cut); ignored")
                 break
             notes.append(f"bytes {pos}..{nxt} corrupt; skipped ({nxt - pos} bytes skipped)")
             sess.bytes_skipped += nxt - pos
@@ -324,23 +413,25 @@ def parse_session_log(data: bytes, name: str = "<bytes>") -> Session:
             else:
                 sess.header = _header(payload, notes, name)
                 continue
-        _take_record(sess, rtype, port, t, payload, notes)
+        if rtype == DATA:
+            yield port, t, payload
+        else:
+            _take_record(sess, rtype, port, t, payload, notes)
         if sess.complete:
-            if pos < L:
-                notes.append(f"{L - pos} bytes after the end record ignored")
+            if pos < w.size:
+                notes.append(f"{w.size - pos} bytes after the end record ignored")
             break
     if not sess.complete and not notes:
-        notes.append(f"no end record: recording was not closed cleanly (file ends at byte {L} on a record boundary)")
+        notes.append(f"no end record: recording was not closed cleanly (file ends at byte {w.size} on a record boundary)")
     sess.note = "; ".join(notes) if notes else None
-    return sess
 
 
-def _cut_note(buf: memoryview, pos: int, first: bool) -> str:
+def _cut_note(w: _Window, pos: int, first: bool) -> str:
     """The note for a last record cut by the end of the file at ``pos``."""
-    L = len(buf)
-    need = "at least %d" % REC_OVERHEAD
+    L = w.size
+    need = f"at least {REC_OVERHEAD}"
     if L - pos >= _REC.size:
-        need = str(REC_OVERHEAD + _REC.unpack_from(buf, pos)[2])
+        need = str(REC_OVERHEAD + _REC.unpack_from(w.buf, pos - w.base)[2])
     what = "header record" if first else "last record"
     return f"cut at byte {L}: {what} incomplete ({L - pos} of {need} bytes)"
 

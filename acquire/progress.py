@@ -13,9 +13,10 @@ class Progress:
     """``update(done)`` as the work advances (``done`` in ``unit``s, of ``total``); ``next_pass``
     when a job goes over its input again (process: calibrate, then orient); ``done()`` at the end."""
 
-    def __init__(self, total: float, label: str = "", unit: str = "s", passes: int = 1, stream=None,
+    def __init__(self, total: float | None, label: str = "", unit: str = "s", passes: int = 1, stream=None,
                  width: int = 30) -> None:
-        self.per_pass = max(float(total), 1e-9)
+        self.known = total is not None  # None: counted, not yet known (set_total), so no bar meanwhile
+        self.per_pass = max(float(total or 0.0), 1e-9)
         self.total = self.per_pass * max(1, int(passes))
         self.label = label
         self.unit = unit
@@ -31,6 +32,7 @@ class Progress:
         passes = self.total / self.per_pass
         self.per_pass = max(float(total), 1e-9)
         self.total = self.per_pass * passes
+        self.known = True
 
     def next_pass(self, label: str) -> None:
         """Called as each pass over the input begins."""
@@ -38,6 +40,9 @@ class Progress:
         self.label = label
 
     def text(self, done: float) -> str:
+        if not self.known:
+            el = max(time.monotonic() - self.t0, 1e-9)
+            return f"{self.label}  {done:.0f} {self.unit}  ({done / el:.0f} {self.unit}/s)"
         done = max(0, self.passes_done) * self.per_pass + done
         frac = min(1.0, max(0.0, done / self.total))
         el = time.monotonic() - self.t0
@@ -51,7 +56,7 @@ class Progress:
         if not self.enabled:
             return
         now = time.monotonic()
-        if now - self._last < 0.1 and done < self.per_pass:
+        if now - self._last < 0.1 and (done < self.per_pass or not self.known):
             return
         self._last = now
         self.stream.write("\r" + self.text(done) + "\033[K")

@@ -137,8 +137,9 @@ def _check_process_outputs(args: argparse.Namespace, sensor_ids=()) -> None:
         raise UserError(f"--out {args.out} is a file; process writes a directory of files")
     names = ["samples.csv", "calibration.json", "knee.csv"] + [f"orientation_{sid}.csv" for sid in sensor_ids]
     names += list(OPENSIM_FILES) if args.opensim else []
-    outs = [("--out", os.path.join(args.out, n)) for n in names]
-    outs += [("--out", f) for f in sorted(glob.glob(os.path.join(glob.escape(args.out), "orientation_*.csv")))]
+    paths = [os.path.join(args.out, n) for n in names]
+    paths += sorted(glob.glob(os.path.join(glob.escape(args.out), "orientation_*.csv")))  # stale ones, too
+    outs = [("--out", p) for p in dict.fromkeys(paths)]  # each once (a stale file may be one we write)
     check_outputs(outs, [("INPUT", p) for p in args.input] + [("--calibration", args.calibration)], args.overwrite)
 
 
@@ -157,7 +158,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     cal = load_for_use(args.calibration, lambda line: sys.stderr.write(f"gyromag: {line}\n")) if args.calibration else None
     src = open_input(args.input)
     ps = settings_for(args.sensor_profile)
-    bar = Progress(1, label="processing", unit="samples", passes=2 if cal is not None else 3)
+    bar = Progress(None, label="processing", unit="samples", passes=2 if cal is not None else 3)
     made = {}
     with OutputSet() as outs:  # every file under a temporary name until all are complete
         made["out"] = lambda name: outs.add(os.path.join(args.out, name))

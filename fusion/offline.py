@@ -33,6 +33,7 @@ from .knee_offline import OfflineKnee, OfflineKneeSettings
 from .motion_align import MotionAlignment, MotionAlignmentSettings, align_from_motion
 from .processor import ProcessorSettings
 
+SCAN_ROWS = 1 << 16  # rows per chunk of the scan (7 MB)
 BATCH_S = 30.0  # the Processor's batch (s of samples): fewer per-batch costs; the output does not depend on it
 
 
@@ -137,6 +138,16 @@ def _no_gait(rs, th, sh, ks: OfflineKneeSettings) -> str:
     if gait_s < ks.min_gait_s:
         return f"the recording has {gait_s:.1f} s of gait (at least {ks.min_gait_s:g} s needed): no knee"
     return ""
+
+
+def _counted(chunks, progress):
+    """The chunks, each counted on ``progress`` as it passes."""
+    done = 0
+    for c in chunks:
+        done += len(c)
+        if progress is not None:
+            progress.update(done)
+        yield c
 
 
 def _pass(progress, label: str) -> None:
@@ -275,7 +286,8 @@ def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, pro
     source = samples if hasattr(samples, "samples") else TableSource(samples)
     ks = knee_settings or OfflineKneeSettings()
     _pass(progress, "reading")
-    rs = scan(source.samples(), ks.gait_dps, MotionAlignmentSettings().grid_hz)
+    logs_only = set(str(getattr(source, "kind", "")).split("+")) == {"session-log"}  # host times throughout
+    rs = scan(_counted(source.samples(SCAN_ROWS), progress), ks.gait_dps, MotionAlignmentSettings().grid_hz, keep_alignment=not logs_only)
     if progress is not None and hasattr(progress, "set_total"):
         progress.set_total(rs.n)
     sink = files(rs) if files is not None else _Collected()

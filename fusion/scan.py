@@ -1,7 +1,8 @@
 """One cheap pass over a recording before ``process`` runs (fusion/offline.py): what the passes
 after it must know about every sensor in advance, in memory that does not grow with the
-recording, bar the gyro kept for aligning clocks (at most ``MotionAlignmentSettings.grid_hz``,
-float32: 24 bytes per kept sample, 17 MB per sensor for an hour at 200 Hz).
+recording, bar the gyro kept for aligning clocks where there are no host times (at most
+``MotionAlignmentSettings.grid_hz``, float32: 20 bytes per kept sample, 14 MB per sensor for an
+hour at 200 Hz).
 
 Per sensor: the sample count, the median device-time step (the rate the calibrator is built
 for, as ``fusion.commands._fs_estimate`` gives it from the whole table), whether any host times
@@ -77,7 +78,7 @@ def _add_steps(sc: SensorScan, t_us: np.ndarray) -> None:
         sc.steps_us[vi] = sc.steps_us.get(vi, 0) + ci
 
 
-def _add(sc: SensorScan, s: np.ndarray, prev_us, gait_dps: float, grid_hz: float) -> None:
+def _add(sc: SensorScan, s: np.ndarray, prev_us, gait_dps: float, grid_hz: float, keep: bool) -> None:
     if sc.n == 0:
         sc.first_device_time_s = float(s["device_time_s"][0])
     t_us = s["device_time_us"]
@@ -93,17 +94,19 @@ def _add(sc: SensorScan, s: np.ndarray, prev_us, gait_dps: float, grid_hz: float
         d = d[d > 0]
         fs = 1.0 / float(np.median(d)) if len(d) else grid_hz
         sc.keep_every = max(1, int(fs // grid_hz))
-    k = (-sc.n) % sc.keep_every  # the index of the first kept sample in this chunk
-    sc.align_t_s.append(s["device_time_s"][k::sc.keep_every].copy())
-    sc.align_gyro_dps.append(s["gyro_dps"][k::sc.keep_every].astype(np.float32))
+    if keep:
+        k = (-sc.n) % sc.keep_every  # the index of the first kept sample in this chunk
+        sc.align_t_s.append(s["device_time_s"][k::sc.keep_every].copy())
+        sc.align_gyro_dps.append(s["gyro_dps"][k::sc.keep_every].astype(np.float32))
     sc.n += len(s)
 
 
-def scan(chunks, gait_dps: float = 30.0, grid_hz: float = 200.0) -> RecordingScan:
+def scan(chunks, gait_dps: float = 30.0, grid_hz: float = 200.0, keep_alignment: bool = True) -> RecordingScan:
     """The RecordingScan of an iterable of sample tables (acquire.samples.SAMPLE_DTYPE) in
     arrival order; ``gait_dps``: the |w| over which a sample counts as gait
     (knee_offline.OfflineKneeSettings.gait_dps); ``grid_hz``: the alignment series' rate
-    (motion_align.MotionAlignmentSettings.grid_hz)."""
+    (motion_align.MotionAlignmentSettings.grid_hz); ``keep_alignment``: False when every sample
+    has a host time (session logs), so no clocks need aligning from the motion."""
     out = RecordingScan()
     last_us: dict[int, int] = {}
     for chunk in chunks:
@@ -112,6 +115,6 @@ def scan(chunks, gait_dps: float = 30.0, grid_hz: float = 200.0) -> RecordingSca
         for s in np.unique(sid).tolist():
             part = chunk[sid == s]
             sc = out.sensors.setdefault(int(s), SensorScan())
-            _add(sc, part, last_us.get(s), gait_dps, grid_hz)
+            _add(sc, part, last_us.get(s), gait_dps, grid_hz, keep_alignment)
             last_us[s] = int(part["device_time_us"][-1])
     return out

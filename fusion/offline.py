@@ -2,8 +2,9 @@
 replay stay causal (processor.py); docs/fusion.md says which does what.
 
 1. clocks: where a sensor has no host times (a .bin dump, vendor CSVs), the shank's clock is
-   aligned to the thigh's from the motion (motion_align); when that fails the knee is left out,
-   with the reason, rather than written from misaligned clocks;
+   aligned to the thigh's from the motion (motion_align: an offset and, on a long recording,
+   the clocks' relative drift); when that fails the knee is left out, with the reason, rather
+   than written from misaligned clocks;
 2. pass 1: the online pipeline (Processor) over everything gives each sensor's final
    calibration;
 3. pass 2: the Processor again with that calibration applied from the first sample, so every
@@ -50,30 +51,35 @@ def _no_host_times(per, sid) -> bool:
     return not np.isfinite(per[sid]["host_time_s"]).any()
 
 
-def align_clocks(samples, th, sh):
+def align_clocks(samples, th, sh, settings=None):
     """The table with host-time stand-ins from the motion when the thigh or the shank has no
     host times: the thigh's device time since its first sample, and the shank's device time
-    minus the offset found, on the same origin (so the Processor's clock fit pairs them).
-    Returns (table, alignment or None: no alignment was needed)."""
+    mapped to the thigh's clock through the fitted line (MotionAlignment.to_reference_s: offset
+    and drift), on the same origin (so the Processor's clock fit pairs them).
+    ``settings``: motion_align.MotionAlignmentSettings (default: its defaults). Returns (table,
+    alignment or None: no alignment was needed)."""
     per = by_sensor(samples)
     if th is None or sh is None or not (_no_host_times(per, th) or _no_host_times(per, sh)):
         return samples, None
-    a = align_from_motion(per[th]["device_time_s"], per[th]["gyro_dps"], per[sh]["device_time_s"], per[sh]["gyro_dps"])
+    a = align_from_motion(per[th]["device_time_s"], per[th]["gyro_dps"], per[sh]["device_time_s"], per[sh]["gyro_dps"],
+                          settings)
     if not a.found:
         return samples, a
     out = samples.copy()
     t0 = float(per[th]["device_time_s"][0])
-    for sid, off in ((th, 0.0), (sh, a.offset_s)):
+    for sid, to_thigh in ((th, lambda t: t), (sh, a.to_reference_s)):
         m = out["sensor_id"] == sid
-        out["host_time_s"][m] = out["device_time_s"][m] - off - t0
+        out["host_time_s"][m] = to_thigh(out["device_time_s"][m]) - t0
     return out, a
 
 
 def alignment_event(a: MotionAlignment, th, sh) -> Event:
     if a.found:
+        drift = (f"drift {a.drift_ppm:+.1f} +/- {a.drift_sigma_ppm:.1f} ppm over {a.drift_windows} windows; the offset at "
+                 f"sensor {th}'s device time {a.t_ref_s:.1f} s" if not a.drift_reason else f"no drift: {a.drift_reason}")
         return Event("clock-aligned", f"clocks: no host times; sensor {sh}'s clock aligned to sensor {th}'s from the "
                      f"motion: offset {a.offset_s:+.4f} s (correlation {a.peak:.2f}, confidence {a.confidence:.2f}, "
-                     f"hinge residual {a.hinge_residual_dps:.1f} deg/s)", INFO)
+                     f"hinge residual {a.hinge_residual_dps:.1f} deg/s; {drift})", INFO)
     return Event("clock-unaligned", f"clocks: no host times and sensor {th}'s and {sh}'s clocks could not be aligned "
                  f"from the motion ({a.reason}): no knee", WARN)
 

@@ -4,6 +4,7 @@ degrees of freedom, clocks aligned from the motion when there are no host times,
 from __future__ import annotations
 
 import csv
+import re
 
 import numpy as np
 import pytest
@@ -72,10 +73,13 @@ def test_a_bin_without_host_times_gets_its_clocks_from_the_motion(walk3d, tmp_pa
     assert main(["process", str(log), "--out", str(tmp_path / "log")]) == 0
     assert main(["process", str(bin_path), "--out", str(tmp_path / "bin")]) == 0
     err = capsys.readouterr().err
-    assert "aligned to sensor 1's from the motion: offset +0.37" in err
+    off = float(re.search(r"aligned to sensor 1's from the motion: offset ([-+0-9.]+) s", err).group(1))
+    assert abs(off - (0.37 + 40e-6 * 22.5)) < 0.003  # at the middle of the thigh's 45 s (40 ppm)
     a = _score(sim, _knee_csv(tmp_path / "log" / "knee.csv"))
     b = _score(sim, _knee_csv(tmp_path / "bin" / "knee.csv"))
-    assert b["coverage"] >= 0.99 and abs(b["knee_deg"] - a["knee_deg"]) <= 0.5
+    # the .bin's knee is no worse than the session log's by more than 0.5 deg (it may be better:
+    # the motion can pair the two sensors closer than the host times' clock fit does)
+    assert b["coverage"] >= 0.99 and b["knee_deg"] <= a["knee_deg"] + 0.5, (a, b)
 
 
 def test_motion_alignment_finds_a_known_offset_and_refuses_unrelated_motion():
@@ -86,11 +90,73 @@ def test_motion_alignment_finds_a_known_offset_and_refuses_unrelated_motion():
     for extra_s in (0.0, -1.9, 12.5):  # any offset, beyond a stride too
         a = align_from_motion(t1, g1, t2 + extra_s, g2)
         assert a.found and abs(a.offset_s - (true + extra_s)) < 0.005, a
+        assert a.drift_ppm == 0.0 and "a drift is fitted from 600 s" in a.drift_reason  # too short for one
     rng = np.random.default_rng(0)
     blocks = np.array_split(np.arange(len(g2)), 40)
     shuffled = np.concatenate([blocks[i] for i in rng.permutation(len(blocks))])
     a = align_from_motion(t1, g1, t2, g2[shuffled])
     assert not a.found and a.reason
+
+
+def test_motion_alignment_of_a_1khz_walk_decimated_to_200hz_float32():
+    """As `process` feeds it: the gyros at most 200 Hz (means of 5 samples of 1 kHz) and float32."""
+    sim = scenarios.generate("walk-park", seed=2, fs_hz=1000.0, duration_s=40.0)
+    per = by_sensor(sim.samples)
+    true = float(np.interp(20.0, sim.truth[2].t_s, per[2]["device_time_s"])
+                 - np.interp(20.0, sim.truth[1].t_s, per[1]["device_time_s"]))
+
+    def dec(x):
+        return x[: len(x) // 5 * 5].reshape(len(x) // 5, 5, *x.shape[1:]).mean(axis=1).astype(np.float32)
+
+    t1, g1, t2, g2 = (dec(per[i][k]) for i in (1, 2) for k in ("device_time_s", "gyro_dps"))
+    assert t1.dtype == g2.dtype == np.float32 and np.median(np.diff(t1)) > 0.0049
+    full = align_from_motion(per[1]["device_time_s"], per[1]["gyro_dps"], per[2]["device_time_s"], per[2]["gyro_dps"])
+    a = align_from_motion(t1, g1, t2, g2)
+    assert a.found and abs(a.offset_s - true) < 0.005 and abs(a.offset_s - full.offset_s) < 0.002, (a, full)
+
+
+def _late_knee_rmse(sim, aligned, last_s: float = 300.0) -> float:
+    """Flexion RMSE over the last ``last_s`` of the whole-recording knee from the true
+    orientations, paired through ``aligned``'s clocks: only the clock alignment is in the error."""
+    from gyromag.fusion.knee_offline import OfflineKneeSettings
+    from gyromag.fusion.offline import _knee, pair_shank_on_thigh
+
+    orient = {sid: (tr.device_time_s, tr.q_world_sensor, None) for sid, tr in sim.truth.items()}
+    k = _knee(aligned, pair_shank_on_thigh(aligned, orient, 1, 2), "right", OfflineKneeSettings(), 0.1)
+    late = k.time_s >= k.time_s[-1] - last_s
+    e = k.flexion_deg[late] - np.interp(k.time_s[late], sim.knee["t_s"], sim.knee["knee_deg"])
+    assert np.isfinite(e).mean() > 0.99
+    return float(np.sqrt(np.nanmean(e ** 2)))
+
+
+def test_clock_drift_is_found_on_a_long_walk_and_keeps_its_late_knee():
+    """20 min of walk3d without host times, the shank's clock 80 ppm fast (96 ms over the walk):
+    the drift is found, and late in the walk the knee stays where a drift-free walk's is, while
+    the best single offset (at the middle) is ~48 ms off at the ends and the knee with it."""
+    from gyromag.fusion.motion_align import MotionAlignmentSettings
+    from gyromag.fusion.offline import align_clocks, alignment_event
+
+    sim = scenarios.generate("walk3d-park", seed=4, duration_s=1200.0, clock_drift_ppm={2: 80.0})
+    aligned, a = align_clocks(sim.samples, 1, 2)
+    assert a.found and not a.drift_reason and abs(a.drift_ppm - 80.0) < 10.0 and 0 < a.drift_sigma_ppm < 5.0, a
+    assert abs(a.drift_ppm - 80.0) < 3 * a.drift_sigma_ppm + 0.5  # the uncertainty is honest
+    said = re.search(r"; drift ([-+0-9.]+) \+/- ([0-9.]+) ppm over", alignment_event(a, 1, 2).text)
+    assert said and abs(float(said.group(1)) - 80.0) < 10.0 and float(said.group(2)) == round(a.drift_sigma_ppm, 1)
+    per = by_sensor(aligned)
+    for t in (30.0, 600.0, 1170.0):  # the stand-ins pair the two at one true instant, start to end
+        i2 = np.searchsorted(sim.truth[2].t_s, t)
+        drift_free = np.interp(sim.truth[2].t_s[i2], sim.truth[1].t_s, per[1]["host_time_s"])
+        assert abs(per[2]["host_time_s"][i2] - drift_free) < 0.003
+    line = _late_knee_rmse(sim, aligned)
+    single = _late_knee_rmse(sim, align_clocks(sim.samples, 1, 2, MotionAlignmentSettings(min_drift_span_s=np.inf))[0])
+
+    sim0 = scenarios.generate("walk3d-park", seed=4, duration_s=700.0, clock_drift_ppm={2: 0.0})
+    aligned0, a0 = align_clocks(sim0.samples, 1, 2)
+    assert a0.found and a0.drift_ppm == 0.0 and "within 3 standard errors" in a0.drift_reason, a0
+    assert "no drift: a drift of" in alignment_event(a0, 1, 2).text
+    no_drift = _late_knee_rmse(sim0, aligned0)
+    print(f"late knee RMSE: drift modelled {line:.2f} deg, single offset {single:.2f}, no drift {no_drift:.2f}")
+    assert line <= no_drift + 0.2 and single >= line + 2.0, (line, single, no_drift)
 
 
 def test_unalignable_clocks_leave_the_knee_out(tmp_path, capsys):
@@ -146,8 +212,6 @@ def test_two_vendor_csvs_one_per_sensor_give_the_knee(tmp_path, capsys):
     assert main(["process", str(thigh), str(shank), "--thigh", "1", "--shank", "2", "--out", str(tmp_path / "o")]) == 0
     err = capsys.readouterr().err
     assert "vendor CSVs as sensors 1 (thigh.csv), 2 (shank.csv)" in err
-    import re
-
     off = float(re.search(r"from the motion: offset ([-+0-9.]+) s", err).group(1))
     assert abs(off + 0.42) < 0.005  # the shank's clock reads 0.42 s less at the same instant
     k = _knee_csv(tmp_path / "o" / "knee.csv")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import re
 import subprocess
 import sys
 
@@ -139,7 +140,8 @@ def test_replay_of_a_bin_aligns_the_clocks_from_the_motion(tmp_path, capsys):
     path = tmp_path / "walk.bin"
     path.write_bytes(build_stream(sim).data)
     _replay(str(path), tmp_path / "b.rrd")
-    assert "aligned to sensor 1's from the motion: offset +0.37" in capsys.readouterr().err
+    off = re.search(r"aligned to sensor 1's from the motion: offset ([-+0-9.]+) s", capsys.readouterr().err)
+    assert off and abs(float(off.group(1)) - 0.37) < 0.004  # 0.37 s, and 40 ppm drift (not fitted over 30 s)
     knee = read_rrd(str(tmp_path / "b.rrd"))[E.KNEE]["Scalars:scalars"]
     v, t = knee.flat(), knee.time(E.device_time(1))
     ok = np.isfinite(v)

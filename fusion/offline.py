@@ -7,9 +7,9 @@ so memory is bounded by a chunk and the knee's windows, not by the recording's l
 0. scan (fusion/scan.py): each sensor's rate, host times, gait and field norm, and its gyro
    at 200 Hz for the clocks;
 1. clocks: where a sensor has no host times (a .bin dump, vendor CSVs), the shank's clock is
-   aligned to the thigh's from the motion (motion_align), and every chunk gets host-time
-   stand-ins from it; when that fails the knee is left out, with the reason, rather than written
-   from misaligned clocks;
+   aligned to the thigh's from the motion (motion_align: an offset and, on a long recording,
+   the clocks' relative drift), and every chunk gets host-time stand-ins from it; when that
+   fails the knee is left out, with the reason, rather than written from misaligned clocks;
 2. pass 1: the online pipeline (Processor) over everything gives each sensor's final
    calibration;
 3. pass 2: the Processor again with that calibration applied from the first sample, so every
@@ -89,43 +89,48 @@ def knee_ids(sensor_ids, thigh_id=None, shank_id=None):
     return th, sh
 
 
-def clock_stand_ins(rs, th, sh):
+def clock_stand_ins(rs, th, sh, settings=None):
     """(prepare, alignment) for a RecordingScan: where the thigh or the shank has no host times,
     ``prepare(chunk)`` gives both host-time stand-ins from the motion, the thigh's device time
-    since its first sample and the shank's minus the offset found, on the same origin (so the
+    since its first sample and the shank's device time mapped to the thigh's clock through the
+    fitted line (MotionAlignment.to_reference_s: offset and drift), on the same origin (so the
     Processor's clock fit pairs them). (None, None): no alignment needed; (None, alignment):
-    needed, not found."""
+    needed, not found. ``settings``: motion_align.MotionAlignmentSettings."""
     if th is None or sh is None or (rs.sensors[th].has_host_times and rs.sensors[sh].has_host_times):
         return None, None
-    a = align_from_motion(*rs.sensors[th].alignment_series(), *rs.sensors[sh].alignment_series())
+    a = align_from_motion(*rs.sensors[th].alignment_series(), *rs.sensors[sh].alignment_series(), settings)
     if not a.found:
         return None, a
     t0 = rs.sensors[th].first_device_time_s
 
     def prepare(chunk: np.ndarray) -> np.ndarray:
         out = chunk.copy()
-        for sid, off in ((th, 0.0), (sh, a.offset_s)):
+        for sid, to_thigh in ((th, lambda t: t), (sh, a.to_reference_s)):
             m = out["sensor_id"] == sid
-            out["host_time_s"][m] = out["device_time_s"][m] - off - t0
+            out["host_time_s"][m] = to_thigh(out["device_time_s"][m]) - t0
         return out
 
     return prepare, a
 
 
-def align_clocks(samples, th, sh):
-    """clock_stand_ins on a table in memory: (the table with the stand-ins, alignment or None)."""
+def align_clocks(samples, th, sh, settings=None):
+    """clock_stand_ins on a table in memory: (the table with the stand-ins, alignment or None).
+    ``settings``: motion_align.MotionAlignmentSettings (default: its defaults)."""
     from .scan import scan
 
-    rs = scan(TableSource(samples).samples(), grid_hz=MotionAlignmentSettings().grid_hz)
-    prepare, a = clock_stand_ins(rs, th, sh)
+    st = settings or MotionAlignmentSettings()
+    rs = scan(TableSource(samples).samples(), grid_hz=st.grid_hz)
+    prepare, a = clock_stand_ins(rs, th, sh, st)
     return (prepare(samples) if prepare else samples), a
 
 
 def alignment_event(a: MotionAlignment, th, sh) -> Event:
     if a.found:
+        drift = (f"drift {a.drift_ppm:+.1f} +/- {a.drift_sigma_ppm:.1f} ppm over {a.drift_windows} windows; the offset at "
+                 f"sensor {th}'s device time {a.t_ref_s:.1f} s" if not a.drift_reason else f"no drift: {a.drift_reason}")
         return Event("clock-aligned", f"clocks: no host times; sensor {sh}'s clock aligned to sensor {th}'s from the "
                      f"motion: offset {a.offset_s:+.4f} s (correlation {a.peak:.2f}, confidence {a.confidence:.2f}, "
-                     f"hinge residual {a.hinge_residual_dps:.1f} deg/s)", INFO)
+                     f"hinge residual {a.hinge_residual_dps:.1f} deg/s; {drift})", INFO)
     return Event("clock-unaligned", f"clocks: no host times and sensor {th}'s and {sh}'s clocks could not be aligned "
                  f"from the motion ({a.reason}): no knee", WARN)
 

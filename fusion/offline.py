@@ -249,19 +249,19 @@ def _pass2(job: _Job, usable, files):
     return spills, minima
 
 
-def _knee(job: _Job, spills, minima, files, ks: OfflineKneeSettings, side: str, no_gait: str, events: list):
+def _knee(th, sh, fs_hz: float, max_gap: float, spills, minima, files, ks: OfflineKneeSettings, side: str,
+          no_gait: str, events: list):
     """Step 4: the pairing and the knee, written to ``files``; returns the OfflineKnee."""
     from . import knee_offline, pairing
     from .spill import Spill
 
-    max_gap = job.settings.knee_max_shank_gap_s
-    fit_th, fit_sh = minima[job.th].fit(), minima[job.sh].fit()
+    fit_th, fit_sh = minima[th].fit(), minima[sh].fit()
     with Spill(pairing.PAIR_DTYPE) as paired:
-        for rows in pairing.pair(spills[job.th], spills[job.sh], fit_th, fit_sh, max_gap):
+        for rows in pairing.pair(spills[th], spills[sh], fit_th, fit_sh, max_gap):
             paired.append(rows)
         for sp in spills.values():
             sp.close()
-        kn = OfflineKnee(reason=no_gait) if no_gait else knee_offline.solve(paired, job.rs.sensors[job.th].fs_hz, ks, side)
+        kn = OfflineKnee(reason=no_gait) if no_gait else knee_offline.solve(paired, fs_hz, ks, side)
         sol, gaps = kn.solution, 0
         for _, rows in paired.chunks():
             files.paired(rows, sol.angles(rows) if sol is not None else None)
@@ -319,10 +319,39 @@ def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, pro
         job.sh = None  # clocks not aligned: no pairing, no knee
     spills, minima = _pass2(job, usable, sink)
     if job.sh is not None:
-        result.knee = _knee(job, spills, minima, sink, ks, side, no_gait, events)
+        result.knee = _knee(th, job.sh, rs.sensors[th].fs_hz, job.settings.knee_max_shank_gap_s, spills, minima, sink,
+                            ks, side, no_gait, events)
     if files is None:
         sink.into(result, th, sh)
     return result
+
+
+def knee_in_memory(samples, orient, th, sh, side: str = "right", settings: OfflineKneeSettings | None = None,
+                   max_gap_s: float = 0.1) -> OfflineKnee:
+    """The whole-recording knee (step 4) from orientations held in memory: ``orient`` {sensor id:
+    (device_time_s, q, ...)} for the thigh ``th`` and shank ``sh`` of the sample table ``samples``
+    (host times or their stand-ins pair them)."""
+    from .clock import WindowMinima
+    from .commands import _fs_estimate
+    from .pairing import ORIENT_DTYPE
+    from .spill import Spill
+
+    spills, minima = {}, {}
+    for sid in (th, sh):
+        s = samples[samples["sensor_id"] == sid]
+        rows = np.zeros(len(s), ORIENT_DTYPE)
+        rows["t_s"], rows["host_s"], rows["q"] = s["device_time_s"], s["host_time_s"], orient[sid][1]
+        rows["gyro_dps"], rows["acc_g"] = s["gyro_dps"], s["acc_g"]
+        spills[sid] = Spill(ORIENT_DTYPE)
+        spills[sid].append(rows)
+        minima[sid] = WindowMinima(1.0)
+        minima[sid].add(s["device_time_s"], s["host_time_s"])
+    fs = _fs_estimate(samples["device_time_s"][samples["sensor_id"] == th])
+    sink = _Collected()
+    res = OfflineResult({}, None, {})
+    res.knee = _knee(th, sh, fs, max_gap_s, spills, minima, sink, settings or OfflineKneeSettings(), side, "", [])
+    sink.into(res, th, sh)
+    return res.knee
 
 
 class _Collected:

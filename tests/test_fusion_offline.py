@@ -118,11 +118,10 @@ def test_motion_alignment_of_a_1khz_walk_decimated_to_200hz_float32():
 def _late_knee_rmse(sim, aligned, last_s: float = 300.0) -> float:
     """Flexion RMSE over the last ``last_s`` of the whole-recording knee from the true
     orientations, paired through ``aligned``'s clocks: only the clock alignment is in the error."""
-    from gyromag.fusion.knee_offline import OfflineKneeSettings
-    from gyromag.fusion.offline import _knee, pair_shank_on_thigh
+    from gyromag.fusion.offline import knee_in_memory
 
     orient = {sid: (tr.device_time_s, tr.q_world_sensor, None) for sid, tr in sim.truth.items()}
-    k = _knee(aligned, pair_shank_on_thigh(aligned, orient, 1, 2), "right", OfflineKneeSettings(), 0.1)
+    k = knee_in_memory(aligned, orient, 1, 2)
     late = k.time_s >= k.time_s[-1] - last_s
     e = k.flexion_deg[late] - np.interp(k.time_s[late], sim.knee["t_s"], sim.knee["knee_deg"])
     assert np.isfinite(e).mean() > 0.99

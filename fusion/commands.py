@@ -70,54 +70,38 @@ def _fs_estimate(t_s: np.ndarray) -> float:
 
 def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shank_id=None, progress=None,
                       settings=None, threads: int | None = None, knee: bool = True):
-    """Run the Processor over a whole sample table in arrival order (batches of ~10 s), as live
-    does (causal). threads: sensors processed in parallel (default: up to 2, one per core); the
-    output is the same. knee: False skips the online knee (the offline job has its own).
+    """Run the Processor over a whole sample table in arrival order (offline.BATCH_S batches), as
+    live does (causal; offline._run). threads: sensors processed in parallel (default: up to 2,
+    one per core); the output is the same. knee: False skips the online knee.
 
     Returns (per-sensor dict of (device_time_s, q, flags), knee (time_s, knee_deg) or None,
     calibrations, events); flags: the orientation filter's per-sample orientation.FLAG_* bits.
     """
-    from gyromag.acquire.samples import by_sensor
+    from .offline import TableSource, _Job, _run
+    from .processor import ProcessorSettings
+    from .scan import scan
 
-    from .processor import Processor
-
-    per = by_sensor(samples)
-    if threads is None:
-        threads = min(2, len(per), os.cpu_count() or 1)
-    fs = {sid: _fs_estimate(s["device_time_s"]) for sid, s in per.items()}
+    rs = scan([samples], keep_alignment=False)
     for sid in (thigh_id, shank_id):
-        if sid is not None and sid not in per:
-            raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, sorted(per)))})")
-    proc = Processor(calibration=calibration, thigh_id=thigh_id, shank_id=shank_id, fs_hz=fs, settings=settings,
-                     threads=threads, knee=knee)
-    batch = max(256, int(30 * sum(fs.values())))  # ~30 s per batch (fewer per-batch costs); the output does not depend on it
-    qs = {sid: [] for sid in per}
-    fl = {sid: [] for sid in per}
-    kt, kd, events = [], [], []
-    n = len(samples)
-    try:
-        for i in range(0, n, batch):
-            o = proc.update(samples[i:i + batch])
-            for sid, so in o.sensors.items():
-                qs[sid].append(so.q_world_sensor)
-                fl[sid].append(so.flags)
-            if o.knee is not None:
-                kt.append(o.knee.time_s)
-                kd.append(o.knee.knee_deg)
-            events += o.events
-            if progress:
-                progress.update(min(n, i + batch))
-        fin = proc.finish()
-    finally:
-        proc.close()
-    if fin.knee is not None:
-        kt.append(fin.knee.time_s)
-        kd.append(fin.knee.knee_deg)
-    events += fin.events
-    orient = {sid: (per[sid]["device_time_s"], np.concatenate(qs[sid]), np.concatenate(fl[sid]).astype(np.uint8))
-              for sid in per}
-    kn = (np.concatenate(kt), np.concatenate(kd)) if len(per) >= 2 and kt else None
-    return orient, kn, proc.calibrations(), events
+        if sid is not None and sid not in rs.sensors:
+            raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, rs.ids()))})")
+    job = _Job(TableSource(samples), rs, None, None, None, settings or ProcessorSettings(), threads, progress,
+               thigh_id, shank_id)
+    parts = {sid: [] for sid in rs.sensors}
+    kt, kd = [], []
+
+    def on_output(o):
+        for sid, so in o.sensors.items():
+            parts[sid].append((so.device_time_s, so.q_world_sensor, so.flags))
+        if o.knee is not None:
+            kt.append(o.knee.time_s)
+            kd.append(o.knee.knee_deg)
+
+    cals, events = _run(job, calibration, lambda raw, split, o: on_output(o), knee=knee, on_finish=on_output)
+    orient = {sid: (np.concatenate([p[0] for p in ps]), np.concatenate([p[1] for p in ps]),
+                    np.concatenate([p[2] for p in ps]).astype(np.uint8)) for sid, ps in parts.items()}
+    kn = (np.concatenate(kt), np.concatenate(kd)) if len(parts) >= 2 and kt else None
+    return orient, kn, cals, events
 
 
 def _write_samples(path: str, samples: np.ndarray) -> None:

@@ -179,15 +179,16 @@ class _Job:
         return max(256, int(BATCH_S * sum(s.fs_hz for s in self.rs.sensors.values())))
 
 
-def _run(job: _Job, calibration, on_batch=None):
-    """The Processor (no online knee) over the recording; ``on_batch(raw chunk, chunk by sensor,
-    output)`` after each batch. Returns (calibrations, events)."""
+def _run(job: _Job, calibration, on_batch=None, knee: bool = False, on_finish=None):
+    """The Processor (by default without its online knee) over the recording; ``on_batch(raw
+    chunk, chunk by sensor, output)`` after each batch, ``on_finish(output)`` with ``finish``'s.
+    Returns (calibrations, events)."""
     from .processor import Processor
 
     fs = {sid: s.fs_hz for sid, s in job.rs.sensors.items()}
     threads = job.threads if job.threads is not None else min(2, len(fs))
     proc = Processor(calibration=calibration, thigh_id=job.thigh_id, shank_id=job.shank_id, fs_hz=fs,
-                     settings=job.settings, threads=threads, knee=False)
+                     settings=job.settings, threads=threads, knee=knee)
     events, done = [], 0
     try:
         for raw in job.source.samples(job.batch_rows()):
@@ -199,7 +200,10 @@ def _run(job: _Job, calibration, on_batch=None):
             done += len(raw)
             if job.progress is not None:
                 job.progress.update(done)
-        events += proc.finish().events
+        fin = proc.finish()
+        events += fin.events
+        if on_finish is not None:
+            on_finish(fin)
         return proc.calibrations(), events
     finally:
         proc.close()

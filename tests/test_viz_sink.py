@@ -15,15 +15,17 @@ from gyromag.viz.columns import (
     STRIPS2D,
     ColumnBatch,
     log_row,
+    send_chunk,
 )
 from gyromag.viz.readback import logged_digest
 from gyromag.viz.recording import choose_sink
 from gyromag.viz.rerun_sink import _Decimator
 
 
-def _write(path, use_batch: bool):
+def _write(path, mode: str):
+    """The same columns through ColumnBatch ("batch"), columns.send_chunk ("chunk") or rr.send_columns."""
     rng = np.random.default_rng(1)
-    rec = rr.RecordingStream("gyromag-test", recording_id="r" + str(use_batch))
+    rec = rr.RecordingStream("gyromag-test", recording_id="r" + mode)
     rec.save(str(path))
     for k in range(4):
         n = 7 + k
@@ -31,7 +33,11 @@ def _write(path, use_batch: bool):
         pts, sc, q = rng.normal(size=(n, 2)), rng.normal(size=(n, 3)), rng.normal(size=(n, 4))
         strips = rng.normal(size=(n, 5, 2))
         idx = [rr.TimeColumn("host_time", duration=t), rr.TimeColumn("device_time_1", duration=t + 5.0)]
-        if use_batch:
+        if mode == "chunk":
+            times = {"host_time": t, "device_time_1": t + 5.0}
+            for ent, kind, v in (("/p", POINTS2D, pts), ("/s", SCALARS, sc), ("/q", QUATERNION, q), ("/l", STRIPS2D, strips)):
+                send_chunk(rec, ent, times, kind, v)
+        elif mode == "batch":
             b = ColumnBatch({"host_time": t, "device_time_1": t + 5.0})
             b.add("/p", POINTS2D, pts)
             b.add("/s", SCALARS, sc)
@@ -47,9 +53,10 @@ def _write(path, use_batch: bool):
     rec.disconnect()
 
 
-def test_arrow_batch_logs_the_same_data_as_send_columns(tmp_path):
-    _write(tmp_path / "a.rrd", True)
-    _write(tmp_path / "b.rrd", False)
+@pytest.mark.parametrize("mode", ["batch", "chunk"])
+def test_arrow_columns_log_the_same_data_as_send_columns(tmp_path, mode):
+    _write(tmp_path / "a.rrd", mode)
+    _write(tmp_path / "b.rrd", "send_columns")
     a, b = logged_digest(str(tmp_path / "a.rrd")), logged_digest(str(tmp_path / "b.rrd"))
     assert set(a) == {"/p:Points2D:positions", "/s:Scalars:scalars", "/q:Transform3D:quaternion", "/l:LineStrips2D:strips"}
     assert a == b

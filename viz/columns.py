@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 import rerun as rr
+from rerun_bindings import log_arrow_msg, send_arrow_chunk
 
 
 @dataclass(frozen=True, eq=False)  # identity hash: a Kind keys dicts on every batch (hashing its Arrow type is slow)
@@ -98,10 +99,19 @@ def log_row(rec: rr.RecordingStream, entity: str, kind: Kind, values: np.ndarray
     what ``rec.log(entity, Archetype(values))`` logs for this one component, at about 35 us
     instead of 80 us (rerun-sdk 0.41's archetype building and checks are skipped; the component
     descriptor and Arrow type are rerun's own, tests/test_viz_sink.py compares both)."""
-    from rerun_bindings import log_arrow_msg
-
     log_arrow_msg(entity, components={kind.descriptor: _instances(values, kind)}, static_=False,
                   recording=rec.to_native())
+
+
+def send_chunk(rec: rr.RecordingStream, entity: str, times_s: dict[str, np.ndarray], kind: Kind,
+               values: np.ndarray) -> None:
+    """One entity's rows (one per time) as one chunk: what ``rec.send_columns(entity, indexes=[
+    rr.TimeColumn(name, duration=t), ...], columns=Archetype.columns(...))`` sends, through the same
+    binding (``send_arrow_chunk``), at about 90 us instead of 230 us for a ``ColumnBatch`` of one
+    entity (rerun-sdk 0.41; the record batch's schema is not built and parsed back). The live
+    viewer's per-batch time series go this way."""
+    send_arrow_chunk(entity, timelines={name: duration_ns(t) for name, t in times_s.items()},
+                     components={kind.descriptor: _one_per_row(np.asarray(values), kind)}, recording=rec.to_native())
 
 
 class ColumnBatch:

@@ -12,8 +12,7 @@ from .entities import PLANE_AXES
 
 def project(v: np.ndarray, plane: str) -> np.ndarray:
     """(n,3) vectors -> (n,2) coordinates on ``plane`` ("xy", "yz" or "zx")."""
-    i, j = PLANE_AXES[plane]
-    return np.stack((v[:, i], v[:, j]), axis=1)
+    return v[:, PLANE_AXES[plane]]  # fancy indexing: a contiguous (n,2) copy in one numpy call
 
 
 def circle(n: int = 129, radius: float = 1.0) -> np.ndarray:

@@ -4,10 +4,13 @@
 the rings; replay: every batch of data time). Everything per sample (norms, the plane and
 sphere points, the orientation; decimated to ``max_points_hz``) is sent as columns, one row per
 sample, in one record batch per sensor per flush, and computed at the flush from the buffered
-batches; the knee likewise. A live viewer (no flush period) gets the time series every batch,
-and the point clouds and the pose as one ``rr.log`` row per entity at most every
-``points_period_s`` (20 Hz; see ``_send_points``). Calibration parameters, fitted ellipses,
-the field vector and health at most every ``slow_period_s``. Never one ``rr.log`` per sample. Which rows are logged depends
+batches; the knee likewise. Calibration parameters, fitted ellipses, the field vector and
+health at most every ``slow_period_s``. A live viewer (no flush period) gets the time series
+(|M| / |m|, knee) every batch, one chunk per entity (``columns.send_chunk``); the point clouds
+and the pose as one ``rr.log`` row per entity at most every ``points_period_s`` (20 Hz; see
+``_send_points``); the slow and health rows as columns every ``viewer_slow_flush_s`` (1 s).
+Every rerun chunk costs CPU on the way to a viewer, so what is for the eye is sent seldom.
+Never one ``rr.log`` per sample. Which rows are logged depends
 only on the data (device and host times), so the same input batches give the same logged data
 (tests/test_viz_replay.py).
 """
@@ -32,6 +35,7 @@ from .columns import (
     STRIPS2D,
     ColumnBatch,
     log_row,
+    send_chunk,
 )
 from .health import LatencyStats
 
@@ -61,6 +65,12 @@ class SinkSettings:
     """Rows are buffered and sent when they span this much host time (s). 0 = send every batch
     (live viewer: lowest latency); about 1 s for files and fast replay, where fewer, larger
     chunks make much smaller .rrd files (each rerun chunk carries about 1 KB of schema). Default 0."""
+    viewer_slow_flush_s: float = 1.0
+    """Live viewer (flush_period_s 0): the slow rows (calibration parameters, fitted ellipses, field
+    vector; every slow_period_s) and the health rows are buffered and sent as columns once per this
+    much host time (s), so each of those entities makes one rerun chunk a second instead of five
+    (every chunk costs about 0.1 ms of CPU on the way to a viewer). 0 = send them as they come.
+    Default 1.0."""
 
 
 class _Group:
@@ -156,9 +166,10 @@ class RerunSink:
         """Send the buffered rows if they span flush_period_s (or ``force``); True if anything was sent."""
         if not self._groups and not any(st.pending for st in self._sensors.values()):
             return False
-        if not force and self.settings.flush_period_s > 0:
-            if not math.isnan(self._pending_since_s) and self.host_time_s - self._pending_since_s < self.settings.flush_period_s:
-                return False
+        period = self.settings.flush_period_s if self.settings.flush_period_s > 0 else self.settings.viewer_slow_flush_s
+        if (not force and period > 0 and not math.isnan(self._pending_since_s)
+                and self.host_time_s - self._pending_since_s < period):
+            return False
         self._columns_from_pending()
         for g in self._groups.values():
             g.send(self.rec)
@@ -236,22 +247,27 @@ class RerunSink:
         t_host = np.asarray(so.timeline_s, dtype=np.float64)
         self.host_time_s = float(t_host[-1]) if math.isnan(self.host_time_s) else max(self.host_time_s, float(t_host[-1]))
         st.last_device_s = float(t_dev[-1])
-        M = np.asarray(so.mag_raw_uT, dtype=np.float64)
         res = getattr(so, "calib", None)
-        if res is not None:
-            m = apply_calibration(res, M, normalize=False)  # corrected with the current calibration
-        else:
-            m = np.asarray(so.mag_unit, dtype=np.float64)
-        unit = np.asarray(so.mag_unit, dtype=np.float64)
-        q = np.asarray(so.q_world_sensor, dtype=np.float64)
+        unit_all = np.asarray(so.mag_unit, dtype=np.float64)
+        k = st.points.mask(t_dev)  # decimated here, so only the kept samples are converted
         if self.settings.flush_period_s > 0:
-            st.pending.append((t_host, t_dev, M, m, unit, q))
             self._buffered_since(t_host)
-        else:
-            self._log_samples(sid, st, t_host, t_dev, M, m, unit, q)
+        if k.any():
+            M = np.asarray(so.mag_raw_uT, dtype=np.float64)[k]
+            # corrected with the current calibration
+            m = apply_calibration(res, M, normalize=False) if res is not None else unit_all[k]
+            kept = (t_host[k], t_dev[k], M, m, unit_all[k], np.asarray(so.q_world_sensor, dtype=np.float64)[k])
+            if self.settings.flush_period_s > 0:
+                st.pending.append(kept)
+            else:
+                self._log_samples(sid, st, *kept)
         if t_host[-1] >= st.next_slow_s:
             st.next_slow_s = (math.floor(t_host[-1] / self.settings.slow_period_s) + 1) * self.settings.slow_period_s
-            self._log_slow(sid, float(t_host[-1]), float(t_dev[-1]), res, unit[-1])
+            self._log_slow(sid, float(t_host[-1]), float(t_dev[-1]), res, unit_all[-1])
+
+    def _slow_buffered(self) -> bool:
+        """True if the slow and health rows are buffered (with a flush period, or the viewer's own)."""
+        return self.settings.flush_period_s > 0 or self.settings.viewer_slow_flush_s > 0
 
     def _columns_from_pending(self) -> None:
         """Flush time: each sensor's buffered batches become its per-sample columns."""
@@ -262,20 +278,18 @@ class RerunSink:
                 self._log_samples(sid, st, *(np.concatenate(a) for a in zip(*parts)))
 
     def _log_samples(self, sid: int, st: _SensorState, t_host, t_dev, M, m, unit, q) -> None:
-        """The per-sample entities of one sensor (one point / value / pose per decimated sample),
-        which share one time index: columns of one record batch (or, live viewer, see below)."""
-        k = st.points.mask(t_dev)
-        if not k.any():
-            return
-        raw_s, m_k = M[k] / self.settings.raw_scale_uT, m[k]
-        norm = (E.norm(sid), SCALARS, np.stack((np.linalg.norm(raw_s, axis=1), np.linalg.norm(m_k, axis=1)), axis=1))
-        times = {E.HOST_TIME: t_host[k], E.device_time(sid): t_dev[k]}
+        """The per-sample entities of one sensor's decimated samples (one point / value / pose
+        each), which share one time index: columns of one record batch; live viewer: |M| / |m| as
+        one chunk now, the points and the pose with the next 20 Hz send (``_buffer_points``)."""
+        raw_s = M / self.settings.raw_scale_uT
+        norm = np.stack((np.linalg.norm(raw_s, axis=1), np.linalg.norm(m, axis=1)), axis=1)
+        times = {E.HOST_TIME: t_host, E.device_time(sid): t_dev}
         if self.settings.flush_period_s > 0:
-            self._add(("samples", sid), times, [norm] + self._point_cols(sid, raw_s, m_k, unit[k], q[k]))
+            self._add(("samples", sid), times, [(E.norm(sid), SCALARS, norm)] + self._point_cols(sid, raw_s, m, unit, q))
         else:
-            self._add(("norm", sid), times, [norm])
-            self._buffer_points(sid, st, times[E.HOST_TIME], times[E.device_time(sid)], raw_s, m_k, unit[k], q[k])
-        self.rows_logged += int(k.sum())
+            send_chunk(self.rec, E.norm(sid), times, SCALARS, norm)
+            self._buffer_points(sid, st, t_host, t_dev, raw_s, m, unit, q)
+        self.rows_logged += int(t_dev.shape[0])
 
     @staticmethod
     def _point_cols(sid: int, raw_s, m, unit, q) -> list:
@@ -297,14 +311,17 @@ class RerunSink:
 
     def _send_points(self, sid: int, st: _SensorState) -> None:
         """Live viewer: the buffered point clouds as one ``rr.log`` row per entity (all their points,
-        stamped with the last sample) and the latest pose, which rerun's batcher merges into chunks
-        in the background. Columns sent this often would make one chunk per entity per send."""
+        stamped with the last sample) and the latest pose. Each row becomes one rerun chunk on the
+        way to a viewer (rerun's batcher does not merge rows 50 ms apart), so this is 8 chunks per
+        sensor per send; columns would make as many chunks."""
         if not st.live_points:
             return
         parts, st.live_points = st.live_points, []
-        t_host, t_dev, raw_s, m, unit, q = (np.concatenate(a) for a in zip(*parts))
-        self._stamp(float(t_host[-1]), sid, float(t_dev[-1]))
-        for ent, kind, v in self._point_cols(sid, raw_s, m, unit, q[-1:]):
+        t_host = np.concatenate([p[0] for p in parts])
+        # float32 before projecting: what rerun stores, and the rows are then built without copies
+        raw_s, m, unit = (np.concatenate([p[i] for p in parts]).astype(np.float32) for i in (2, 3, 4))
+        self._stamp(float(t_host[-1]), sid, float(parts[-1][1][-1]))
+        for ent, kind, v in self._point_cols(sid, raw_s, m, unit, parts[-1][5][-1:]):
             log_row(self.rec, ent, kind, v)
         if self.clock_s is not None:
             self.points_latency.add((self.clock_s() - t_host) * 1e3)
@@ -333,8 +350,8 @@ class RerunSink:
             if res.converged:  # before, the prior's outline (the unit circle) would linger in the views' 10 s
                 for p, outline in zip(E.PLANES, self._outlines(sid, res)):
                     rows.append((E.fit(sid, p), STRIPS2D, outline))
-        if self.settings.flush_period_s > 0:
-            # buffered (files, fast replay): these rows go out as columns with the next flush
+        if self._slow_buffered():
+            # buffered (files, fast replay, the live viewer's 1 s): these rows go out as columns with the next flush
             times = {E.HOST_TIME: np.array([t_host]), E.device_time(sid): np.array([t_dev])}
             self._add(("slow", sid, res is not None, res is not None and bool(res.converged)), times, rows)
             return
@@ -353,7 +370,10 @@ class RerunSink:
         if self.thigh_id is not None:
             times[E.device_time(self.thigh_id)] = t_s[keep]
         deg = np.asarray(knee.knee_deg, dtype=np.float64)[keep]
-        self._add(("knee", tuple(times)), times, [(E.KNEE, SCALARS, deg)])
+        if self.settings.flush_period_s > 0:
+            self._add(("knee", tuple(times)), times, [(E.KNEE, SCALARS, deg)])
+        else:  # live viewer: one chunk now
+            send_chunk(self.rec, E.KNEE, times, SCALARS, deg)
 
     # -- events and health ------------------------------------------------------------------
     def log_event(self, ev: Event) -> None:
@@ -375,7 +395,7 @@ class RerunSink:
         self._next_health_s = (math.floor(host_time_s / self.settings.slow_period_s) + 1) * self.settings.slow_period_s
         if not health:
             return
-        if self.settings.flush_period_s > 0:  # buffered: columns with the next flush (rows with the same keys share a batch)
+        if self._slow_buffered():  # buffered: columns with the next flush (rows with the same keys share a batch)
             keys = tuple(sorted(health))
             cols = [(k, SCALARS, np.asarray(health[k], dtype=np.float64).reshape(1, -1)) for k in keys]
             self._add(("health", keys), {E.HOST_TIME: np.array([float(host_time_s)])}, cols)

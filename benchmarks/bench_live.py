@@ -17,6 +17,18 @@ batch, which is what a spawned or connected live viewer gets (lowest latency, ab
 ``--connect`` is ``gyromag live --connect URL``: the bench starts a real rerun server (rerun's own
 binary, ``rerun --port P --save FILE``, tests/rerun_server.py), sends to it, and reports what it
 received; the server's CPU is its own process, not counted.
+
+Soak (issue 15: 2 x 1 kHz for 1 h with 0 lost, 0 overruns, RSS flat after the first 2 minutes;
+a benchmark, not CI). The default sink is ``live --save``'s file sink; it takes about 62 minutes
+(the synthetic device generates the hour's samples first, which takes a minute or two and stays
+in memory, flat, for the whole run)::
+
+    nohup .venv/bin/python benchmarks/bench_live.py --seconds 3600 > soak.txt 2>&1 &
+
+RSS is sampled every ``--rss-period`` s (default 5; 30 for runs over 10 minutes). The soak's
+figures: ``RSS at 2 min`` and ``RSS at the end``, and ``RSS slope after 2 min``, the least-squares
+slope of RSS over time from 120 s on, in MB/h (flat: within a few MB/h of 0, about the noise of
+the allocator); frames lost and ring overruns must be 0.
 """
 from __future__ import annotations
 
@@ -27,6 +39,8 @@ import sys
 import tempfile
 import threading
 import time
+
+import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
@@ -91,6 +105,8 @@ def main() -> int:
     ap.add_argument("--keep", default=None, help="directory to keep live.rrd in")
     ap.add_argument("--coalesce", type=float, default=None, help="reader coalesce time (s); default PipelineSettings'")
     ap.add_argument("--batch", type=float, default=None, help="processing batch period (s); default PipelineSettings'")
+    ap.add_argument("--rss-period", type=float, default=None,
+                    help="RSS sampling period (s); default 5, or 30 for runs over 10 minutes")
     args = ap.parse_args()
 
     from gyromag.viz.commands import run_live
@@ -99,7 +115,7 @@ def main() -> int:
     d = args.keep or tempfile.mkdtemp(prefix="gyromag-bench-live-")
     os.makedirs(d, exist_ok=True)
     rrd = os.path.join(d, "live.rrd")
-    mon = Monitor()
+    mon = Monitor(args.rss_period or (30.0 if args.seconds > 600 else 5.0))
     started = {}
 
     def on_batch(now_s, samples):  # first batch: the session is streaming; start the CPU clock here
@@ -149,7 +165,8 @@ def main() -> int:
     flush = steps[-1].sink.settings.flush_period_s
     mode = ("live --connect to a real rerun server" if args.connect else "the live-viewer setting") if flush == 0 else "live --save's setting" if args.flush is None else "set"
     print(f"\nbench_live: 2 sensors x {args.fs:g} Hz over a pty for {args.seconds:g} s (sink flush {flush:g} s, {mode})")
-    print(f"  samples processed    {s.samples}  ({s.samples / max(s.duration_s, 1e-9):.0f}/s)")
+    print(f"  samples processed    {s.samples}  ({s.samples / max(s.duration_s, 1e-9):.0f}/s, "
+          f"in {s.batches / max(s.duration_s, 1e-9):.1f} batches/s)")
     print(f"  frames lost          {s.frames_lost}   (target 0)")
     print(f"  ring overruns        {s.ring_overruns}   (target 0)")
     co = 1e3 * ps.reader_coalesce_s
@@ -172,6 +189,12 @@ def main() -> int:
         if len(warm) > 1:
             print(f"  RSS after warm-up    {warm[-1][1] - warm[0][1]:+.1f} MB from {warm[0][0]:.0f} s to {warm[-1][0]:.0f} s "
                   "(the first 2 minutes hold the first-time allocations: allocator pools, the knee's pair window)")
+            t_w = np.array([r[0] for r in warm])
+            rss_w = np.array([r[1] for r in warm])
+            slope = np.polyfit(t_w / 3600.0, rss_w, 1)[0]
+            print(f"  RSS at 2 min         {rss_w[0]:.1f} MB ({t_w[0]:.0f} s); at the end {rss_w[-1]:.1f} MB ({t_w[-1]:.0f} s); "
+                  f"max {max(r[1] for r in mon.rows):.1f} MB")
+            print(f"  RSS slope after 2 min {slope:+.1f} MB/h (least squares over {len(warm)} samples; flat = about 0)")
     print(f"  .rrd                 {rrd} ({os.path.getsize(rrd) / 1e6:.1f} MB)")
     return 0
 

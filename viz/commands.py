@@ -199,6 +199,11 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
         from gyromag.acquire.sim.device import DeviceSettings, SyntheticDevice
 
         sim_len = None if duration_s is None else (duration_s + 5.0) * sim_speed
+        if sim_len is not None and fs_hz != 0:  # the 5 s of margin never pushes a session that fits (1 h at
+            # 1 kHz: the soak) past the generator's limit; without it, the stream may end <1 s early
+            cap_s = scenarios.MAX_SAMPLES_PER_SENSOR / (scenarios.DEFAULT_FS_HZ if fs_hz is None else float(fs_hz))
+            if duration_s * sim_speed <= cap_s:
+                sim_len = min(sim_len, cap_s)
         try:
             sim = scenarios.generate(simulate, seed=seed, fs_hz=fs_hz, duration_s=sim_len)
         except (KeyError, ValueError) as e:

@@ -232,9 +232,10 @@ def _register_export(sub) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    """gyromag export: any input -> samples CSV; notes (truncation, CRC errors) as one line on stderr."""
-    from .importers import load
+    """gyromag export: any input -> samples CSV, streamed a chunk at a time (memory bounded by the
+    chunk, acquire/source.py); notes (truncation, CRC errors) as one line on stderr."""
     from .outputs import atomic_open, check_outputs
+    from .source import open_input
     from .vendor_csv import load_column_map
 
     check_outputs({"--out": args.out}, [("INPUT", p) for p in args.input] + [("--column-map", args.column_map)],
@@ -246,19 +247,19 @@ def cmd_export(args: argparse.Namespace) -> int:
             if not 0 <= args.sensor_id <= 255:
                 raise UserError("--sensor-id must be 0..255")
             cm["sensor_id"] = args.sensor_id
-    rec = load(args.input, column_map=cm)
+    src = open_input(args.input, column_map=cm)
     if args.out == "-":
-        write_samples_csv(sys.stdout, rec.samples)
+        write_samples_csv(sys.stdout, src.samples())
         sys.stdout.flush()
     else:
         try:
             with atomic_open(args.out, "w", newline="") as f:  # the CSV appears only when complete
-                write_samples_csv(f, rec.samples)
+                write_samples_csv(f, src.samples())
         except OSError as e:
             raise UserError(f"cannot write {args.out}: {e.strerror}") from None
-    rec.print_notes(args.input)
+    src.print_notes(args.input)
     if args.out != "-":
-        print(f"wrote {rec.samples.shape[0]} samples ({rec.kind}) to {args.out}")
+        print(f"wrote {src.n_samples} samples ({src.kind}) to {args.out}")
     return 0
 
 

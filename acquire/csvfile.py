@@ -34,28 +34,47 @@ def _arrow_column(x):
 def write_csv(f, names: list[str], columns: list, block_rows: int = BLOCK_ROWS, delimiter: str = ",") -> None:
     """Write equal-length numpy (or Arrow) columns under ``names`` to ``f`` (a binary file, or a
     text file with a ``buffer``, such as sys.stdout or ``open(path, "w")``)."""
-    import pyarrow as pa
-    import pyarrow.csv as pc
+    w = CsvWriter(f, names, delimiter)
+    w.write(columns, block_rows)
+    w.close()
 
-    header = (delimiter.join(names) + "\n").encode("ascii")
-    raw = getattr(f, "buffer", None)
-    if raw is None:
-        f.write(header)
-        raw = f
-    else:
-        f.write(header.decode("ascii"))
-        f.flush()
-    n = len(columns[0]) if columns else 0
-    opts = pc.WriteOptions(include_header=False, quoting_style="none", delimiter=delimiter)
-    writer = None
-    for b in range(0, n, block_rows):
-        table = pa.table([_arrow_column(c[b:b + block_rows]) for c in columns], names=names)
-        if writer is None:
-            writer = pc.CSVWriter(raw, table.schema, write_options=opts)
-        writer.write_table(table)
-    if writer is not None:
-        writer.close()  # flushes; the file itself stays open (the caller's)
-    raw.flush()
+
+class CsvWriter:
+    """``write_csv`` a piece at a time: the header when created, then the rows of each ``write``
+    (the bytes are those of one ``write_csv`` of all the rows); ``close`` flushes (the file itself
+    stays open, the caller's)."""
+
+    def __init__(self, f, names: list[str], delimiter: str = ",") -> None:
+        import pyarrow.csv as pc
+
+        self.names = list(names)
+        header = (delimiter.join(names) + "\n").encode("ascii")
+        raw = getattr(f, "buffer", None)
+        if raw is None:
+            f.write(header)
+            raw = f
+        else:
+            f.write(header.decode("ascii"))
+            f.flush()
+        self._raw = raw
+        self._opts = pc.WriteOptions(include_header=False, quoting_style="none", delimiter=delimiter)
+        self._writer = None
+
+    def write(self, columns: list, block_rows: int = BLOCK_ROWS) -> None:
+        import pyarrow as pa
+        import pyarrow.csv as pc
+
+        n = len(columns[0]) if columns else 0
+        for b in range(0, n, block_rows):
+            table = pa.table([_arrow_column(c[b:b + block_rows]) for c in columns], names=self.names)
+            if self._writer is None:
+                self._writer = pc.CSVWriter(self._raw, table.schema, write_options=self._opts)
+            self._writer.write_table(table)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+        self._raw.flush()
 
 
 def read_header(path: str) -> list[str]:

@@ -19,13 +19,20 @@ def is_samples_csv(head: bytes) -> bool:
     return first == ",".join(CSV_COLUMNS).encode("ascii")
 
 
-def write_samples_csv(f, samples: np.ndarray, block_rows: int = 200_000) -> None:
-    """Write a sample table with exactly CSV_COLUMNS to ``f`` (text or binary file)."""
-    from .csvfile import write_csv
+def write_samples_csv(f, samples, block_rows: int = 200_000) -> int:
+    """Write a sample table (or an iterable of them: acquire.source chunks) with exactly
+    CSV_COLUMNS to ``f`` (text or binary file); returns the number of rows written."""
+    from .csvfile import CsvWriter
 
-    cols = [samples["sensor_id"], samples["seq"], samples["device_time_s"], samples["host_time_s"]]
-    cols += [samples[field][:, a] for field, _ in _VECTORS for a in range(3)]
-    write_csv(f, CSV_COLUMNS, cols, block_rows)
+    w = CsvWriter(f, CSV_COLUMNS)
+    n = 0
+    for s in ([samples] if isinstance(samples, np.ndarray) else samples):
+        cols = [s["sensor_id"], s["seq"], s["device_time_s"], s["host_time_s"]]
+        cols += [s[field][:, a] for field, _ in _VECTORS for a in range(3)]
+        w.write(cols, block_rows)
+        n += len(s)
+    w.close()
+    return n
 
 
 def read_samples_csv(path: str) -> np.ndarray:

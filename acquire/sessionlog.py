@@ -231,7 +231,7 @@ def is_session_log(head: bytes) -> bool:
     return n > 0 and head[:n] == MAGIC[:n]
 
 
-def _parse_at(buf, pos: int) -> tuple[int, int, float, bytes] | str | None:
+def _parse_at(buf: memoryview, pos: int) -> tuple[int, int, float, bytes] | str | None:
     """Parse the record at pos: (type, port, t, payload) if valid, 'short' if cut by EOF, None if corrupt."""
     L = len(buf)
     if L - pos < _REC.size:
@@ -242,11 +242,10 @@ def _parse_at(buf, pos: int) -> tuple[int, int, float, bytes] | str | None:
     end = pos + _REC.size + length + 4
     if end > L:
         return "short"
-    with memoryview(buf) as mv:
-        (crc,) = struct.unpack_from("<I", mv, end - 4)
-        if zlib.crc32(mv[pos:pos + _REC.size + length]) != crc:
-            return None
-        return rtype, port, t, bytes(mv[pos + _REC.size:pos + _REC.size + length])
+    (crc,) = struct.unpack_from("<I", buf, end - 4)
+    if zlib.crc32(buf[pos:end - 4]) != crc:
+        return None
+    return rtype, port, t, bytes(buf[pos + _REC.size:end - 4])
 
 
 # Where a record can start: a known type, any port, then a length of at most MAX_PAYLOAD (u32 LE:
@@ -261,18 +260,16 @@ READ_BLOCK_BYTES = 4 << 20
 
 
 class _Window:
-    """The bytes of a file from absolute offset ``base`` to ``end``, read in blocks as they are
-    needed (``want``) and dropped once passed (``drop``); at most ``size`` bytes are read (the
-    file's size when it was opened)."""
+    """The bytes of a file from absolute offset ``base`` to ``end`` (``mv``: a view of them), read
+    in blocks as they are needed (``want``); bytes before the ``drop`` mark are let go at the next
+    read. At most ``size`` bytes are read (the file's size when it was opened)."""
 
     def __init__(self, f, size: int, block: int = READ_BLOCK_BYTES) -> None:
         self.f, self.size, self.block = f, size, block
-        self.buf = bytearray()
-        self.base = 0
-
-    @property
-    def end(self) -> int:
-        return self.base + len(self.buf)
+        self.buf = b""
+        self.mv = memoryview(self.buf)
+        self.base = self.mark = 0
+        self.end = 0
 
     @property
     def eof(self) -> bool:
@@ -280,32 +277,37 @@ class _Window:
 
     def want(self, abs_end: int) -> bool:
         """Read until the window reaches ``abs_end`` (or the end of the file); True if it does."""
-        while self.end < abs_end and not self.eof:
-            b = self.f.read(min(self.size - self.end, max(self.block, abs_end - self.end)))
+        if self.end >= abs_end or self.eof:
+            return self.end >= abs_end
+        parts = [self.buf[self.mark - self.base:]]
+        end = self.end
+        while end < abs_end and end < self.size:
+            b = self.f.read(min(self.size - end, max(self.block, abs_end - end)))
             if not b:  # the file shrank since it was opened: it ends here
-                self.size = self.end
+                self.size = end
                 break
-            self.buf += b
+            parts.append(b)
+            end += len(b)
+        self.buf, self.base, self.end = b"".join(parts), self.mark, end
+        self.mv = memoryview(self.buf)
         return self.end >= abs_end
 
     def drop(self, abs_pos: int) -> None:
-        """Bytes before ``abs_pos`` are no longer needed (dropped a block at a time)."""
-        n = abs_pos - self.base
-        if n > self.block:
-            del self.buf[:n]
-            self.base = abs_pos
+        """Bytes before ``abs_pos`` are no longer needed."""
+        self.mark = abs_pos
 
     def parse_at(self, pos: int):
         """``_parse_at`` at absolute ``pos``, with the whole record its length field names in view."""
-        i = pos - self.base
-        if pos + _REC.size + MAX_PAYLOAD + 4 <= self.end or self.eof:  # (most records: far from the window's end)
-            return _parse_at(self.buf, i)
-        self.want(pos + _REC.size)
-        if self.end - pos >= _REC.size:
-            length = _REC.unpack_from(self.buf, pos - self.base)[2]
-            if length <= MAX_PAYLOAD:
-                self.want(pos + _REC.size + length + 4)
-        return _parse_at(self.buf, pos - self.base)
+        if pos + _MAX_RECORD > self.end and not self.eof:  # (most records: far from the window's end)
+            self.want(pos + _REC.size)
+            if self.end - pos >= _REC.size:
+                length = _REC.unpack_from(self.mv, pos - self.base)[2]
+                if length <= MAX_PAYLOAD:
+                    self.want(pos + _REC.size + length + 4)
+        return _parse_at(self.mv, pos - self.base)
+
+
+_MAX_RECORD = REC_OVERHEAD + MAX_PAYLOAD
 
 
 def _resync(w: _Window, pos: int) -> int | None:
@@ -313,7 +315,7 @@ def _resync(w: _Window, pos: int) -> int | None:
     p = pos + 1
     while w.want(p + REC_OVERHEAD):
         w.drop(p)
-        m = _CANDIDATE.search(w.buf, p - w.base)
+        m = _CANDIDATE.search(w.mv, p - w.base)
         if m is None:
             if w.eof:
                 return None
@@ -331,11 +333,11 @@ def _after_zeros(w: _Window, p: int) -> int:
     """The first position at or after p where a record can start, past a run of zero bytes
     (zero-filled blocks after a crash): an all-zero record is never valid (its CRC is not 0)."""
     w.want(p + REC_OVERHEAD)
-    if w.buf[p - w.base:p - w.base + REC_OVERHEAD] != bytes(REC_OVERHEAD):
+    if w.mv[p - w.base:p - w.base + REC_OVERHEAD] != bytes(REC_OVERHEAD):
         return p
     q = p
     while True:
-        m = _NONZERO.search(w.buf, q - w.base)
+        m = _NONZERO.search(w.mv, q - w.base)
         if m is not None:
             return max(p, m.start() + w.base - REC_OVERHEAD + 1)
         if w.eof:
@@ -383,7 +385,7 @@ def iter_session_log(f, size: int, name: str, sess: Session, block: int = READ_B
         raise UserError(f"{name} is empty: not a session log (nothing was recorded)")
     w = _Window(f, size, block)
     w.want(len(MAGIC))
-    if not is_session_log(bytes(w.buf[:len(MAGIC)])):
+    if not is_session_log(w.buf[:len(MAGIC)]):
         raise UserError(f"{name} is not a gyromag session log (wrong magic bytes); record one with `gyromag record`")
     sess.size_bytes = size
     if size < len(MAGIC):
@@ -431,7 +433,7 @@ def _cut_note(w: _Window, pos: int, first: bool) -> str:
     L = w.size
     need = f"at least {REC_OVERHEAD}"
     if L - pos >= _REC.size:
-        need = str(REC_OVERHEAD + _REC.unpack_from(w.buf, pos - w.base)[2])
+        need = str(REC_OVERHEAD + _REC.unpack_from(w.mv, pos - w.base)[2])
     what = "header record" if first else "last record"
     return f"cut at byte {L}: {what} incomplete ({L - pos} of {need} bytes)"
 

@@ -19,12 +19,15 @@ Reading, per kind:
 
 Order. For every sensor id, its samples over the concatenated chunks are exactly
 ``importers.load(path).samples[samples["sensor_id"] == sid]`` (same rows, same order, bytewise).
-Within a chunk, the samples of a session log's ports are stably sorted by host_time_s (ties: the
-lower port first), as load() sorts the whole table. Across chunks they are not re-sorted: the
-first samples of chunk k+1 may have a host time earlier than the last of chunk k when the two
-ports' reader threads wrote their records in the other order (by milliseconds). Every sample of
-one port is still in that port's order. (A sensor id on two ports, two devices with one id, is
-the one case where a sensor's own order across a chunk boundary can differ from load()'s.)
+A session log with two ports: within a chunk, samples are stably sorted by host_time_s (ties:
+the lower port first), as load() sorts the whole table; and each block's samples at or after
+the earliest of the ports' last receive times in that block are held back for the next chunk,
+so that the concatenated chunks are load()'s table row for row. They can differ from it only if
+a record was written to the log a whole block (chunk_rows frames) after records of the other
+port with later host times (reader threads stamp and write within milliseconds), or if a port's
+host times go backwards (not from ``record``); a port's own samples keep their order either way.
+(A sensor id on two ports, two devices with one id, is the one case where a sensor's own order
+then differs too.)
 
 Several inputs (``importers.load_many``'s rules): one after the other; with more than one input
 the i-th vendor CSV is sensor i (1, 2, ...); a sensor id in two inputs is a UserError, raised
@@ -127,9 +130,9 @@ class Source:
         self.input_metas: list[RecordingMeta] = []  #: per input, after an iteration
         self.meta = self._merged([_first_look(p, k) for p, k in zip(self.paths, self.kinds)])
 
-    def samples(self, chunk_rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
-        """SAMPLE_DTYPE tables of about ``chunk_rows`` rows (the last may be shorter), reading the
-        input(s) from the start; memory O(chunk)."""
+    def samples(self, chunk_rows: int | None = None) -> Iterator[np.ndarray]:
+        """SAMPLE_DTYPE tables of about ``chunk_rows`` rows (default CHUNK_ROWS; the last may be
+        shorter), reading the input(s) from the start; memory O(chunk)."""
         for _, table, _ in self.tagged(chunk_rows):
             yield table
 
@@ -142,9 +145,10 @@ class Source:
         with open_session_log(self.paths[0]) as (f, size):
             yield from iter_session_log(f, size, self.paths[0], Session(header={}))
 
-    def tagged(self, chunk_rows: int = CHUNK_ROWS, on_chunk=None):
+    def tagged(self, chunk_rows: int | None = None, on_chunk=None):
         """``samples()`` as (input index, table, port of each row or None); ``on_chunk``: called with
         each session-log data record (port, host_time_s, bytes) as it is read."""
+        chunk_rows = CHUNK_ROWS if chunk_rows is None else int(chunk_rows)
         multi = len(self.paths) > 1
         metas, counters, owner, n, n_csv = [], [], {}, 0, 0
         for i, (path, kind) in enumerate(zip(self.paths, self.kinds)):
@@ -236,7 +240,7 @@ def _read_session_log(path: str, out: dict, chunk_rows: int, _cm, on_chunk=None)
     decoders: list[FrameDecoder] = []
     block_bytes = max(1 << 12, chunk_rows * SAMPLE_FRAME_BYTES)
     pending: dict[int, tuple[list, list]] = {}
-    held = 0
+    held, carry = 0, _EMPTY
     with open_session_log(path) as (f, size):
         for port, t, payload in iter_session_log(f, size, path, sess):
             if on_chunk is not None:
@@ -246,44 +250,55 @@ def _read_session_log(path: str, out: dict, chunk_rows: int, _cm, on_chunk=None)
             times.append(t)
             held += len(payload)
             if held >= block_bytes:
-                table, ports = _decode_block(decoders, pending, len(sess.ports), final=False)
+                t_safe = min(times[-1] for _, times in pending.values())
+                ready, carry = _merge(carry, _decode_block(decoders, pending, final=False),
+                                      max(len(sess.ports), len(decoders)) > 1, t_safe)
                 pending, held = {}, 0
-                if len(table):
-                    yield table, ports
+                if len(ready[0]):
+                    yield ready
     while len(decoders) < len(sess.ports):
         decoders.append(FrameDecoder())
-    table, ports = _decode_block(decoders, pending, len(sess.ports), final=True)
-    if len(table):
-        yield table, ports
+    ready, _ = _merge(carry, _decode_block(decoders, pending, final=True), len(decoders) > 1, None)
+    if len(ready[0]):
+        yield ready
     out["meta"], out["counters"] = _log_meta(path, sess, decoders)
 
 
-def _decode_block(decoders: list, pending: dict, n_header_ports: int, final: bool):
-    """Each port's pending records through its decoder (``final``: and every decoder finished);
-    the samples of all ports, stably sorted by host time (ties: the lower port) when the log has
-    more than one port, as load() sorts the whole table."""
+_EMPTY = (np.zeros(0, SAMPLE_DTYPE), np.zeros(0, np.uint8))
+
+
+def _decode_block(decoders: list, pending: dict, final: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Each port's pending records through its decoder (``final``: and every decoder finished):
+    (the samples of all ports, the port of each)."""
     from .decoder import FrameDecoder
 
     while len(decoders) < (max(pending) + 1 if pending else 0):
         decoders.append(FrameDecoder())
     tables, ports = [], []
     for p, dec in enumerate(decoders):
-        parts = []
-        if p in pending:
-            parts.append(dec.feed_many(*pending[p]))
+        parts = [dec.feed_many(*pending[p])] if p in pending else []
         if final:
             parts.append(dec.finish())
         for s in parts:
             if len(s):
                 tables.append(s)
                 ports.append(np.full(len(s), p, np.uint8))
-    if not tables:
-        return np.zeros(0, SAMPLE_DTYPE), np.zeros(0, np.uint8)
-    table, port = np.concatenate(tables), np.concatenate(ports)
-    if max(n_header_ports, len(decoders)) > 1:
-        order = np.lexsort((port, table["host_time_s"]))
-        table, port = table[order], port[order]
-    return table, port
+    return (np.concatenate(tables), np.concatenate(ports)) if tables else _EMPTY
+
+
+def _merge(carry, new, multi_port: bool, t_safe: float | None):
+    """(ready, held back): the held-back and new samples, with more than one port stably sorted by
+    host time (ties: the lower port), as load() sorts the whole table. Held back: those at or
+    after ``t_safe``, the earliest of the ports' last record times in this block (a later record
+    of a port is never earlier than its last, so a later block's samples sort after the ready
+    ones); None: nothing held (the end of the log)."""
+    table, port = (np.concatenate((carry[0], new[0])), np.concatenate((carry[1], new[1]))) if len(carry[0]) else new
+    if not multi_port:
+        return (table, port), _EMPTY
+    order = np.lexsort((port, table["host_time_s"]))
+    table, port = table[order], port[order]
+    k = len(table) if t_safe is None else int(np.searchsorted(table["host_time_s"], t_safe, side="left"))
+    return (table[:k], port[:k]), (table[k:], port[k:])
 
 
 def _log_meta(path: str, sess, decoders: list) -> tuple[RecordingMeta, dict]:

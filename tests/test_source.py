@@ -64,9 +64,8 @@ def _check_contract(paths, chunk_rows: int) -> None:
     got = np.concatenate(parts)
     assert _per_sensor(got) == _per_sensor(rec.samples)
     assert src.meta == rec.meta and src.counters == rec.counters and src.kind == rec.kind
-    if src.kind == "session-log" and len(src.meta.ports) > 1:
-        for p in parts:
-            assert np.all(np.diff(p["host_time_s"]) >= 0)  # ports merged by receive time within a chunk
+    if src.kind == "session-log":
+        assert got.tobytes() == rec.samples.tobytes()  # ports merged by receive time across chunks too
 
 
 @pytest.mark.parametrize("chunk_rows", [1, 97, 1000, 1 << 18])
@@ -173,3 +172,27 @@ def test_zero_filled_tail_and_garbage_read_blockwise_as_whole(tmp_path):
         for block in (1, 13, 4096):
             want, got = parse_reference(data + tail), _read_blockwise(data + tail, block)
             assert (got.chunks, got.note, got.bytes_skipped) == (want.chunks, want.note, want.bytes_skipped)
+
+
+@pytest.mark.parametrize("kind", ["log", "bin"])
+def test_export_streams_the_bytes_of_the_whole_table(tmp_path, monkeypatch, capfd, kind):
+    """export writes chunk by chunk: the CSV is byte for byte the one written from load()'s
+    whole table (the export before it streamed), to a file and to stdout."""
+    import gyromag.acquire.source as source
+    from gyromag.viz.cli import main
+
+    p = tmp_path / ("s.log" if kind == "log" else "d.bin")
+    if kind == "log":
+        _two_port_log(p, n=(4000, 3500), seed=11)
+    else:
+        p.write_bytes(_frames(3000, 1, 1) + b"\xaa\x55junk" + _frames(2000, 2, 2))
+    whole = tmp_path / "whole.csv"
+    with open(whole, "w", newline="") as f:
+        write_samples_csv(f, load(str(p)).samples)
+    monkeypatch.setattr(source, "CHUNK_ROWS", 300)
+    out = tmp_path / "out.csv"
+    assert main(["export", str(p), "--out", str(out)]) == 0
+    assert out.read_bytes() == whole.read_bytes()
+    capfd.readouterr()
+    assert main(["export", str(p), "--out", "-"]) == 0
+    assert capfd.readouterr().out.encode() == whole.read_bytes()

@@ -47,8 +47,9 @@ from .errors import UserError, read_input
 from .samples import SAMPLE_DTYPE
 
 KINDS = ("session-log", "bin", "vendor-csv", "samples-csv")
-CHUNK_ROWS = 1 << 18
-"""Default rows per chunk (2^18 rows = 29 MB; 131 s of 2 sensors at 1 kHz)."""
+CHUNK_ROWS = 1 << 16
+"""Default rows per chunk (2^16 rows = 7.3 MB; 33 s of 2 sensors at 1 kHz): a few copies of a chunk are
+alive at a time in a consumer (decoded, merged, batched), so this sets the memory above the baseline."""
 
 
 @dataclass

@@ -412,40 +412,37 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
                progress: bool = True, recording_id: str | None = None, thigh_id: int | None = None,
                shank_id: int | None = None):
     """The replay behind ``gyromag replay``; returns the ReplaySummary (its lines go to ``out``,
-    default the current sys.stdout)."""
-    import numpy as np
-
+    default the current sys.stdout). Session logs stream (acquire/source.py: one pass to learn
+    the sensors, the span and the events, then the replay itself), memory bounded by the chunk."""
     out = out or sys.stdout
 
-    from gyromag.acquire.importers import detect_kind
     from gyromag.acquire.outputs import OutputSet
     from gyromag.acquire.progress import Progress
-    from gyromag.fusion.clock import recording_timeline_s
+    from gyromag.acquire.source import open_input
 
     from .blueprint import build_blueprint
     from .boundary import signals_ignored
+    from .phases import knee_held
     from .pipeline import PipelineSettings, Step, replay
     from .recording import close_recording, open_recording
     from .rerun_sink import RerunSink, SinkSettings
+    from .scan import scan_input
 
-    for p in (path if isinstance(path, (list, tuple)) else [path]):
-        detect_kind(p)  # one-line UserError for a missing / unimportable file before any sink opens
-    from gyromag.acquire.importers import load
-
+    src = open_input(path)  # one-line UserError for a missing / unimportable file before any sink opens
     settings = settings or PipelineSettings()
-    loaded = load(path)
-    loaded.print_notes(path)
-    ids = sorted(int(s) for s in np.unique(loaded.samples["sensor_id"])) if loaded.samples.shape[0] else [1]
-    knee, clock_event = _replay_clocks(loaded, ids, thigh_id, shank_id)
-    t = recording_timeline_s(loaded.samples)
-    total = float(t.max() - t.min()) if t.shape[0] else 0.0
-    from .phases import knee_held
-
+    if all(k == "session-log" for k in src.kinds):  # host times: the chunks are replayed as they are read
+        scan = scan_input(src.samples())
+        source, knee, clock_event = src, True, None
+        src.print_notes(path)
+        ids = scan.ids or [1]
+    else:
+        source, knee, clock_event, ids = _whole_table_with_clocks(path, thigh_id, shank_id)
+        scan = scan_input([source.samples])
     for sid in (thigh_id, shank_id):
         if sid is not None and sid not in ids:
             raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, ids))})")
-    processor, thigh = _make_processor(calibration, ids, sample_rates_hz(loaded.samples, loaded.meta.device_info),
-                                       knee_held=knee_held(loaded.meta.events), knee=knee,
+    processor, thigh = _make_processor(calibration, ids, scan.rates_hz(source.meta.device_info),
+                                       knee_held=knee_held(source.meta.events), knee=knee,
                                        thigh_id=thigh_id, shank_id=shank_id)
     with OutputSet() as outs:  # a saved .rrd appears under its name only when complete
         save_path = outs.add(choice.target) if choice.kind == "save" else None
@@ -455,9 +452,9 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
         sink = RerunSink(rec, SinkSettings(flush_period_s=flush), thigh_id=thigh)
         if clock_event is not None:
             sink.log_event(clock_event)
-        prog = Progress(total, label="replay") if progress else None
+        prog = Progress(scan.duration_s, label="replay") if progress else None
         try:
-            summary = replay(loaded, Step(processor, sink), speed, settings, prog)
+            summary = replay(source, Step(processor, sink), speed, settings, prog, scan=scan)
         finally:  # Ctrl-C / SIGTERM too: the recording is closed (and, interrupted, no file is left)
             with signals_ignored():
                 sink.close()
@@ -472,6 +469,21 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
         print(f"replay: sensor {sid}: calibration converged" + (f" at {tc:.1f} s" if tc == tc else ""), file=out)
     print(f"replay: {choice.describe()}", file=out, flush=True)
     return summary
+
+
+def _whole_table_with_clocks(path, thigh_id, shank_id):
+    """Inputs without host times (.bin, vendor CSV, samples CSV): the whole table, its clocks
+    aligned from the motion (``_replay_clocks``). Returns (the Recording, knee, clock event, ids).
+    TODO(lead): replaced by the streaming pre-scan, whose per-chunk transform goes to
+    pipeline.replay(prepare=...); this is the one replay path that still holds the recording."""
+    import numpy as np
+    from gyromag.acquire.importers import load
+
+    loaded = load(path)
+    loaded.print_notes(path)
+    ids = sorted(int(s) for s in np.unique(loaded.samples["sensor_id"])) if loaded.samples.shape[0] else [1]
+    knee, clock_event = _replay_clocks(loaded, ids, thigh_id, shank_id)
+    return loaded, knee, clock_event, ids
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

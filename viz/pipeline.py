@@ -8,11 +8,13 @@ Live (``LivePipeline``)::
                        at least every ``batch_period_s``): drain all rings -> Processor.update -> RerunSink
     main thread: waits for the duration / Ctrl-C, then stops readers, drains, flushes, joins.
 
-Replay (``replay``): ``acquire.importers.load`` decodes the input exactly as the live decoder
-does (session-log chunks with their host receive times; .bin / vendor CSV samples without),
-then the samples go to the same ``Step`` (Processor + sink) in batches of ``replay_batch_s`` of
-*data* time (host time, or device time when there is none). Batch boundaries never depend on
-the wall clock, so replaying the same input gives the same logged data at any speed.
+Replay (``replay``): ``acquire.source`` decodes the input a chunk at a time exactly as the live
+decoder does (session-log chunks with their host receive times; .bin / vendor CSV samples
+without), then the samples go to the same ``Step`` (Processor + sink) in batches of
+``replay_batch_s`` of *data* time (host time, or device time when there is none), cut from the
+stream of chunks (``stream_batches``: memory bounded by the chunk, not the recording). Batch
+boundaries never depend on the wall clock, so replaying the same input gives the same logged
+data at any speed.
 """
 from __future__ import annotations
 
@@ -25,7 +27,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from gyromag.acquire.events import WARN, Event
-from gyromag.fusion.clock import recording_timeline_s
 
 from .boundary import signals_ignored
 from .health import LatencyStats, LiveHealth, SampleHealth
@@ -401,45 +402,37 @@ class ReplaySummary:
         return self.data_duration_s / self.wall_s if self.wall_s > 0 else math.inf
 
 
-def batch_slices(t_s: np.ndarray, batch_s: float) -> tuple[np.ndarray, list[tuple[float, np.ndarray]]]:
-    """Order (stable) and batches of sample indices by data-time bins of ``batch_s``.
-
-    Returns (order, [(batch end time, indices), ...]); arrival order is kept inside a batch.
-    """
-    if t_s.shape[0] == 0:
-        return np.zeros(0, np.int64), []
-    b = np.floor(t_s / batch_s).astype(np.int64)
-    order = np.argsort(b, kind="stable")
-    bs = b[order]
-    cuts = np.flatnonzero(np.diff(bs)) + 1
-    starts = np.concatenate(([0], cuts))
-    ends = np.concatenate((cuts, [bs.shape[0]]))
-    return order, [((float(bs[i]) + 1.0) * batch_s, order[i:j]) for i, j in zip(starts, ends)]
-
-
 def replay(source, step: Step, speed: float | None = None, settings: PipelineSettings | None = None,
-           progress=None) -> ReplaySummary:
-    """Replay ``source`` (a path, or an ``acquire.importers.Recording`` already loaded) through
-    ``step`` at ``speed`` x real time (None = as fast as possible)."""
-    from gyromag.acquire.importers import load
+           progress=None, prepare=None, scan=None) -> ReplaySummary:
+    """Replay ``source`` through ``step`` at ``speed`` x real time (None = as fast as possible).
+
+    ``source``: a path or an ``acquire.source.Source``, read a chunk at a time (memory bounded by
+    the chunk), or an ``acquire.importers.Recording`` already loaded (one table). ``prepare``:
+    applied to every chunk before it is batched (e.g. the clock alignment of inputs without host
+    times). ``scan``: the viz.scan.InputScan of a first pass already made (of the prepared
+    chunks); without it a Source is read once more first (its events and span are needed before
+    the first batch)."""
+    from gyromag.acquire.importers import Recording
+    from gyromag.acquire.source import open_input
+
+    from .scan import StreamTimeline, scan_input
 
     settings = settings or PipelineSettings()
-    rec = load(source) if isinstance(source, (str, bytes, os.PathLike)) else source
-    path = rec.meta.file or str(source)
-    samples = rec.samples
-    t = recording_timeline_s(samples)
+    src = open_input(source) if isinstance(source, (str, bytes, os.PathLike)) else source
+    chunks = (lambda: [src.samples]) if isinstance(src, Recording) else src.samples
+    prepared = (lambda: chunks()) if prepare is None else (lambda: (prepare(c) for c in chunks()))
+    if scan is None:
+        scan = scan_input(prepared())
     batch_s = settings.replay_batch_max_s if speed is None else settings.replay_batch_s
-    _, batches = batch_slices(t, batch_s)
-    events = sorted(rec.meta.events, key=lambda e: 0.0 if math.isnan(e.time_s) else e.time_s)
+    events = sorted(src.meta.events, key=lambda e: 0.0 if math.isnan(e.time_s) else e.time_s)
     health = SampleHealth()
     sink = step.sink
-    summary = ReplaySummary(input_path=path, kind=rec.kind, samples=int(samples.shape[0]))
-    t_first = float(t.min()) if t.shape[0] else 0.0
-    t_last = float(t.max()) if t.shape[0] else 0.0
-    summary.data_duration_s = max(0.0, t_last - t_first)
+    summary = ReplaySummary(input_path=src.meta.file or str(source), kind=src.kind, samples=scan.n_samples)
+    t_first = scan.t_first_s if scan.n_samples else 0.0
+    summary.data_duration_s = scan.duration_s
     wall0 = time.monotonic()
     ev_i = 0
-    for end_s, idx in batches:
+    for end_s, batch in stream_batches(prepared(), StreamTimeline(), batch_s):
         if speed is not None and speed > 0:
             delay = (end_s - t_first) / speed - (time.monotonic() - wall0)
             if delay > 0:
@@ -448,7 +441,6 @@ def replay(source, step: Step, speed: float | None = None, settings: PipelineSet
             sink.log_event(events[ev_i])
             apply_phase(events[ev_i], step.processor)  # before the batch that holds its first sample
             ev_i += 1
-        batch = samples[idx]
         step.run(batch)
         health.add(batch)
         if sink.health_due(end_s):
@@ -458,7 +450,7 @@ def replay(source, step: Step, speed: float | None = None, settings: PipelineSet
     for ev in events[ev_i:]:
         sink.log_event(ev)
     step.finish()
-    c = rec.counters or {}
+    c = src.counters or {}
     if c.get("crc_fail") or c.get("gaps") or c.get("bytes_skipped"):
         sink.log_event(Event("input-integrity", f"input: {c.get('crc_fail', 0)} CRC failure(s), "
                              f"{c.get('gaps', 0)} frame(s) lost, {c.get('bytes_skipped', 0)} byte(s) skipped", WARN))
@@ -469,3 +461,51 @@ def replay(source, step: Step, speed: float | None = None, settings: PipelineSet
     if progress is not None:
         progress.done()
     return summary
+
+
+def stream_batches(chunks, timeline, batch_s: float):
+    """(batch end time, samples) in bins of ``batch_s`` of data time (``timeline(chunk)``), arrival
+    order kept inside a bin, as the bins of one whole table would be. A bin is handed out once a
+    chunk has come whose first bin is after it; with a timeline that never goes back from one
+    chunk to the next (host receive times: acquire.source merges a log's ports in order) the
+    batches are those of the whole table. A sample whose bin was already handed out goes into
+    the next batch (batch times never go back)."""
+    held, held_t = None, None
+    done = -(1 << 62)  # the last bin handed out
+    for chunk in chunks:
+        if not len(chunk):
+            continue
+        t = timeline(chunk)
+        if held is not None:
+            chunk, t = np.concatenate((held, chunk)), np.concatenate((held_t, t))
+        b = np.maximum(np.floor(t / batch_s).astype(np.int64), done + 1)
+        first_new = int(b[len(held):].min()) if held is not None else int(b.min())
+        held, held_t = None, None
+        yield_upto = first_new  # bins below the new chunk's first are complete
+        order, cuts = _bins(b)
+        for lo, hi in cuts:
+            k = int(b[order[lo]])
+            if k >= yield_upto:
+                if lo == 0:  # nothing handed out: keep the chunk as it is (one whole table is not copied)
+                    held, held_t = chunk, t
+                else:
+                    rest = np.sort(order[lo:])  # arrival order
+                    held, held_t = chunk[rest], t[rest]
+                break
+            done = k
+            yield (k + 1.0) * batch_s, chunk[order[lo:hi]]
+    if held is not None:
+        b = np.maximum(np.floor(held_t / batch_s).astype(np.int64), done + 1)
+        order, cuts = _bins(b)
+        for lo, hi in cuts:
+            yield (float(b[order[lo]]) + 1.0) * batch_s, held[order[lo:hi]]
+
+
+def _bins(b: np.ndarray):
+    """(stable order by bin, [(start, end) of each bin's run in that order])."""
+    order = np.argsort(b, kind="stable")
+    bs = b[order]
+    cuts = np.flatnonzero(np.diff(bs)) + 1
+    starts = np.concatenate(([0], cuts))
+    ends = np.concatenate((cuts, [bs.shape[0]]))
+    return order, list(zip(starts.tolist(), ends.tolist()))

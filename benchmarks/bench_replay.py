@@ -22,10 +22,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 def build_log(path: str, minutes: float, fs_hz: float) -> float:
     """Write a session log of the simulated walk (the device's exact bytes); returns its duration (s)."""
     from gyromag.acquire.sim import scenarios
-    from gyromag.acquire.sim.stream import build_stream, write_session_log
+    from gyromag.acquire.sim.blocks import write_session_log
 
-    sim = scenarios.generate("walk", seed=0, fs_hz=fs_hz, duration_s=minutes * 60.0)
-    return write_session_log(build_stream(sim), path, port="sim://walk", overwrite=True)
+    # block by block (the bytes of write_session_log(build_stream(generate(...)))): memory bounded
+    return write_session_log(scenarios.plan("walk", seed=0, fs_hz=fs_hz, duration_s=minutes * 60.0), path,
+                             port="sim://walk", overwrite=True)
 
 
 def main() -> int:

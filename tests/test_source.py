@@ -13,7 +13,13 @@ from gyromag.acquire.commands import write_samples_csv
 from gyromag.acquire.decoder import FrameDecoder, decode_bytes
 from gyromag.acquire.errors import UserError
 from gyromag.acquire.importers import load
-from gyromag.acquire.sessionlog import MAGIC, Session, SessionLogWriter, iter_session_log, read_session_log
+from gyromag.acquire.sessionlog import (
+    MAGIC,
+    Session,
+    SessionLogWriter,
+    iter_session_log,
+    read_session_log,
+)
 from gyromag.acquire.source import open_input
 from gyromag.acquire.wire import DeviceInfo, Scales, encode_info, encode_samples
 from hypothesis import HealthCheck, given, settings
@@ -99,7 +105,7 @@ def test_several_inputs_one_after_the_other_and_a_repeated_id_refused(tmp_path):
     _check_contract([str(log), str(b)], 500)
     src = open_input([str(log), str(b)])
     ids = [np.unique(t["sensor_id"]).tolist() for t in src.samples(500)]
-    assert ids[-1] == [3] and 3 not in sum(ids[:-2], [])  # the .bin after the whole log
+    assert ids[-1] == [3] and all(3 not in i for i in ids[:-2])  # the .bin after the whole log
     assert src.kind == "bin+session-log" and src.meta.file == f"{log} + {b}"
     clash = tmp_path / "again.bin"
     clash.write_bytes(_frames(50, 2, 5))
@@ -178,7 +184,7 @@ def test_zero_filled_tail_and_garbage_read_blockwise_as_whole(tmp_path):
 def test_export_streams_the_bytes_of_the_whole_table(tmp_path, monkeypatch, capfd, kind):
     """export writes chunk by chunk: the CSV is byte for byte the one written from load()'s
     whole table (the export before it streamed), to a file and to stdout."""
-    import gyromag.acquire.source as source
+    from gyromag.acquire import source
     from gyromag.viz.cli import main
 
     p = tmp_path / ("s.log" if kind == "log" else "d.bin")

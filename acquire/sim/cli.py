@@ -23,7 +23,8 @@ def register(sub) -> None:
     p.add_argument("--speed", default="1", help="1 = real time, N = N times faster, max = as fast as possible "
                                                 "(requires --out) (default: 1)")
     p.add_argument("--out", help="write the byte stream to this file instead of a pty")
-    p.add_argument("--truth", help="write the ground truth (.npz) to this file")
+    p.add_argument("--truth", help="write the ground truth (.npz) to this file (the whole trial is then "
+                                   "generated in memory, about 1.6 GB per hour at 2 x 1 kHz)")
     p.add_argument("--duration", type=float, help="scenario duration, s (default: per scenario)")
     p.add_argument("--rate", type=float, help="sample rate per sensor, Hz (default: 100)")
     p.add_argument("--seed", type=int, default=0, help="scenario seed (default: 0)")
@@ -45,6 +46,25 @@ def _speed(text: str) -> float | None:
     return v
 
 
+def _write_blocks(args: argparse.Namespace, overrides: dict) -> int:
+    """--speed max --out without faults or --truth: the trial generated and written a block of
+    true time at a time (acquire/sim/blocks.py: the same bytes, memory bounded by the block)."""
+    from ..outputs import OutputSet
+    from . import scenarios
+    from .blocks import write_bin
+
+    p = scenarios.plan(args.scenario, seed=args.seed, fs_hz=args.rate, duration_s=args.duration, **overrides)
+    with OutputSet() as outs:  # the file appears only when complete
+        try:
+            with open(outs.add(args.out), "wb") as fh:
+                enc = write_bin(p, fh)
+        except OSError as e:
+            raise UserError(f"cannot write {args.out}: {e.strerror}") from None
+    sys.stderr.write(f"wrote {enc.bytes_out} bytes ({enc.samples} samples, {enc.info_frames} info "
+                     f"frames, {p.duration_s:g} s of {p.name}) to {args.out}\n")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Handler of ``gyromag simulate``."""
     from ..outputs import OutputSet, check_outputs
@@ -61,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
     check_outputs({"--out": args.out, "--truth": args.truth}, {}, args.overwrite)
     faults = parse_faults(args.faults)
     overrides = {"soft_iron": True} if args.soft_iron else {}
+    if args.out and speed is None and not faults.any and not args.truth:
+        return _write_blocks(args, overrides)
     sim = scenarios.generate(args.scenario, seed=args.seed, fs_hz=args.rate, duration_s=args.duration, **overrides)
     stream = build_stream(sim, faults)
     with OutputSet() as outs:  # both files appear only when both are complete

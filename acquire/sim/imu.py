@@ -60,8 +60,16 @@ def default_soft_iron(gain: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 def sample_times(spec: SensorSpec, fs_hz: float, duration_s: float) -> tuple[np.ndarray, np.ndarray]:
     """(device_time_us (n,) int64, true t_s (n,)) of a sensor's samples over [0, duration_s)."""
-    n = int(round(duration_s * fs_hz))
-    k = np.arange(n, dtype=np.int64)
+    return sample_times_at(spec, fs_hz, np.arange(n_samples(fs_hz, duration_s), dtype=np.int64))
+
+
+def n_samples(fs_hz: float, duration_s: float) -> int:
+    """How many samples a sensor takes over [0, duration_s)."""
+    return int(round(duration_s * fs_hz))
+
+
+def sample_times_at(spec: SensorSpec, fs_hz: float, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``sample_times`` of the samples numbered ``k`` (int64) only."""
     dev_us = np.rint(spec.clock_offset_s * 1e6 + k * (1e6 / fs_hz)).astype(np.int64)
     t = (dev_us * 1e-6 - spec.clock_offset_s) / (1.0 + spec.clock_drift_ppm * 1e-6)
     return dev_us, t
@@ -74,14 +82,17 @@ def offset_at(spec: SensorSpec, t_s: np.ndarray, duration_s: float) -> np.ndarra
 
 
 def measure(spec: SensorSpec, motion, field_world_uT: np.ndarray, offset_uT: np.ndarray,
-            rng: np.random.Generator, noise_scale: float = 1.0):
-    """(acc_g, gyro_dps, mag_uT) physical readings, each (n,3)."""
+            rng, noise_scale: float = 1.0):
+    """(acc_g, gyro_dps, mag_uT) physical readings, each (n,3). ``rng``: one Generator (the
+    accelerometer's noise drawn first, then the gyro's, then the magnetometer's), or three, one
+    per sensor kind (a block of a longer trial: acquire/sim/blocks.py positions each)."""
+    rng_acc, rng_gyro, rng_mag = rng if isinstance(rng, tuple) else (rng, rng, rng)
     n = field_world_uT.shape[0]
     up = np.array([0.0, 0.0, G_MPS2])
     acc = qrot_inv(motion.q, motion.acc_world_mps2 + up) / G_MPS2
     gyro = np.degrees(motion.omega_body_rps) + np.asarray(spec.gyro_bias_dps, float)
     mag = qrot_inv(motion.q, field_world_uT) @ spec.A.T + offset_uT
-    acc += rng.normal(0.0, spec.acc_noise_g * noise_scale, (n, 3))
-    gyro += rng.normal(0.0, spec.gyro_noise_dps * noise_scale, (n, 3))
-    mag += rng.normal(0.0, spec.mag_noise_uT * noise_scale, (n, 3))
+    acc += rng_acc.normal(0.0, spec.acc_noise_g * noise_scale, (n, 3))
+    gyro += rng_gyro.normal(0.0, spec.gyro_noise_dps * noise_scale, (n, 3))
+    mag += rng_mag.normal(0.0, spec.mag_noise_uT * noise_scale, (n, 3))
     return acc, gyro, mag

@@ -135,9 +135,33 @@ def _check_length(duration_s: float | None, fs_hz: float) -> None:
                         f"at most {MAX_SAMPLES_PER_SENSOR:.3g} (1 h at 1 kHz) are generated")
 
 
-def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: float | None = None,
-             **overrides) -> SimResult:
-    """Generate a scenario; see the module docstring and docs/scenarios.md for names and overrides."""
+@dataclass
+class Plan:
+    """Everything a scenario fixes before its samples are computed (``plan``): ``sensor_part``
+    computes any stretch of a sensor's samples from it, the whole trial (``generate``) or a block
+    of it (acquire/sim/blocks.py)."""
+
+    name: str
+    kind: str
+    site: Any
+    traj: Any
+    fmodel: Any
+    fs_hz: float
+    duration_s: float
+    seed: int
+    overrides: dict
+    specs: dict  #: sensor id -> imu.SensorSpec
+    n: dict  #: sensor id -> samples over the trial
+    F_norm: float
+
+    @property
+    def sensor_ids(self) -> tuple:
+        return tuple(self.traj.sensor_ids)
+
+
+def plan(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: float | None = None,
+         **overrides) -> Plan:
+    """The scenario's trajectory, site and sensors (see ``generate``); nothing per sample yet."""
     cname = canonical_name(name)
     bad = sorted(set(overrides) - set(PER_SENSOR_KEYS) - set(OTHER_KEYS))
     if bad:
@@ -170,53 +194,81 @@ def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: f
         raise UserError(f"duration {duration_s} s must be positive")
     fmodel = sites.field_model(site, _rng(seed, "site", site.name))
     F_norm = float(np.linalg.norm(site.field_world_uT))
+    specs = {sid: _spec(sid, site, overrides, seed) for sid in traj.sensor_ids}
+    return Plan(cname, kind, site, traj, fmodel, fs_hz, duration_s, int(seed), overrides, specs,
+                {sid: imu.n_samples(fs_hz, duration_s) for sid in traj.sensor_ids}, F_norm)
 
-    tables, truths = [], {}
-    for sid in traj.sensor_ids:
-        spec = _spec(sid, site, overrides, seed)
-        dev_us, t = imu.sample_times(spec, fs_hz, duration_s)
-        motion = trajectory.motion_blocks(traj, sid, t)
-        f_world = fmodel(t, motion.pos_m)
-        offset = imu.offset_at(spec, t, duration_s)
-        acc, gyro, mag = imu.measure(spec, motion, f_world, offset, _rng(seed, "noise", sid))
-        seq0 = int(_per_sensor(overrides.get("seq_start"), sid) or 0)
-        tab = np.zeros(t.shape[0], SAMPLE_DTYPE)
-        tab["sensor_id"] = sid
-        tab["seq"] = seq0 + np.arange(t.shape[0])
-        tab["device_time_us"] = dev_us
-        tab["device_time_s"] = dev_us / 1e6
-        tab["host_time_s"] = np.nan
-        tab["acc_g"], tab["gyro_dps"], tab["mag_uT"] = acc, gyro, mag
-        tables.append((t, tab))
-        f_s = qrot_inv(motion.q, f_world)
-        e_s = qrot_inv(motion.q, site.field_world_uT)
-        tr = SensorTruth(
-            sensor_id=sid, t_s=t, device_time_s=tab["device_time_s"].copy(), q_world_sensor=motion.q,
-            field_world_uT=f_world, m_unit=f_s / np.linalg.norm(f_s, axis=1, keepdims=True),
-            m_earth_unit=e_s / F_norm, gain=np.asarray(spec.gain, float).copy(), soft_iron=spec.A.copy(),
-            offset_uT=offset, field_norm_uT=F_norm, gyro_bias_dps=np.asarray(spec.gyro_bias_dps, float).copy(),
-            clock_offset_s=float(spec.clock_offset_s), clock_drift_ppm=float(spec.clock_drift_ppm),
-            omega_dps=np.degrees(motion.omega_body_rps), position_m=motion.pos_m)
-        if kind in ("walk", "walk3d", "session"):
-            seg = traj.segment_of[sid]
-            tr.segment, tr.q_segment_sensor, tr.q_world_segment = seg, traj.mount[sid].copy(), motion.q_segment
-        truths[sid] = tr
 
+def noise_rng(p: Plan, sid: int) -> np.random.Generator:
+    """The generator of a sensor's measurement noise (the accelerometer's, the gyro's, then the magnetometer's)."""
+    return _rng(p.seed, "noise", sid)
+
+
+def sensor_part(p: Plan, sid: int, k: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray, SensorTruth]:
+    """Samples numbered ``k`` (int64, consecutive) of sensor ``sid``: (true times, SAMPLE_DTYPE
+    table, their SensorTruth). ``rng``: as imu.measure takes it."""
+    spec, site = p.specs[sid], p.site
+    dev_us, t = imu.sample_times_at(spec, p.fs_hz, k)
+    motion = trajectory.motion_blocks(p.traj, sid, t)
+    f_world = p.fmodel(t, motion.pos_m)
+    offset = imu.offset_at(spec, t, p.duration_s)
+    acc, gyro, mag = imu.measure(spec, motion, f_world, offset, rng)
+    seq0 = int(_per_sensor(p.overrides.get("seq_start"), sid) or 0)
+    tab = np.zeros(t.shape[0], SAMPLE_DTYPE)
+    tab["sensor_id"] = sid
+    tab["seq"] = seq0 + k
+    tab["device_time_us"] = dev_us
+    tab["device_time_s"] = dev_us / 1e6
+    tab["host_time_s"] = np.nan
+    tab["acc_g"], tab["gyro_dps"], tab["mag_uT"] = acc, gyro, mag
+    f_s = qrot_inv(motion.q, f_world)
+    e_s = qrot_inv(motion.q, site.field_world_uT)
+    tr = SensorTruth(
+        sensor_id=sid, t_s=t, device_time_s=tab["device_time_s"].copy(), q_world_sensor=motion.q,
+        field_world_uT=f_world, m_unit=f_s / np.linalg.norm(f_s, axis=1, keepdims=True),
+        m_earth_unit=e_s / p.F_norm, gain=np.asarray(spec.gain, float).copy(), soft_iron=spec.A.copy(),
+        offset_uT=offset, field_norm_uT=p.F_norm, gyro_bias_dps=np.asarray(spec.gyro_bias_dps, float).copy(),
+        clock_offset_s=float(spec.clock_offset_s), clock_drift_ppm=float(spec.clock_drift_ppm),
+        omega_dps=np.degrees(motion.omega_body_rps), position_m=motion.pos_m)
+    if p.kind in ("walk", "walk3d", "session"):
+        seg = p.traj.segment_of[sid]
+        tr.segment, tr.q_segment_sensor, tr.q_world_segment = seg, p.traj.mount[sid].copy(), motion.q_segment
+    return t, tab, tr
+
+
+def knee_part(p: Plan, thigh: SensorTruth) -> dict | None:
+    """The knee truth at the thigh's samples ``thigh`` (walk, walk3d, session; else None)."""
+    if p.kind not in ("walk", "walk3d", "session"):
+        return None
+    traj = p.traj
+    hip = traj.hip_flexion_rad(thigh.t_s)[0]
+    knee = dict(t_s=thigh.device_time_s.copy(), t_true_s=thigh.t_s.copy(), knee_deg=traj.knee_truth_deg(thigh.t_s),
+                hip_flexion_deg=np.degrees(hip))
+    if getattr(traj.s, "knee_adduction_deg", 0.0) or getattr(traj.s, "knee_rotation_deg", 0.0):
+        _, knee["knee_adduction_deg"], knee["knee_rotation_deg"] = traj.knee_jcs_truth_deg(thigh.t_s)
+    return knee
+
+
+def emission_order(tables: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """(samples, true times) of the sensors' (times, table) pairs in device emission order: by
+    true time (stable: sensor order on a tie)."""
     t_all = np.concatenate([t for t, _ in tables])
-    samples = np.concatenate([tab for _, tab in tables])
-    samples = samples[np.argsort(t_all, kind="stable")]  # device emission order: by true time
+    order = np.argsort(t_all, kind="stable")
+    return np.concatenate([tab for _, tab in tables])[order], t_all[order]
 
-    knee = None
-    if kind in ("walk", "walk3d", "session"):
-        th = truths[1]
-        hip = traj.hip_flexion_rad(th.t_s)[0]
-        knee = dict(t_s=th.device_time_s.copy(), t_true_s=th.t_s.copy(), knee_deg=traj.knee_truth_deg(th.t_s),
-                    hip_flexion_deg=np.degrees(hip))
-        if getattr(traj.s, "knee_adduction_deg", 0.0) or getattr(traj.s, "knee_rotation_deg", 0.0):
-            _, knee["knee_adduction_deg"], knee["knee_rotation_deg"] = traj.knee_jcs_truth_deg(th.t_s)
-    phases = traj.phases() if kind == "session" else ()
-    return SimResult(cname, fs_hz, tuple(traj.sensor_ids), samples, truths, knee, site.name, duration_s, int(seed),
-                     phases)
+
+def generate(name: str, seed: int = 0, fs_hz: float | None = None, duration_s: float | None = None,
+             **overrides) -> SimResult:
+    """Generate a scenario; see the module docstring and docs/scenarios.md for names and overrides."""
+    p = plan(name, seed, fs_hz, duration_s, **overrides)
+    tables, truths = [], {}
+    for sid in p.sensor_ids:
+        t, tab, truths[sid] = sensor_part(p, sid, np.arange(p.n[sid], dtype=np.int64), noise_rng(p, sid))
+        tables.append((t, tab))
+    samples, _ = emission_order(tables)
+    phases = p.traj.phases() if p.kind == "session" else ()
+    return SimResult(p.name, p.fs_hz, p.sensor_ids, samples, truths, knee_part(p, truths[1]) if 1 in truths else None,
+                     p.site.name, p.duration_s, p.seed, phases)
 
 
 # --------------------------------------------------------------------------- truth file

@@ -10,6 +10,7 @@ rounding error. (tests/test_sim_physics.py checks acceleration against finite di
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,56 @@ def motion_blocks(traj, sid: int, t: np.ndarray, block: int = 1 << 16) -> Motion
         return parts[0]
     cat = lambda name: None if getattr(parts[0], name) is None else np.concatenate([getattr(p, name) for p in parts])
     return Motion(*(cat(f) for f in ("q", "omega_body_rps", "pos_m", "acc_world_mps2", "q_segment")))
+
+
+class _TravelTable:
+    """Positions integrated (trapezoid rule) from ``velocity(t)`` on the grid np.arange(start,
+    stop, step), kept only over the stretch last asked for: its values are those of the whole
+    grid's cumulative sum (the sum is carried from stretch to stretch, in the same order), so
+    memory is a stretch, not the trial. Asked for an earlier time, it integrates again from the start."""
+
+    def __init__(self, velocity, start: float, stop: float, step: float) -> None:
+        self.velocity, self.start, self.step = velocity, float(start), float(step)
+        self.n = math.ceil((stop - start) / step)  # np.arange's length
+        self._delta = (self.start + self.step) - self.start  # np.arange's fill: start + i * delta
+        self._reset()
+
+    def _reset(self) -> None:
+        self.k0 = 0  # grid index of self.grid[0]
+        self.grid = self._grid(0, 1)
+        self.pos = np.zeros((1, 3))
+        self.v_last = self.velocity(self.grid)
+
+    def _grid(self, a: int, b: int) -> np.ndarray:
+        g = self.start + np.arange(a, b).astype(np.float64) * self._delta
+        if a <= 1 < b:
+            g[1 - a] = self.start + self.step
+        return g
+
+    def positions(self, t: np.ndarray) -> np.ndarray:
+        """(n,3) travel positions at times t (np.interp on the grid)."""
+        if t.shape[0] == 0:
+            return np.zeros((0, 3))
+        lo = max(0, int(np.floor((float(t.min()) - self.start) / self.step)) - 2)
+        hi = min(self.n, int(np.ceil((float(t.max()) - self.start) / self.step)) + 3)
+        if lo < self.k0:
+            self._reset()
+        end = self.k0 + self.grid.shape[0]
+        if hi > end:  # integrate on from the last grid point
+            g = self._grid(end, hi)
+            v = self.velocity(g)
+            vv = np.concatenate((self.v_last, v))
+            steps = 0.5 * (vv[1:] + vv[:-1]) * 1e-3
+            if self.grid.shape[0] == 1:  # from the start: the sum begins with the first step (as np.cumsum does)
+                pos = np.cumsum(steps, axis=0)
+            else:
+                pos = np.cumsum(np.concatenate((self.pos[-1:], steps)), axis=0)[1:]
+            self.grid, self.pos = np.concatenate((self.grid, g)), np.concatenate((self.pos, pos))
+            self.v_last = v[-1:]
+        keep = lo - self.k0  # the stretch before ``lo`` is not needed again
+        if keep > 0:
+            self.grid, self.pos, self.k0 = self.grid[keep:], self.pos[keep:], lo
+        return np.stack([np.interp(t, self.grid, self.pos[:, i]) for i in range(3)], axis=1)
 
 
 def _mul(a: Signal, b: Signal) -> Signal:
@@ -260,9 +311,7 @@ class WalkTrajectory:
         self.turn_t0_s = np.arange(self.s.standing_s + self.s.turn_every_s, walk_end, self.s.turn_every_s)
         # Horizontal travel has no closed form: integrate the analytic velocity on a 1 ms grid (used
         # for positions only, i.e. where the sensor is in the site's field; acceleration is analytic).
-        self._grid = np.arange(-0.5, walk_end + 0.5, 1e-3)
-        v, _ = self._travel(self._grid)
-        self._travel_pos = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (v[1:] + v[:-1]) * 1e-3, axis=0)])
+        self._travel_table = _TravelTable(lambda t: self._travel(t)[0], -0.5, walk_end + 0.5, 1e-3)
 
     # -- scalar signals ---------------------------------------------------------------------
     def _envelope(self, t) -> Signal:
@@ -359,7 +408,7 @@ class WalkTrajectory:
         n = t.shape[0]
         # pelvis: travel + bob, right hip joint at R_z(yaw) (0, -w, 0) from the pelvis centre
         v_travel, a_travel = self._travel(t)
-        travel = np.stack([np.interp(t, self._grid, self._travel_pos[:, i]) for i in range(3)], axis=1)
+        travel = self._travel_table.positions(t)
         pelvis = chain([(EZ, *a["pelvis_yaw"])], n)
         r_hip = np.array([0.0, -s.hip_half_width_m, 0.0])
         pos = travel + qrot(pelvis[0], r_hip)

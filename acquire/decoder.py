@@ -298,17 +298,21 @@ class FrameDecoder:
         """``feed`` of each chunk in turn (each with its host time), in one call of the compiled
         scan: the same samples and counters as feeding them one by one. For readers of files
         (acquire/source.py), where a Python call per small chunk would dominate."""
-        lens = [len(c) for c in chunks]
-        keep = [i for i, n in enumerate(lens) if n]  # feed skips empty chunks
-        if not keep:
+        return self.feed_block(b"".join(chunks), np.array([len(c) for c in chunks], np.int64), host_times_s)
+
+    def feed_block(self, data: bytes, lengths, host_times_s) -> np.ndarray:
+        """``feed_many`` of chunks given as one buffer: ``data`` is the chunks one after the
+        other, ``lengths`` their lengths."""
+        lengths = np.asarray(lengths, dtype=np.int64)
+        keep = lengths > 0  # feed skips empty chunks
+        if not keep.any():
             return np.zeros(0, SAMPLE_DTYPE)
         base = len(self._buf)
-        self._buf += b"".join(chunks)
-        ends = np.cumsum([lens[i] for i in keep]) + base
+        self._buf += data
+        ends = np.cumsum(lengths[keep]) + base
         self.counters.bytes_in += int(ends[-1]) - base
         self._ends += ends.tolist()
-        times = np.asarray(host_times_s, dtype=np.float64)
-        self._times += times[keep].tolist() if len(keep) < len(lens) else times.tolist()
+        self._times += np.asarray(host_times_s, dtype=np.float64)[keep].tolist()
         return self._run(final=False)
 
     def finish(self) -> np.ndarray:

@@ -381,6 +381,38 @@ def iter_session_log(f, size: int, name: str, sess: Session, block: int = READ_B
     """The (port, host_time_s, payload) of each data record of the log in ``f`` (``size`` bytes),
     in file order, read block by block; ``sess`` receives the header, events, end and notes as
     they are read (complete once the iteration has finished). Memory: about one block."""
+    for item in iter_session_log_runs(f, size, name, sess, block):
+        if isinstance(item, DataRun):
+            yield from item.records()
+        else:
+            yield item
+
+
+@dataclass
+class DataRun:
+    """Consecutive intact data records, as they lie in ``buf`` (bytes): per record its port, host
+    time, and payload start and length in ``buf`` (numpy arrays)."""
+
+    buf: bytes
+    ports: object
+    times: object
+    starts: object
+    lengths: object
+
+    def records(self):
+        """The records as (port, host_time_s, payload) tuples."""
+        for p, t, a, n in zip(self.ports.tolist(), self.times.tolist(), self.starts.tolist(), self.lengths.tolist()):
+            yield p, t, self.buf[a:a + n]
+
+
+def iter_session_log_runs(f, size: int, name: str, sess: Session, block: int = READ_BLOCK_BYTES,
+                          run_bytes: int = 1 << 20):
+    """``iter_session_log`` with runs of intact data records (up to ``run_bytes`` of payload) as
+    DataRun (checked by a compiled loop, acquire/recwalk.py) and every other data record as
+    (port, host_time_s, payload)."""
+    import numpy as np
+
+    from .recwalk import walk_data_records
     if not size:
         raise UserError(f"{name} is empty: not a session log (nothing was recorded)")
     w = _Window(f, size, block)
@@ -395,6 +427,13 @@ def iter_session_log(f, size: int, name: str, sess: Session, block: int = READ_B
     pos, first = len(MAGIC), True
     while pos < w.size:
         w.drop(pos)
+        if not first:  # after the header: intact data records a run at a time
+            ports, times, starts, lengths, end = walk_data_records(np.frombuffer(w.buf, np.uint8), pos - w.base,
+                                                                   MAX_PAYLOAD, DATA, run_bytes)
+            if len(starts):
+                yield DataRun(w.buf, ports, times, starts, lengths)
+                pos = end + w.base
+                continue
         r = w.parse_at(pos)
         if not isinstance(r, tuple):  # corrupt, or cut by the end of the file: is there a valid record after it?
             cut = _cut_note(w, pos, first) if r == "short" else None

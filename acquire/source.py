@@ -234,24 +234,19 @@ def _first_look(path: str, kind: str) -> RecordingMeta:
 def _read_session_log(path: str, out: dict, chunk_rows: int, _cm, on_chunk=None):
     """A session log's samples, a block of records at a time; ``out`` gets meta and counters at the end."""
     from .decoder import FrameDecoder
-    from .sessionlog import Session, iter_session_log, open_session_log
+    from .sessionlog import DataRun, Session, iter_session_log_runs, open_session_log
     from .wire import SAMPLE_FRAME_BYTES
 
     sess = Session(header={})
     decoders: list[FrameDecoder] = []
     block_bytes = max(1 << 12, chunk_rows * SAMPLE_FRAME_BYTES)
-    pending: dict[int, tuple[list, list]] = {}
+    pending: dict[int, list] = {}  # port -> [(payload bytes, lengths, host times), ...]
     held, carry = 0, _EMPTY
     with open_session_log(path) as (f, size):
-        for port, t, payload in iter_session_log(f, size, path, sess):
-            if on_chunk is not None:
-                on_chunk((port, t, payload))
-            chunks, times = pending.setdefault(port, ([], []))
-            chunks.append(payload)
-            times.append(t)
-            held += len(payload)
+        for item in iter_session_log_runs(f, size, path, sess, run_bytes=block_bytes):
+            held += _take(item, pending, on_chunk, DataRun)
             if held >= block_bytes:
-                t_safe = min(times[-1] for _, times in pending.values())
+                t_safe = min(float(parts[-1][2][-1]) for parts in pending.values())
                 ready, carry = _merge(carry, _decode_block(decoders, pending, final=False),
                                       max(len(sess.ports), len(decoders)) > 1, t_safe)
                 pending, held = {}, 0
@@ -263,6 +258,29 @@ def _read_session_log(path: str, out: dict, chunk_rows: int, _cm, on_chunk=None)
     if len(ready[0]):
         yield ready
     out["meta"], out["counters"] = _log_meta(path, sess, decoders)
+
+
+def _take(item, pending: dict, on_chunk, run_type) -> int:
+    """One data record or run of them (sessionlog.DataRun) into ``pending``, per port: (the
+    payloads one after the other, their lengths, their host times). Returns the payload bytes."""
+    if not isinstance(item, run_type):
+        port, t, payload = item
+        if on_chunk is not None:
+            on_chunk(item)
+        pending.setdefault(port, []).append((payload, np.array([len(payload)], np.int64), np.array([t])))
+        return len(payload)
+    if on_chunk is not None:
+        for rec in item.records():
+            on_chunk(rec)
+    buf = np.frombuffer(item.buf, np.uint8)
+    for port in np.unique(item.ports).tolist():
+        m = item.ports == port
+        starts, lengths = item.starts[m], item.lengths[m]
+        # the payloads' bytes gathered in one go: each start repeated over its length, plus 0, 1, ...
+        offsets = np.cumsum(lengths) - lengths
+        idx = np.repeat(starts - offsets, lengths) + np.arange(int(lengths.sum()))
+        pending.setdefault(port, []).append((buf[idx].tobytes(), lengths, item.times[m]))
+    return int(item.lengths.sum())
 
 
 _EMPTY = (np.zeros(0, SAMPLE_DTYPE), np.zeros(0, np.uint8))
@@ -277,7 +295,11 @@ def _decode_block(decoders: list, pending: dict, final: bool) -> tuple[np.ndarra
         decoders.append(FrameDecoder())
     tables, ports = [], []
     for p, dec in enumerate(decoders):
-        parts = [dec.feed_many(*pending[p])] if p in pending else []
+        parts = []
+        if p in pending:
+            pieces = pending[p]
+            parts.append(dec.feed_block(b"".join(x[0] for x in pieces), np.concatenate([x[1] for x in pieces]),
+                                        np.concatenate([x[2] for x in pieces])))
         if final:
             parts.append(dec.finish())
         for s in parts:

@@ -146,3 +146,72 @@ def test_replay_of_a_bin_aligns_the_clocks_from_the_motion(tmp_path, capsys):
     assert ok.sum() > 1000
     err = v[ok] - np.interp(t[ok], sim.knee["t_s"], sim.knee["knee_deg"])
     assert np.sqrt(np.mean(err ** 2)) < 3.0
+
+
+@pytest.mark.parametrize("ports", [1, 2])
+def test_streamed_replay_logs_what_the_whole_table_does(tmp_path, monkeypatch, ports):
+    """replay reads a session log in chunks (acquire/source.py) and cuts its batches from them:
+    many small chunks log exactly what one chunk holding the whole table does."""
+    from gyromag.acquire import source
+    from gyromag.acquire.sessionlog import SessionLogWriter
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.wire import encode_samples
+
+    sim = scenarios.generate("walk", seed=6, fs_hz=200.0, duration_s=25.0)
+    path = tmp_path / "w.log"
+    if ports == 1:
+        from gyromag.acquire.sim.stream import build_stream, write_session_log
+
+        write_session_log(build_stream(sim), path, port="sim://walk")
+    else:  # one sensor per port, chunks every 5 ms, the ports' records a little out of time order
+        s = sim.samples
+        w = SessionLogWriter(path, ["A", "B"], t0_monotonic_s=0.0)
+        t_emit = {sid: tr.t_s for sid, tr in sim.truth.items()}
+        frames = {sid: encode_samples(s["sensor_id"][m], s["seq"][m], s["device_time_us"][m], s["acc_g"][m],
+                                      s["gyro_dps"][m], s["mag_uT"][m]) for sid in (1, 2)
+                  for m in [s["sensor_id"] == sid]}
+        recs = []
+        for port, sid in enumerate((1, 2)):
+            chunk = np.floor(t_emit[sid] / 0.005).astype(np.int64)
+            for c in np.unique(chunk):
+                idx = np.flatnonzero(chunk == c)
+                recs.append(((c + 1) * 0.005 + 0.0007 * port, port, frames[sid][idx].tobytes()))
+        for t, port, data in sorted(recs, key=lambda r: r[0] - 0.002 * r[1]):  # port 1 written up to 2 ms early
+            w.write_chunk(port, t, data)
+        w.close()
+    monkeypatch.setattr(source, "CHUNK_ROWS", 1 << 30)
+    _replay(str(path), tmp_path / "whole.rrd")
+    monkeypatch.setattr(source, "CHUNK_ROWS", 700)
+    s = _replay(str(path), tmp_path / "chunks.rrd")
+    assert s.samples == 10000
+    a, b = logged_digest(str(tmp_path / "whole.rrd")), logged_digest(str(tmp_path / "chunks.rrd"))
+    assert len(a) > 50 and a == b
+
+
+def test_scan_of_chunks_gives_the_whole_tables_rates_span_and_timeline():
+    """viz/scan.py learns from chunks what replay took from the whole table: sample_rates_hz's
+    rates (median device-time step where there is no device info), recording_timeline_s."""
+    from gyromag.acquire.samples import empty
+    from gyromag.fusion.clock import recording_timeline_s
+    from gyromag.viz.commands import sample_rates_hz
+    from gyromag.viz.scan import StreamTimeline, scan_input
+
+    rng = np.random.default_rng(0)
+    n = 5001
+    s = empty(2 * n)
+    s["sensor_id"] = np.repeat([3, 9], n)
+    for k, fs in ((0, 97.0), (1, 1003.0)):
+        r = slice(k * n, (k + 1) * n)
+        us = np.cumsum(np.rint(1e6 / fs + rng.integers(-40, 41, n)))  # a jittery device clock
+        s["device_time_us"][r] = us
+        s["device_time_s"][r] = us / 1e6
+    s["host_time_s"][:n] = s["device_time_s"][:n] + 5.0  # sensor 3 has host times, sensor 9 none
+    s = s[rng.permutation(2 * n)]
+    s = np.concatenate([s[s["sensor_id"] == 3], s[s["sensor_id"] == 9]])
+    chunks = [s[i:i + 777] for i in range(0, len(s), 777)]
+    scan = scan_input(chunks)
+    assert scan.rates_hz() == sample_rates_hz(s) and scan.rates_hz({9: {"sample_rate_hz": 1000}})[9] == 1000.0
+    whole = recording_timeline_s(s)
+    tl = StreamTimeline()
+    assert np.array_equal(np.concatenate([tl(c) for c in chunks]), whole)
+    assert (scan.t_first_s, scan.t_last_s, scan.n_samples, scan.ids) == (whole.min(), whole.max(), 2 * n, [3, 9])

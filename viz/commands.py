@@ -521,8 +521,8 @@ def _register_demo(sub) -> None:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from gyromag.acquire.commands import write_samples_csv
-    from gyromag.acquire.importers import load
     from gyromag.acquire.outputs import atomic_open
+    from gyromag.acquire.source import open_input
 
     from .recording import SinkChoice, has_display
 
@@ -541,15 +541,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
             os.remove(f)
     choice = SinkChoice("spawn", defaulted=True) if has_display() else SinkChoice("save", rrd_path, defaulted=True)
     run_live(None, DEMO_SCENARIO, log_path, choice, args.duration)
-    rec = load(log_path)
+    src = open_input(log_path)
     try:
         with atomic_open(csv_path, "w", newline="") as f:
-            write_samples_csv(f, rec.samples)
+            rows = write_samples_csv(f, src.samples())  # a chunk at a time
     except OSError as e:
         raise UserError(f"cannot write {csv_path}: {e.strerror}") from None
     print("demo: done. Outputs:")
     print(f"  session log (raw bytes): {log_path}   replay: gyromag replay {log_path}")
-    print(f"  samples CSV ({rec.samples.shape[0]} rows): {csv_path}")
+    print(f"  samples CSV ({rows} rows): {csv_path}")
     if choice.kind == "save":
         print(f"  rerun recording: {rrd_path}   open it with: rerun {rrd_path}")
     else:

@@ -430,7 +430,7 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
 
     src = open_input(path)  # one-line UserError for a missing / unimportable file before any sink opens
     settings = settings or PipelineSettings()
-    if all(k == "session-log" for k in src.kinds):  # host times: the chunks are replayed as they are read
+    if src.kinds == ["session-log"]:  # host times: the chunks are replayed as they are read
         scan = scan_input(src.samples())
         source, knee, clock_event = src, True, None
         src.print_notes(path)
@@ -472,8 +472,9 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
 
 
 def _whole_table_with_clocks(path, thigh_id, shank_id):
-    """Inputs without host times (.bin, vendor CSV, samples CSV): the whole table, its clocks
-    aligned from the motion (``_replay_clocks``). Returns (the Recording, knee, clock event, ids).
+    """Inputs without host times (.bin, vendor CSV, samples CSV), and several inputs (their
+    batches interleave by time): the whole table, its clocks aligned from the motion
+    (``_replay_clocks``). Returns (the Recording, knee, clock event, ids).
     TODO(lead): replaced by the streaming pre-scan, whose per-chunk transform goes to
     pipeline.replay(prepare=...); this is the one replay path that still holds the recording."""
     import numpy as np

@@ -24,7 +24,7 @@ def register(sub) -> None:
                                                 "(requires --out) (default: 1)")
     p.add_argument("--out", help="write the byte stream to this file instead of a pty")
     p.add_argument("--truth", help="write the ground truth (.npz) to this file (the whole trial is then "
-                                   "generated in memory, about 1.6 GB per hour at 2 x 1 kHz)")
+                                   "generated in memory: several GB for an hour at 2 x 1 kHz)")
     p.add_argument("--duration", type=float, help="scenario duration, s (default: per scenario)")
     p.add_argument("--rate", type=float, help="sample rate per sensor, Hz (default: 100)")
     p.add_argument("--seed", type=int, default=0, help="scenario seed (default: 0)")

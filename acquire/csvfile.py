@@ -31,49 +31,50 @@ def _arrow_column(x):
     return pa.array(np.asarray(x, dtype=np.float64), from_pandas=True)  # from_pandas: NaN -> null (empty)
 
 
-class CsvWriter:
-    """A CSV written in chunks: the header line once, then ``write(columns)`` for each chunk of
-    equal-length numpy (or Arrow) columns under ``names``; ``f`` a binary file, or a text file
-    with a ``buffer`` (sys.stdout, ``open(path, "w")``). ``close`` flushes; the file stays open."""
+def write_csv(f, names: list[str], columns: list, block_rows: int = BLOCK_ROWS, delimiter: str = ",") -> None:
+    """Write equal-length numpy (or Arrow) columns under ``names`` to ``f`` (a binary file, or a
+    text file with a ``buffer``, such as sys.stdout or ``open(path, "w")``)."""
+    w = CsvWriter(f, names, delimiter)
+    w.write(columns, block_rows)
+    w.close()
 
-    def __init__(self, f, names: list[str], block_rows: int = BLOCK_ROWS, delimiter: str = ",") -> None:
+
+class CsvWriter:
+    """``write_csv`` a piece at a time: the header when created, then the rows of each ``write``
+    (the bytes are those of one ``write_csv`` of all the rows); ``close`` flushes (the file itself
+    stays open, the caller's)."""
+
+    def __init__(self, f, names: list[str], delimiter: str = ",") -> None:
         import pyarrow.csv as pc
 
-        self.names, self.block_rows = list(names), block_rows
+        self.names = list(names)
         header = (delimiter.join(names) + "\n").encode("ascii")
-        self.raw = getattr(f, "buffer", None)
-        if self.raw is None:
+        raw = getattr(f, "buffer", None)
+        if raw is None:
             f.write(header)
-            self.raw = f
+            raw = f
         else:
             f.write(header.decode("ascii"))
             f.flush()
-        self.opts = pc.WriteOptions(include_header=False, quoting_style="none", delimiter=delimiter)
-        self.writer = None
+        self._raw = raw
+        self._opts = pc.WriteOptions(include_header=False, quoting_style="none", delimiter=delimiter)
+        self._writer = None
 
-    def write(self, columns: list) -> None:
+    def write(self, columns: list, block_rows: int = BLOCK_ROWS) -> None:
         import pyarrow as pa
         import pyarrow.csv as pc
 
         n = len(columns[0]) if columns else 0
-        for b in range(0, n, self.block_rows):
-            table = pa.table([_arrow_column(c[b:b + self.block_rows]) for c in columns], names=self.names)
-            if self.writer is None:
-                self.writer = pc.CSVWriter(self.raw, table.schema, write_options=self.opts)
-            self.writer.write_table(table)
+        for b in range(0, n, block_rows):
+            table = pa.table([_arrow_column(c[b:b + block_rows]) for c in columns], names=self.names)
+            if self._writer is None:
+                self._writer = pc.CSVWriter(self._raw, table.schema, write_options=self._opts)
+            self._writer.write_table(table)
 
     def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()  # flushes; the file itself stays open (the caller's)
-            self.writer = None
-        self.raw.flush()
-
-
-def write_csv(f, names: list[str], columns: list, block_rows: int = BLOCK_ROWS, delimiter: str = ",") -> None:
-    """Write equal-length numpy (or Arrow) columns under ``names`` to ``f`` at once (CsvWriter)."""
-    w = CsvWriter(f, names, block_rows, delimiter)
-    w.write(columns)
-    w.close()
+        if self._writer is not None:
+            self._writer.close()
+        self._raw.flush()
 
 
 def read_header(path: str) -> list[str]:

@@ -25,11 +25,18 @@ def sample_columns(samples: np.ndarray) -> list[np.ndarray]:
     return cols + [samples[field][:, a] for field, _ in _VECTORS for a in range(3)]
 
 
-def write_samples_csv(f, samples: np.ndarray, block_rows: int = 200_000) -> None:
-    """Write a sample table with exactly CSV_COLUMNS to ``f`` (text or binary file)."""
-    from .csvfile import write_csv
+def write_samples_csv(f, samples, block_rows: int = 200_000) -> int:
+    """Write a sample table (or an iterable of them: acquire.source chunks) with exactly
+    CSV_COLUMNS to ``f`` (text or binary file); returns the number of rows written."""
+    from .csvfile import CsvWriter
 
-    write_csv(f, CSV_COLUMNS, sample_columns(samples), block_rows)
+    w = CsvWriter(f, CSV_COLUMNS)
+    n = 0
+    for s in ([samples] if isinstance(samples, np.ndarray) else samples):
+        w.write(sample_columns(s), block_rows)
+        n += len(s)
+    w.close()
+    return n
 
 
 def read_samples_csv(path: str) -> np.ndarray:

@@ -68,6 +68,29 @@ def recording_timeline_s(samples: np.ndarray) -> np.ndarray:
     return t
 
 
+
+class StreamTimeline:
+    """``fusion.clock.recording_timeline_s`` a chunk at a time: host receive times, or for a sample
+    without one its sensor's device time since that sensor's first sample in the stream (the
+    first in the whole table, since a sensor's samples keep their order across chunks)."""
+
+    def __init__(self) -> None:
+        self.t0_device_s: dict[int, float] = {}
+
+    def __call__(self, samples: np.ndarray) -> np.ndarray:
+        sid = samples["sensor_id"]
+        for s in np.unique(sid).tolist():
+            if s not in self.t0_device_s:
+                self.t0_device_s[s] = float(samples["device_time_s"][int(np.argmax(sid == s))])
+        t = samples["host_time_s"].astype(np.float64, copy=True)
+        bad = ~np.isfinite(t)
+        if bad.any():
+            for s in np.unique(sid[bad]).tolist():
+                m = sid == s
+                t[m] = host_timeline_s(samples["device_time_s"][m], t[m], self.t0_device_s[s])
+        return t
+
+
 def window_minima(device_time_s: np.ndarray, host_time_s: np.ndarray, window_s: float = 1.0):
     """(window index, device time, host - device) of the minimum of each window (NaN hosts skipped)."""
     d = np.asarray(device_time_s, dtype=np.float64)

@@ -84,7 +84,7 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
     rs = scan([samples], keep_alignment=False)
     for sid in (thigh_id, shank_id):
         if sid is not None and sid not in rs.sensors:
-            raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, rs.ids()))})")
+            raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, rs.ids))})")
     job = _Job(TableSource(samples), rs, None, None, None, settings or ProcessorSettings(), threads, progress,
                thigh_id, shank_id)
     parts = {sid: [] for sid in rs.sensors}
@@ -177,7 +177,7 @@ def _start_files(args: argparse.Namespace, rs, cal, ps, made):
     from .offline import knee_ids
     from .process_files import ProcessFiles
 
-    ids = rs.ids()
+    ids = rs.ids
     if rs.n == 0:
         raise UserError(f"{' + '.join(args.input)}: no samples to process")
     _check_process_outputs(args, ids)

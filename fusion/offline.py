@@ -300,7 +300,7 @@ def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, pro
     if progress is not None and hasattr(progress, "set_total"):
         progress.set_total(rs.n)
     sink = files(rs) if files is not None else _Collected()
-    ids = rs.ids()
+    ids = rs.ids
     for sid in (thigh_id, shank_id):
         if sid is not None and sid not in ids:
             raise UserError(f"sensor {sid} is not in the input (sensors: {', '.join(map(str, ids))})")

@@ -63,9 +63,33 @@ class SensorScan:
 class RecordingScan:
     sensors: dict = field(default_factory=dict)  # sensor id -> SensorScan
     n: int = 0
+    t_first_s: float = np.inf
+    """the recording timeline's first and last time (fusion.clock.recording_timeline_s; s)."""
+    t_last_s: float = -np.inf
 
+    @property
     def ids(self) -> list[int]:
         return sorted(self.sensors)
+
+    @property
+    def n_samples(self) -> int:
+        return self.n
+
+    @property
+    def duration_s(self) -> float:
+        return max(0.0, self.t_last_s - self.t_first_s) if self.n else 0.0
+
+    def rates_hz(self, device_info: dict | None = None) -> dict:
+        """Per-sensor sample rate (Hz): from the device-info frames when present, else the median
+        device-time step rounded to 1 mHz, as viz.commands.sample_rates_hz gives from the table."""
+        out = {}
+        for sid, sc in sorted(self.sensors.items()):
+            inf = (device_info or {}).get(sid)
+            if inf and inf.get("sample_rate_hz"):
+                out[sid] = float(inf["sample_rate_hz"])
+            elif sc.steps_us:
+                out[sid] = float(round(sc.fs_hz, 3))
+        return out
 
 
 def _add_steps(sc: SensorScan, t_us: np.ndarray) -> None:
@@ -107,10 +131,17 @@ def scan(chunks, gait_dps: float = 30.0, grid_hz: float = 200.0, keep_alignment:
     (knee_offline.OfflineKneeSettings.gait_dps); ``grid_hz``: the alignment series' rate
     (motion_align.MotionAlignmentSettings.grid_hz); ``keep_alignment``: False when every sample
     has a host time (session logs), so no clocks need aligning from the motion."""
+    from .clock import StreamTimeline
+
     out = RecordingScan()
     last_us: dict[int, int] = {}
+    timeline = StreamTimeline()
     for chunk in chunks:
+        if not len(chunk):
+            continue
         out.n += len(chunk)
+        t = timeline(chunk)
+        out.t_first_s, out.t_last_s = min(out.t_first_s, float(t.min())), max(out.t_last_s, float(t.max()))
         sid = chunk["sensor_id"]
         for s in np.unique(sid).tolist():
             part = chunk[sid == s]

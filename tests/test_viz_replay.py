@@ -191,12 +191,13 @@ def test_streamed_replay_logs_what_the_whole_table_does(tmp_path, monkeypatch, p
 
 
 def test_scan_of_chunks_gives_the_whole_tables_rates_span_and_timeline():
-    """viz/scan.py learns from chunks what replay took from the whole table: sample_rates_hz's
+    """fusion/scan.py learns from chunks what replay took from the whole table: sample_rates_hz's
     rates (median device-time step where there is no device info), recording_timeline_s."""
     from gyromag.acquire.samples import empty
     from gyromag.fusion.clock import recording_timeline_s
     from gyromag.viz.commands import sample_rates_hz
-    from gyromag.viz.scan import StreamTimeline, scan_input
+    from gyromag.fusion.clock import StreamTimeline
+    from gyromag.fusion.scan import scan as scan_input
 
     rng = np.random.default_rng(0)
     n = 5001

@@ -431,13 +431,14 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
     from .pipeline import PipelineSettings, Step, replay
     from .recording import close_recording, open_recording
     from .rerun_sink import RerunSink, SinkSettings
-    from .scan import scan_input
+    from gyromag.fusion.scan import scan as scan_input
 
     src = open_input(path)  # one-line UserError for a missing / unimportable file before any sink opens
     settings = settings or PipelineSettings()
-    if src.kinds == ["session-log"]:  # host times: the chunks are replayed as they are read
-        scan = scan_input(src.samples())
-        source, knee, clock_event = src, True, None
+    prepare = None
+    if len(src.paths) == 1:  # the chunks are replayed as they are read
+        scan, prepare, knee, clock_event = _streamed_clocks(src, thigh_id, shank_id)
+        source = src
         src.print_notes(path)
         ids = scan.ids or [1]
     else:
@@ -459,7 +460,7 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
             sink.log_event(clock_event)
         prog = Progress(scan.duration_s, label="replay") if progress else None
         try:
-            summary = replay(source, Step(processor, sink), speed, settings, prog, scan=scan)
+            summary = replay(source, Step(processor, sink), speed, settings, prog, prepare=prepare, scan=scan)
         finally:  # Ctrl-C / SIGTERM too: the recording is closed (and, interrupted, no file is left)
             with signals_ignored():
                 sink.close()
@@ -476,12 +477,31 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
     return summary
 
 
+def _streamed_clocks(src, thigh_id, shank_id):
+    """One input, read twice: a scan (fusion/scan.py) and, where the thigh or the shank has no
+    host times, their clocks aligned from the motion as process does
+    (fusion.offline.clock_stand_ins), the stand-ins given to every chunk by ``prepare``.
+    Returns (scan, prepare or None, whether a knee can be computed, the alignment Event or None)."""
+    from gyromag.fusion.motion_align import MotionAlignmentSettings
+    from gyromag.fusion.offline import alignment_event, clock_stand_ins, knee_ids
+    from gyromag.fusion.scan import scan
+
+    rs = scan(src.samples(), grid_hz=MotionAlignmentSettings().grid_hz, keep_alignment=src.kind != "session-log")
+    if len(rs.ids) < 2:
+        return rs, None, True, None
+    th, sh = knee_ids(rs.ids, thigh_id, shank_id)
+    prepare, a = clock_stand_ins(rs, th, sh)
+    if a is None:
+        return rs, None, True, None
+    if prepare is not None:  # the timeline's span on the stand-ins (the thigh's clock since its first sample)
+        rs.t_first_s, rs.t_last_s = 0.0, rs.t_last_s - rs.t_first_s
+    return rs, prepare, a.found, alignment_event(a, th, sh)
+
+
 def _whole_table_with_clocks(path, thigh_id, shank_id):
-    """Inputs without host times (.bin, vendor CSV, samples CSV), and several inputs (their
-    batches interleave by time): the whole table, its clocks aligned from the motion
-    (``_replay_clocks``). Returns (the Recording, knee, clock event, ids).
-    TODO(lead): replaced by the streaming pre-scan, whose per-chunk transform goes to
-    pipeline.replay(prepare=...); this is the one replay path that still holds the recording."""
+    """Several inputs (their batches interleave by time, so they are read into one table): the
+    whole table, its clocks aligned from the motion (``_replay_clocks``). Returns (the
+    Recording, knee, clock event, ids). The one replay path that holds the recording."""
     import numpy as np
     from gyromag.acquire.importers import load
 

@@ -409,13 +409,14 @@ def replay(source, step: Step, speed: float | None = None, settings: PipelineSet
     ``source``: a path or an ``acquire.source.Source``, read a chunk at a time (memory bounded by
     the chunk), or an ``acquire.importers.Recording`` already loaded (one table). ``prepare``:
     applied to every chunk before it is batched (e.g. the clock alignment of inputs without host
-    times). ``scan``: the viz.scan.InputScan of a first pass already made (of the prepared
+    times). ``scan``: the fusion.scan.RecordingScan of a first pass already made (of the prepared
     chunks); without it a Source is read once more first (its events and span are needed before
     the first batch)."""
     from gyromag.acquire.importers import Recording
     from gyromag.acquire.source import open_input
 
-    from .scan import StreamTimeline, scan_input
+    from gyromag.fusion.clock import StreamTimeline
+    from gyromag.fusion.scan import scan as scan_input
 
     settings = settings or PipelineSettings()
     src = open_input(source) if isinstance(source, (str, bytes, os.PathLike)) else source

@@ -77,6 +77,10 @@ class Monitor(threading.Thread):
         self._stop = threading.Event()
         self.t0 = time.monotonic()
         self.cpu0 = time.process_time()
+        self.thread_cpu0: dict[int, float] = {}
+        self.thread_cpu: dict[int, float] = {}
+        self.thread_names: dict[int, str] = {}
+        self.baseline = True
 
     def _device_cpu(self) -> float:
         for t in threading.enumerate():
@@ -84,10 +88,38 @@ class Monitor(threading.Thread):
                 self.device_cpu_s = max(self.device_cpu_s, thread_cpu_s(t.native_id))
         return self.device_cpu_s
 
+    def sample_threads(self) -> None:
+        """CPU so far of every thread of the process (Python threads by name; the rest are rerun's
+        native threads); the first call is the baseline."""
+        names = {t.native_id: t.name for t in threading.enumerate() if t.native_id is not None}
+        for tid in os.listdir("/proc/self/task"):
+            tid = int(tid)
+            cpu = thread_cpu_s(tid)
+            if tid in names:
+                self.thread_names[tid] = names[tid]
+            if tid not in self.thread_cpu0:
+                self.thread_cpu0[tid] = cpu if self.baseline else 0.0
+            self.thread_cpu[tid] = max(self.thread_cpu.get(tid, 0.0), cpu)
+        self.baseline = False
+
+    def thread_split(self) -> dict[str, float]:
+        """CPU seconds per kind of thread since the baseline (threads seen at the samples)."""
+        out: dict[str, float] = {}
+        for tid, cpu in self.thread_cpu.items():
+            name = self.thread_names.get(tid, "rerun's native threads")
+            name = "reader" if "reader" in name else name
+            out[name] = out.get(name, 0.0) + cpu - self.thread_cpu0.get(tid, 0.0)
+        return out
+
     def run(self) -> None:
-        while not self._stop.wait(self.period_s):
+        self.sample_threads()
+        next_row = time.monotonic() + self.period_s
+        while not self._stop.wait(1.0):  # threads every second (a reader's CPU until it stops), RSS every period
             self._device_cpu()
-            self.rows.append((time.monotonic() - self.t0, rss_mb(), time.process_time() - self.cpu0))
+            self.sample_threads()
+            if time.monotonic() >= next_row:
+                next_row += self.period_s
+                self.rows.append((time.monotonic() - self.t0, rss_mb(), time.process_time() - self.cpu0))
 
     def stop(self) -> None:
         self._device_cpu()
@@ -178,6 +210,10 @@ def main() -> int:
     print(f"  CPU, pipeline        {100 * (cpu - dev) / wall:.1f} % of one core   (target <= 15 %; "
           f"whole process {100 * cpu / wall:.1f} %, synthetic device thread {100 * dev / wall:.1f} %)")
     st = steps[-1]
+    split = mon.thread_split()
+    if split:
+        print("  CPU by thread        " + ", ".join(f"{k} {100 * v / wall:.1f} %" for k, v in sorted(split.items(), key=lambda kv: -kv[1]))
+              + " (sampled every second)")
     print(f"  of which processing  {100 * s.processing_cpu_s / wall:.1f} % (thread: Processor {100 * st.processor_cpu_s / wall:.1f} %, "
           f"sink {100 * st.sink_cpu_s / wall:.1f} %); the rest is the reader thread (decoder) and rerun's threads")
     if mon.rows:

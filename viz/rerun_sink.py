@@ -8,7 +8,8 @@ batches; the knee likewise. Calibration parameters, fitted ellipses, the field v
 health at most every ``slow_period_s``. A live viewer (no flush period) gets the time series
 (|M| / |m|, knee) every batch, one chunk per entity (``columns.send_chunk``); the point clouds
 and the pose as one ``rr.log`` row per entity at most every ``points_period_s`` (20 Hz; see
-``_send_points``); the slow and health rows as columns every ``viewer_slow_flush_s`` (1 s).
+``_send_points``); the health rows as they come (5 Hz); the slow rows as columns every
+``viewer_slow_flush_s`` (1 s).
 Every rerun chunk costs CPU on the way to a viewer, so what is for the eye is sent seldom.
 Never one ``rr.log`` per sample. Which rows are logged depends
 only on the data (device and host times), so the same input batches give the same logged data
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import rerun as rr
+from rerun_bindings import reset_time, set_time_duration_nanos
 from gyromag.acquire.events import Event
 from gyromag.calib import apply_calibration
 
@@ -67,10 +69,10 @@ class SinkSettings:
     chunks make much smaller .rrd files (each rerun chunk carries about 1 KB of schema). Default 0."""
     viewer_slow_flush_s: float = 1.0
     """Live viewer (flush_period_s 0): the slow rows (calibration parameters, fitted ellipses, field
-    vector; every slow_period_s) and the health rows are buffered and sent as columns once per this
-    much host time (s), so each of those entities makes one rerun chunk a second instead of five
-    (every chunk costs about 0.1 ms of CPU on the way to a viewer). 0 = send them as they come.
-    Default 1.0."""
+    vector; every slow_period_s) are buffered and sent as columns once per this much host time (s),
+    so each of those entities makes one rerun chunk a second instead of five (every chunk costs
+    about 0.1 ms of CPU on the way to a viewer). The health rows are sent as they come. 0 = the
+    slow rows too. Default 1.0."""
 
 
 class _Group:
@@ -233,10 +235,12 @@ class RerunSink:
 
     def _stamp(self, t_host: float, sid: int | None = None, t_dev: float | None = None) -> None:
         """Set the stream's time for the rr.log rows that follow (only the processing thread logs)."""
-        self.rec.reset_time()
-        self.rec.set_time(E.HOST_TIME, duration=t_host)
+        # rerun's own bindings, with rr.set_time's rounding: its Python layer costs a few times the call
+        native = self.rec.to_native()
+        reset_time(recording=native)
+        set_time_duration_nanos(E.HOST_TIME, round(1e9 * float(t_host)), recording=native)
         if sid is not None:
-            self.rec.set_time(E.device_time(sid), duration=t_dev)
+            set_time_duration_nanos(E.device_time(sid), round(1e9 * float(t_dev)), recording=native)
 
     def _log_sensor(self, sid: int, so) -> None:
         t_dev = np.asarray(so.device_time_s, dtype=np.float64)
@@ -266,7 +270,7 @@ class RerunSink:
             self._log_slow(sid, float(t_host[-1]), float(t_dev[-1]), res, unit_all[-1])
 
     def _slow_buffered(self) -> bool:
-        """True if the slow and health rows are buffered (with a flush period, or the viewer's own)."""
+        """True if the slow rows are buffered (with a flush period, or the viewer's own)."""
         return self.settings.flush_period_s > 0 or self.settings.viewer_slow_flush_s > 0
 
     def _columns_from_pending(self) -> None:
@@ -395,7 +399,7 @@ class RerunSink:
         self._next_health_s = (math.floor(host_time_s / self.settings.slow_period_s) + 1) * self.settings.slow_period_s
         if not health:
             return
-        if self._slow_buffered():  # buffered: columns with the next flush (rows with the same keys share a batch)
+        if self.settings.flush_period_s > 0:  # buffered: columns with the next flush (rows with the same keys share a batch)
             keys = tuple(sorted(health))
             cols = [(k, SCALARS, np.asarray(health[k], dtype=np.float64).reshape(1, -1)) for k in keys]
             self._add(("health", keys), {E.HOST_TIME: np.array([float(host_time_s)])}, cols)

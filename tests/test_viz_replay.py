@@ -146,3 +146,37 @@ def test_replay_of_a_bin_aligns_the_clocks_from_the_motion(tmp_path, capsys):
     assert ok.sum() > 1000
     err = v[ok] - np.interp(t[ok], sim.knee["t_s"], sim.knee["knee_deg"])
     assert np.sqrt(np.mean(err ** 2)) < 3.0
+
+
+def test_viewer_sink_chunk_budget(session_log, tmp_path, monkeypatch):
+    """What a live viewer gets (no flush period; rerun's batcher merging nothing, as measured for
+    rows 50 ms apart on the way to a viewer): the time series one chunk per batch, the point
+    clouds and poses at most 20 chunks a second per entity, the calibration rows one a second."""
+    import rerun as rr
+    from gyromag.viz.rerun_sink import RerunSink, SinkSettings
+    from rerun.chunk import RrdReader
+
+    init = RerunSink.__init__
+    monkeypatch.setattr(RerunSink, "__init__", lambda self, rec, settings=None, **kw: init(
+        self, rec, SinkSettings(flush_period_s=0.0), **kw))
+    every_row = rr.ChunkBatcherConfig.ALWAYS_TEST_ONLY()
+    monkeypatch.setattr(rr, "ChunkBatcherConfig", lambda **kw: every_row)
+    rrd = tmp_path / "viewer.rrd"
+    s = run_replay(session_log, SinkChoice("save", str(rrd)), 1000.0, out=io.StringIO(), progress=False)
+    assert s.samples == 4000
+    chunks: dict[str, int] = {}
+    for c in RrdReader(str(rrd)).stream():
+        if not c.is_static:
+            chunks[c.entity_path] = chunks.get(c.entity_path, 0) + 1
+    data = read_rrd(str(rrd))
+    seconds = 20.0
+    for sid in (1, 2):
+        assert chunks[E.norm(sid)] >= 0.9 * seconds / 0.05  # every 50 ms batch, at once
+        for ent in (E.raw(sid, "xy"), E.corrected(sid, "zx"), f"{E.sphere(sid)}/field", f"{E.sphere(sid)}/world"):
+            assert 10 * seconds <= chunks[ent] <= 20 * seconds + 2, ent
+        for ent, comp in ((f"{E.calib(sid)}/G/x", "Scalars:scalars"), (f"{E.calib(sid)}/state", "Scalars:scalars"),
+                          (f"{E.sphere(sid)}/vector", "Arrows3D:vectors")):
+            rows = data[ent][comp].rows()
+            assert rows >= 4 * seconds  # every 0.2 s of host time ...
+            assert chunks[ent] <= seconds + 2, ent  # ... sent once a second
+    assert chunks[E.rate(1)] >= 4 * seconds  # health rows as they come

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import rerun as rr
-from rerun_bindings import reset_time, set_time_duration_nanos
 from gyromag.acquire.events import Event
 from gyromag.calib import apply_calibration
+from rerun_bindings import reset_time, set_time_duration_nanos
 
 from . import entities as E
 from . import geometry as geo

@@ -73,3 +73,22 @@ def walk_data_records(buf: np.ndarray, pos: int, max_payload: int, data_type: in
     ports = buf[starts + 1] if n else np.zeros(0, np.uint8)
     times = buf[(starts + 6)[:, None] + np.arange(8)].copy().view("<f8")[:, 0] if n else np.zeros(0)
     return ports, times, starts + _HEAD, lengths, int(end)
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather(buf, starts, lengths, out):  # pragma: no cover - compiled
+    k = 0
+    for j in range(starts.shape[0]):
+        a = starts[j]
+        for i in range(lengths[j]):
+            out[k + i] = buf[a + i]
+        k += lengths[j]
+
+
+def gather(buf: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> bytes:
+    """The payloads ``buf[starts[j]:starts[j] + lengths[j]]`` one after the other (copied once,
+    without an index per byte)."""
+    out = np.empty(int(lengths.sum()), np.uint8)
+    _gather(buf, starts, lengths, out)
+    return out.tobytes()
+

@@ -243,7 +243,7 @@ def _read_session_log(path: str, out: dict, chunk_rows: int, _cm, on_chunk=None)
     pending: dict[int, list] = {}  # port -> [(payload bytes, lengths, host times), ...]
     held, carry = 0, _EMPTY
     with open_session_log(path) as (f, size):
-        for item in iter_session_log_runs(f, size, path, sess, run_bytes=block_bytes):
+        for item in iter_session_log_runs(f, size, path, sess, run_bytes=max(1, block_bytes // 8)):
             held += _take(item, pending, on_chunk, DataRun)
             if held >= block_bytes:
                 t_safe = min(float(parts[-1][2][-1]) for parts in pending.values())
@@ -272,14 +272,13 @@ def _take(item, pending: dict, on_chunk, run_type) -> int:
     if on_chunk is not None:
         for rec in item.records():
             on_chunk(rec)
+    from .recwalk import gather
+
     buf = np.frombuffer(item.buf, np.uint8)
     for port in np.unique(item.ports).tolist():
         m = item.ports == port
-        starts, lengths = item.starts[m], item.lengths[m]
-        # the payloads' bytes gathered in one go: each start repeated over its length, plus 0, 1, ...
-        offsets = np.cumsum(lengths) - lengths
-        idx = np.repeat(starts - offsets, lengths) + np.arange(int(lengths.sum()))
-        pending.setdefault(port, []).append((buf[idx].tobytes(), lengths, item.times[m]))
+        lengths = item.lengths[m]
+        pending.setdefault(port, []).append((gather(buf, item.starts[m], lengths), lengths, item.times[m]))
     return int(item.lengths.sum())
 
 

@@ -454,7 +454,10 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
         save_path = outs.add(choice.target) if choice.kind == "save" else None
         rec = open_recording(choice, build_blueprint(ids, knee=thigh is not None), recording_id=recording_id,
                              save_path=save_path)
-        flush = 10.0 if speed is None else (1.0 if choice.kind == "save" else 0.0)
+        # rows handed to rerun every this many s of data: at max speed into a file, 60 s, so an hour
+        # is 60 chunks an entity (the .rrd footer rerun holds until the end indexes each chunk:
+        # 10 s made the peak grow by ~20 MB an hour; 60 s is flat, the buffer a minute of rows)
+        flush = (60.0 if choice.kind == "save" else 10.0) if speed is None else (1.0 if choice.kind == "save" else 0.0)
         sink = RerunSink(rec, SinkSettings(flush_period_s=flush), thigh_id=thigh)
         if clock_event is not None:
             sink.log_event(clock_event)

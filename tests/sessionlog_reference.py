@@ -3,25 +3,21 @@ the test oracle of acquire/sessionlog.py's block-wise reader (tests/test_source.
 on damaged logs), as tests/decoder_reference.py is the decoder's."""
 from __future__ import annotations
 
-import json
 import re
 import struct
 import zlib
 
 from gyromag.acquire.errors import UserError
-from gyromag.acquire.events import from_log
-from gyromag.acquire.sessionlog import (
+from gyromag.acquire.sessionlog import (  # the records' meaning is shared; the whole-buffer walk is the oracle's own
     _REC,
-    DATA,
-    END,
-    EVENT,
-    FORMAT_VERSION,
     HEADER,
     KNOWN_TYPES,
     MAGIC,
     MAX_PAYLOAD,
     REC_OVERHEAD,
     Session,
+    _header,
+    _take_record,
     is_session_log,
 )
 
@@ -130,35 +126,3 @@ def _cut_note(buf: memoryview, pos: int, first: bool) -> str:
         need = str(REC_OVERHEAD + _REC.unpack_from(buf, pos)[2])
     what = "header record" if first else "last record"
     return f"cut at byte {L}: {what} incomplete ({L - pos} of {need} bytes)"
-
-
-def _header(payload: bytes, notes: list[str], name: str) -> dict:
-    """The header record's JSON; a newer format version is a one-line error."""
-    header = _json(payload, notes, "header")
-    if header.get("format_version", FORMAT_VERSION) > FORMAT_VERSION:
-        raise UserError(f"{name}: session log format version {header.get('format_version')} is newer than "
-                        f"this gyromag reads ({FORMAT_VERSION}); upgrade gyromag")
-    return header
-
-
-def _take_record(sess: Session, rtype: int, port: int, t: float, payload: bytes, notes: list[str]) -> None:
-    """A data, event or end record into the session (other types are skipped)."""
-    if rtype == DATA:
-        sess.chunks.append((port, t, payload))
-    elif rtype == EVENT:
-        ev = _json(payload, notes, "event")
-        ev.setdefault("port_index", port)
-        ev["host_time_s"] = t
-        sess.events.append(from_log(ev))
-    elif rtype == END:
-        sess.end = _json(payload, notes, "end")
-        sess.complete = True
-
-
-def _json(payload: bytes, notes: list[str], what: str) -> dict:
-    try:
-        v = json.loads(payload.decode("utf-8"))
-        return v if isinstance(v, dict) else {"value": v}
-    except ValueError:
-        notes.append(f"unreadable {what} JSON")
-        return {}

@@ -70,7 +70,7 @@ def save(result, recording, out_dir, overwrite: bool = False, opensim: bool = Fa
     samples.csv, calibration.json, orientation_<id>.csv, knee.csv (and, with ``opensim``, the
     OpenSim files); existing files only with ``overwrite``. Returns the paths written."""
     from .acquire.outputs import OutputSet, check_outputs
-    from .fusion.commands import _write_samples, write_results
+    from .fusion.commands import write_results
     from .fusion.profiles import settings_for
 
     out_dir = os.fspath(out_dir)
@@ -83,6 +83,5 @@ def save(result, recording, out_dir, overwrite: bool = False, opensim: bool = Fa
             written.append(os.path.join(out_dir, name))
             return outs.add(written[-1])
 
-        _write_samples(out("samples.csv"), _samples(recording))
         write_results(out, out_dir, _samples(recording), result, settings_for(sensor_profile), opensim, side)
     return written

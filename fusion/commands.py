@@ -104,13 +104,6 @@ def process_recording(samples: np.ndarray, calibration=None, thigh_id=None, shan
     return orient, kn, cals, events
 
 
-def _write_samples(path: str, samples: np.ndarray) -> None:
-    from gyromag.acquire.commands import write_samples_csv
-
-    with open(path, "w", newline="") as f:
-        write_samples_csv(f, samples)
-
-
 def _check_process_outputs(args: argparse.Namespace, sensor_ids=()) -> None:
     """The output rule (acquire/outputs.py) for every file process writes into --out."""
     import glob
@@ -220,16 +213,17 @@ def _finish_files(args: argparse.Namespace, res, out, extra) -> None:
 
 
 def write_results(out, out_dir: str, samples, res, ps, opensim: bool = False, side: str = "right"):
-    """The files of ``gyromag process`` but samples.csv for an offline result held in memory
-    (fusion.offline.OfflineResult from the notebook API's ``process``), through the same writers
-    as the command; ``out(name)`` gives the path to write each (a temporary name until an
-    acquire.outputs.OutputSet commits them). Returns (the knee written or None, the OpenSim files written)."""
+    """The files of ``gyromag process`` for the sample table ``samples`` and its offline result
+    held in memory (fusion.offline.OfflineResult from the notebook API's ``process``), through the
+    same writers as the command; ``out(name)`` gives the path to write each (a temporary name until
+    an acquire.outputs.OutputSet commits them). Returns (the knee written or None, the OpenSim files written)."""
     from .pairing import PAIR_DTYPE
     from .process_files import ProcessFiles
 
     kn = res.knee if res.knee is not None and not res.knee.reason else None
-    rate = 1.0 / float(np.median(np.diff(res.pairing.time_s))) if res.pairing is not None and len(res.pairing.time_s) > 1 else 0.0
-    files = ProcessFiles(out, res.heading_calibrated, ps, write_samples=False, opensim=(side, rate) if opensim else None)
+    rate = _fs_estimate(res.pairing.time_s) if res.pairing is not None and len(res.pairing.time_s) > 1 else 0.0
+    files = ProcessFiles(out, res.heading_calibrated, ps, opensim=(side, rate) if opensim else None)
+    files.samples(samples)
     for sid, (t, q, flags) in res.orient.items():
         files.orientation(sid, t, q, flags)
     p = res.pairing

@@ -41,14 +41,12 @@ class ProcessFiles:
     ``calibrated``: sensor id -> whether its heading is calibrated (quality columns);
     ``ps``: ProcessorSettings; ``opensim``: (side, thigh rate Hz) or None."""
 
-    def __init__(self, out, calibrated: dict, ps, write_samples: bool = True, opensim=None) -> None:
+    def __init__(self, out, calibrated: dict, ps, opensim=None) -> None:
         self.out, self.calibrated, self.ps = out, calibrated, ps
         self.files: dict = {}
         self.quality: dict = {}
-        self.write_samples = write_samples
         self.opensim_args = opensim
         self.opensim = None  # made at the first paired rows (none without a pairing)
-        self.knee_rows = 0
 
     def _csv(self, name: str, names) -> _Csv:
         if name not in self.files:
@@ -59,8 +57,7 @@ class ProcessFiles:
         from gyromag.acquire.samples import CSV_COLUMNS
         from gyromag.acquire.samples_csv import sample_columns
 
-        if self.write_samples:
-            self._csv("samples.csv", CSV_COLUMNS).write(sample_columns(chunk))
+        self._csv("samples.csv", CSV_COLUMNS).write(sample_columns(chunk))
 
     def orientation(self, sid: int, t_s, q, flags) -> None:
         from .quality import COLUMNS, QualityState, orientation_quality
@@ -75,7 +72,6 @@ class ProcessFiles:
     def paired(self, rows: np.ndarray, angles) -> None:
         """PAIR_DTYPE rows (fusion/pairing.py) and their knee angles (flexion, adduction, rotation) or None."""
         if angles is not None:
-            self.knee_rows += len(rows)
             self._csv("knee.csv", KNEE_COLUMNS).write([rows["t_s"]] + [np.round(a, KNEE_DECIMALS) for a in angles])
         if self.opensim_args:
             if self.opensim is None:

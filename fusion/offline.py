@@ -225,7 +225,7 @@ def _pass2(job: _Job, usable, files):
     """Pass 2: orientations to ``files``, and the thigh's and shank's rows kept (fusion/spill.py).
     Returns ({sid: Spill}, {sid: clock.WindowMinima})."""
     from .clock import WindowMinima
-    from .pairing import ORIENT_DTYPE
+    from .pairing import ORIENT_DTYPE, orient_rows
     from .spill import Spill
 
     keep = [sid for sid in (job.th, job.sh) if sid is not None] if job.sh is not None else []
@@ -237,12 +237,8 @@ def _pass2(job: _Job, usable, files):
         for sid, so in o.sensors.items():
             files.orientation(sid, so.device_time_s, so.q_world_sensor, so.flags.astype(np.uint8))
             if sid in spills:
-                s = split[sid]
-                rows = np.zeros(len(s), ORIENT_DTYPE)
-                rows["t_s"], rows["host_s"], rows["q"] = so.device_time_s, s["host_time_s"], so.q_world_sensor
-                rows["gyro_dps"], rows["acc_g"] = s["gyro_dps"], s["acc_g"]
-                spills[sid].append(rows)
-                minima[sid].add(so.device_time_s, s["host_time_s"])
+                spills[sid].append(orient_rows(split[sid], so.q_world_sensor))
+                minima[sid].add(split[sid]["device_time_s"], split[sid]["host_time_s"])
 
     try:
         _run(job, usable, on_batch)
@@ -337,17 +333,14 @@ def knee_in_memory(samples, orient, th, sh, side: str = "right", settings: Offli
     (host times or their stand-ins pair them)."""
     from .clock import WindowMinima
     from .commands import _fs_estimate
-    from .pairing import ORIENT_DTYPE
+    from .pairing import ORIENT_DTYPE, orient_rows
     from .spill import Spill
 
     spills, minima = {}, {}
     for sid in (th, sh):
         s = samples[samples["sensor_id"] == sid]
-        rows = np.zeros(len(s), ORIENT_DTYPE)
-        rows["t_s"], rows["host_s"], rows["q"] = s["device_time_s"], s["host_time_s"], orient[sid][1]
-        rows["gyro_dps"], rows["acc_g"] = s["gyro_dps"], s["acc_g"]
         spills[sid] = Spill(ORIENT_DTYPE)
-        spills[sid].append(rows)
+        spills[sid].append(orient_rows(s, orient[sid][1]))
         minima[sid] = WindowMinima(1.0)
         minima[sid].add(s["device_time_s"], s["host_time_s"])
     fs = _fs_estimate(samples["device_time_s"][samples["sensor_id"] == th])

@@ -25,6 +25,14 @@ PAIR_DTYPE = np.dtype([("t_s", np.float64), ("common_s", np.float64), ("q1", np.
 _KEEP_S = 5.0
 
 
+def orient_rows(samples: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """ORIENT_DTYPE rows of one sensor's samples (SAMPLE_DTYPE) and their orientations (n, 4)."""
+    rows = np.zeros(len(samples), ORIENT_DTYPE)
+    rows["t_s"], rows["host_s"], rows["q"] = samples["device_time_s"], samples["host_time_s"], q
+    rows["gyro_dps"], rows["acc_g"] = samples["gyro_dps"], samples["acc_g"]
+    return rows
+
+
 class _ShankCursor:
     """The shank's rows read forwards; ``window(ct)`` holds the rows that bracket common times ct."""
 

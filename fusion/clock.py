@@ -54,25 +54,11 @@ def host_timeline_s(device_time_s: np.ndarray, host_time_s: np.ndarray, t0_devic
     return host
 
 
-def recording_timeline_s(samples: np.ndarray) -> np.ndarray:
-    """``host_timeline_s`` for a whole sample table (acquire.samples.SAMPLE_DTYPE, any sensors),
-    each sensor's stand-in counted from its first sample in the table."""
-    t = samples["host_time_s"].astype(np.float64, copy=True)
-    bad = ~np.isfinite(t)
-    if bad.any():
-        sid = samples["sensor_id"]
-        for s in np.unique(sid[bad]).tolist():
-            m = sid == s
-            t0 = float(samples["device_time_s"][m][0])
-            t[m] = host_timeline_s(samples["device_time_s"][m], t[m], t0)
-    return t
-
-
-
 class StreamTimeline:
-    """``fusion.clock.recording_timeline_s`` a chunk at a time: host receive times, or for a sample
-    without one its sensor's device time since that sensor's first sample in the stream (the
-    first in the whole table, since a sensor's samples keep their order across chunks)."""
+    """The recording timeline (``host_timeline_s`` for sample tables of any sensors), a chunk at a
+    time or a whole table at once: host receive times, or for a sample without one its sensor's
+    device time since that sensor's first sample in the stream (the first in the whole table,
+    since a sensor's samples keep their order across chunks)."""
 
     def __init__(self) -> None:
         self.t0_device_s: dict[int, float] = {}

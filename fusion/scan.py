@@ -64,7 +64,7 @@ class RecordingScan:
     sensors: dict = field(default_factory=dict)  # sensor id -> SensorScan
     n: int = 0
     t_first_s: float = np.inf
-    """the recording timeline's first and last time (fusion.clock.recording_timeline_s; s)."""
+    """the recording timeline's first and last time (fusion.clock.StreamTimeline; s)."""
     t_last_s: float = -np.inf
 
     @property
@@ -81,7 +81,7 @@ class RecordingScan:
 
     def rates_hz(self, device_info: dict | None = None) -> dict:
         """Per-sensor sample rate (Hz): from the device-info frames when present, else the median
-        device-time step rounded to 1 mHz, as viz.commands.sample_rates_hz gives from the table."""
+        positive device-time step rounded to 1 mHz."""
         out = {}
         for sid, sc in sorted(self.sensors.items()):
             inf = (device_info or {}).get(sid)

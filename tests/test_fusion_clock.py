@@ -54,7 +54,7 @@ def test_window_minima_one_window_shortcut_matches_the_sort(seed):
 
 def test_host_timeline_fills_only_missing_host_times():
     from gyromag.acquire.samples import SAMPLE_DTYPE
-    from gyromag.fusion.clock import host_timeline_s, recording_timeline_s
+    from gyromag.fusion.clock import StreamTimeline, host_timeline_s
 
     dev = np.array([10.0, 10.01, 10.02, 10.03])
     host = np.array([np.nan, 5.2, np.nan, 5.4])
@@ -64,4 +64,4 @@ def test_host_timeline_fills_only_missing_host_times():
     s["device_time_s"] = [3.0, 7.0, 3.5, 7.5, 4.0, 8.0]
     s["host_time_s"] = np.nan
     s["host_time_s"][5] = 100.0
-    assert np.array_equal(recording_timeline_s(s), [0.0, 0.0, 0.5, 0.5, 1.0, 100.0])
+    assert np.array_equal(StreamTimeline()(s), [0.0, 0.0, 0.5, 0.5, 1.0, 100.0])

@@ -191,12 +191,10 @@ def test_streamed_replay_logs_what_the_whole_table_does(tmp_path, monkeypatch, p
 
 
 def test_scan_of_chunks_gives_the_whole_tables_rates_span_and_timeline():
-    """fusion/scan.py learns from chunks what replay took from the whole table: sample_rates_hz's
-    rates (median device-time step where there is no device info), recording_timeline_s."""
+    """fusion/scan.py learns from chunks what replay took from the whole table: the rates (the
+    median positive device-time step where there is no device info) and the recording timeline."""
     from gyromag.acquire.samples import empty
-    from gyromag.fusion.clock import recording_timeline_s
-    from gyromag.viz.commands import sample_rates_hz
-    from gyromag.fusion.clock import StreamTimeline
+    from gyromag.fusion.clock import StreamTimeline, host_timeline_s
     from gyromag.fusion.scan import scan as scan_input
 
     rng = np.random.default_rng(0)
@@ -213,8 +211,16 @@ def test_scan_of_chunks_gives_the_whole_tables_rates_span_and_timeline():
     s = np.concatenate([s[s["sensor_id"] == 3], s[s["sensor_id"] == 9]])
     chunks = [s[i:i + 777] for i in range(0, len(s), 777)]
     scan = scan_input(chunks)
-    assert scan.rates_hz() == sample_rates_hz(s) and scan.rates_hz({9: {"sample_rate_hz": 1000}})[9] == 1000.0
-    whole = recording_timeline_s(s)
+
+    def median_rate(sid):  # the whole table's: 1 / np.median of the positive steps, to 1 mHz
+        d = np.diff(s["device_time_s"][s["sensor_id"] == sid])
+        return float(round(1.0 / np.median(d[d > 0]), 3))
+
+    assert scan.rates_hz() == {3: median_rate(3), 9: median_rate(9)} and scan.rates_hz({9: {"sample_rate_hz": 1000}})[9] == 1000.0
+    whole = s["host_time_s"].copy()  # the whole table's timeline: each sensor's stand-ins from its first sample
+    for sid in (3, 9):
+        m = s["sensor_id"] == sid
+        whole[m] = host_timeline_s(s["device_time_s"][m], s["host_time_s"][m], float(s["device_time_s"][m][0]))
     tl = StreamTimeline()
     assert np.array_equal(np.concatenate([tl(c) for c in chunks]), whole)
     assert (scan.t_first_s, scan.t_last_s, scan.n_samples, scan.ids) == (whole.min(), whole.max(), 2 * n, [3, 9])

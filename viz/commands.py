@@ -149,25 +149,6 @@ def warm_up(calibration, sensor_ids, fs_hz=None) -> None:
     p.finish()
 
 
-def sample_rates_hz(samples, device_info: dict | None = None) -> dict:
-    """Per-sensor sample rate: from the device-info frames when present, else the median device-time step."""
-    import numpy as np
-
-    out = {}
-    info = device_info or {}
-    for sid in np.unique(samples["sensor_id"]).tolist():
-        inf = info.get(sid)
-        if inf and inf.get("sample_rate_hz"):
-            out[int(sid)] = float(inf["sample_rate_hz"])
-            continue
-        t = samples["device_time_s"][samples["sensor_id"] == sid]
-        d = np.diff(t)
-        d = d[d > 0]
-        if d.size:
-            out[int(sid)] = float(round(1.0 / np.median(d), 3))
-    return out
-
-
 def _sink_settings(choice):
     from .rerun_sink import SinkSettings
 

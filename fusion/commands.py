@@ -171,7 +171,7 @@ def _start_files(args: argparse.Namespace, rs, cal, ps, made):
     from .process_files import ProcessFiles
 
     ids = rs.ids
-    if rs.n == 0:
+    if rs.n_samples == 0:
         raise UserError(f"{' + '.join(args.input)}: no samples to process")
     _check_process_outputs(args, ids)
     if cal is not None:

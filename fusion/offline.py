@@ -294,7 +294,7 @@ def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, pro
     logs_only = set(str(getattr(source, "kind", "")).split("+")) == {"session-log"}  # host times throughout
     rs = scan(_counted(source.samples(SCAN_ROWS), progress), ks.gait_dps, MotionAlignmentSettings().grid_hz, keep_alignment=not logs_only)
     if progress is not None and hasattr(progress, "set_total"):
-        progress.set_total(rs.n)
+        progress.set_total(rs.n_samples)
     sink = files(rs) if files is not None else _Collected()
     ids = rs.ids
     for sid in (thigh_id, shank_id):
@@ -311,7 +311,7 @@ def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, pro
         cals, ev1 = _run(job, None)
         events += ev1
     usable, ok = _usable(cals, rs, safe_calibration)
-    result = OfflineResult({}, None, cals, events, alignment, ok, n_samples=rs.n,
+    result = OfflineResult({}, None, cals, events, alignment, ok, n_samples=rs.n_samples,
                            field_norm_uT={sid: s.field_norm_uT for sid, s in rs.sensors.items()})
     sink.calibrated = ok
     _pass(progress, "pass 2/2: orientation" if calibration is None else "orientation")

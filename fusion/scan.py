@@ -29,6 +29,7 @@ class SensorScan:
     field_norm_sum_uT: float = 0.0
     field_norm_n: int = 0
     steps_us: dict = field(default_factory=dict)  # positive device-time step (us) -> count
+    last_device_time_us: int | None = None  # the last sample's (the next chunk's first step is from it)
     keep_every: int = 1  # the alignment series keeps every keep_every-th sample
     align_t_s: list = field(default_factory=list)  # device times of the kept samples (chunks)
     align_gyro_dps: list = field(default_factory=list)  # their gyro (float32 chunks)
@@ -62,7 +63,7 @@ class SensorScan:
 @dataclass
 class RecordingScan:
     sensors: dict = field(default_factory=dict)  # sensor id -> SensorScan
-    n: int = 0
+    n_samples: int = 0
     t_first_s: float = np.inf
     """the recording timeline's first and last time (fusion.clock.StreamTimeline; s)."""
     t_last_s: float = -np.inf
@@ -72,12 +73,8 @@ class RecordingScan:
         return sorted(self.sensors)
 
     @property
-    def n_samples(self) -> int:
-        return self.n
-
-    @property
     def duration_s(self) -> float:
-        return max(0.0, self.t_last_s - self.t_first_s) if self.n else 0.0
+        return max(0.0, self.t_last_s - self.t_first_s) if self.n_samples else 0.0
 
     def rates_hz(self, device_info: dict | None = None) -> dict:
         """Per-sensor sample rate (Hz): from the device-info frames when present, else the median
@@ -102,11 +99,12 @@ def _add_steps(sc: SensorScan, t_us: np.ndarray) -> None:
         sc.steps_us[vi] = sc.steps_us.get(vi, 0) + ci
 
 
-def _add(sc: SensorScan, s: np.ndarray, prev_us, gait_dps: float, grid_hz: float, keep: bool) -> None:
+def _add(sc: SensorScan, s: np.ndarray, gait_dps: float, grid_hz: float, keep: bool) -> None:
     if sc.n == 0:
         sc.first_device_time_s = float(s["device_time_s"][0])
     t_us = s["device_time_us"]
-    _add_steps(sc, t_us if prev_us is None else np.concatenate(([prev_us], t_us)))
+    _add_steps(sc, t_us if sc.last_device_time_us is None else np.concatenate(([sc.last_device_time_us], t_us)))
+    sc.last_device_time_us = int(t_us[-1])
     sc.has_host_times = sc.has_host_times or bool(np.isfinite(s["host_time_s"]).any())
     sc.gait_samples += int((np.linalg.norm(s["gyro_dps"], axis=1) > gait_dps).sum())
     nm = np.linalg.norm(s["mag_uT"], axis=1)
@@ -134,18 +132,16 @@ def scan(chunks, gait_dps: float = 30.0, grid_hz: float = 200.0, keep_alignment:
     from .clock import StreamTimeline
 
     out = RecordingScan()
-    last_us: dict[int, int] = {}
     timeline = StreamTimeline()
     for chunk in chunks:
         if not len(chunk):
             continue
-        out.n += len(chunk)
+        out.n_samples += len(chunk)
         t = timeline(chunk)
         out.t_first_s, out.t_last_s = min(out.t_first_s, float(t.min())), max(out.t_last_s, float(t.max()))
         sid = chunk["sensor_id"]
         for s in np.unique(sid).tolist():
             part = chunk[sid == s]
             sc = out.sensors.setdefault(int(s), SensorScan())
-            _add(sc, part, last_us.get(s), gait_dps, grid_hz, keep_alignment)
-            last_us[s] = int(part["device_time_us"][-1])
+            _add(sc, part, gait_dps, grid_hz, keep_alignment)
     return out

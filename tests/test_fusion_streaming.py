@@ -32,7 +32,7 @@ def test_the_scan_knows_each_sensors_rate_and_field_as_the_whole_table_does(walk
         for sid, sc in whole.sensors.items():
             t = s["device_time_s"][s["sensor_id"] == sid]
             assert parts.sensors[sid].fs_hz == pytest.approx(_fs_estimate(t), rel=1e-12)
-            assert parts.sensors[sid].n == sc.n == len(t)
+            assert parts.sensors[sid].n == sc.n == len(t) and parts.n_samples == len(s)
             assert parts.sensors[sid].field_norm_uT == pytest.approx(sc.field_norm_uT, rel=1e-12)
             assert parts.sensors[sid].gait_samples == sc.gait_samples
             ta, ga = parts.sensors[sid].alignment_series()

@@ -89,6 +89,12 @@ def knee_ids(sensor_ids, thigh_id=None, shank_id=None):
     return th, sh
 
 
+def may_lack_host_times(source) -> bool:
+    """Whether a source may hold samples without host times (anything but session logs), so its
+    scan keeps the gyro for aligning clocks from the motion."""
+    return set(str(getattr(source, "kind", "")).split("+")) != {"session-log"}
+
+
 def clock_stand_ins(rs, th, sh, settings=None):
     """(prepare, alignment) for a RecordingScan: where the thigh or the shank has no host times,
     ``prepare(chunk)`` gives both host-time stand-ins from the motion, the thigh's device time
@@ -291,8 +297,8 @@ def process_offline(samples, calibration=None, thigh_id=None, shank_id=None, pro
     source = samples if hasattr(samples, "samples") else TableSource(samples)
     ks = knee_settings or OfflineKneeSettings()
     _pass(progress, "reading")
-    logs_only = set(str(getattr(source, "kind", "")).split("+")) == {"session-log"}  # host times throughout
-    rs = scan(_counted(source.samples(SCAN_ROWS), progress), ks.gait_dps, MotionAlignmentSettings().grid_hz, keep_alignment=not logs_only)
+    rs = scan(_counted(source.samples(SCAN_ROWS), progress), ks.gait_dps, MotionAlignmentSettings().grid_hz,
+              keep_alignment=may_lack_host_times(source))
     if progress is not None and hasattr(progress, "set_total"):
         progress.set_total(rs.n_samples)
     sink = files(rs) if files is not None else _Collected()

@@ -467,10 +467,10 @@ def _streamed_clocks(src, thigh_id, shank_id):
     (fusion.offline.clock_stand_ins), the stand-ins given to every chunk by ``prepare``.
     Returns (scan, prepare or None, whether a knee can be computed, the alignment Event or None)."""
     from gyromag.fusion.motion_align import MotionAlignmentSettings
-    from gyromag.fusion.offline import alignment_event, clock_stand_ins, knee_ids
+    from gyromag.fusion.offline import alignment_event, clock_stand_ins, knee_ids, may_lack_host_times
     from gyromag.fusion.scan import scan
 
-    rs = scan(src.samples(), grid_hz=MotionAlignmentSettings().grid_hz, keep_alignment=src.kind != "session-log")
+    rs = scan(src.samples(), grid_hz=MotionAlignmentSettings().grid_hz, keep_alignment=may_lack_host_times(src))
     if len(rs.ids) < 2:
         return rs, None, True, None
     th, sh = knee_ids(rs.ids, thigh_id, shank_id)

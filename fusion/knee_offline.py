@@ -102,8 +102,13 @@ class KneeSolution:
         return out
 
 
+def _rates(rows) -> tuple[np.ndarray, np.ndarray]:
+    """|w| of the thigh and of the shank (deg/s) at paired rows."""
+    return np.linalg.norm(rows["g1_dps"], axis=1), np.linalg.norm(rows["g2_dps"], axis=1)
+
+
 def _moving(rows, st: OfflineKneeSettings) -> np.ndarray:
-    w1, w2 = np.linalg.norm(rows["g1_dps"], axis=1), np.linalg.norm(rows["g2_dps"], axis=1)
+    w1, w2 = _rates(rows)
     return np.maximum(w1, w2) > st.gait_dps
 
 
@@ -111,10 +116,10 @@ def _survey(paired: Spill, n_rest: int, st: OfflineKneeSettings, rows: int):
     """Pass 1: (gait samples, the first run of ``n_rest`` still samples (a, b) or None)."""
     n_moving, run, rest = 0, 0, None
     for i0, r in paired.chunks(rows):
-        n_moving += int(_moving(r, st).sum())
+        w1, w2 = _rates(r)
+        n_moving += int((np.maximum(w1, w2) > st.gait_dps).sum())
         if rest is not None:
             continue
-        w1, w2 = np.linalg.norm(r["g1_dps"], axis=1), np.linalg.norm(r["g2_dps"], axis=1)
         still = (w1 < st.zero_gyro_dps) & (w2 < st.zero_gyro_dps)
         idx = np.arange(len(r))
         last_break = np.maximum.accumulate(np.where(~still, idx, -1 - run))  # the run so far counts on

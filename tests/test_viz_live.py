@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from gyromag.viz import entities as E
 from gyromag.viz.commands import run_live
-from gyromag.viz.readback import read_rrd
+from gyromag.viz.readback import plane_points, read_rrd
 from gyromag.viz.recording import SinkChoice
 
 RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
@@ -37,8 +37,7 @@ def test_expected_entities_and_archetypes(live):
                 E.gaps(2): "Scalars:scalars", E.crc(0): "Scalars:scalars", E.LATENCY: "Scalars:scalars"}
     for sid in (1, 2):
         for p in E.PLANES:
-            expected[E.raw(sid, p)] = "Points2D:positions"
-            expected[E.corrected(sid, p)] = "Points2D:positions"
+            expected[E.plane(sid, p)] = "Points2D:positions"
             if sid in live["summary"].converged:  # the fitted ellipse is drawn once converged
                 expected[E.fit(sid, p)] = "LineStrips2D:strips"
         expected[f"{E.sphere(sid)}/field"] = "Points3D:positions"
@@ -56,13 +55,19 @@ def test_expected_entities_and_archetypes(live):
     assert set(live["summary"].converged) == {2}
     fit = data.get(E.fit(1, "xy"), {}).get("LineStrips2D:strips")
     assert fit is None or fit.rows() == 0  # sensor 1 has not converged: no fitted ellipse
-    arch = data[E.raw(1, "xy")]["Points2D:positions"].archetype
+    arch = data[E.plane(1, "xy")]["Points2D:positions"].archetype
     assert arch.endswith("Points2D")
+    # each plane row holds a sample's raw and corrected points, told apart by their class ids
+    for sid in (1, 2):
+        pts = plane_points(data, sid, "xy", E.device_time(sid))
+        assert set(pts) == {E.RAW_CLASS, E.CORRECTED_CLASS}
+        assert pts[E.RAW_CLASS][0].shape == pts[E.CORRECTED_CLASS][0].shape
+        assert np.array_equal(pts[E.RAW_CLASS][1], pts[E.CORRECTED_CLASS][1])
     # every row carries both timelines; the norms are one row per sample
     col = data[E.norm(2)]["Scalars:scalars"]
     assert set(col.times) == {E.HOST_TIME, E.device_time(2)}
     assert np.all(np.diff(col.time(E.device_time(2))) > 0)
-    assert E.HOST_TIME in data[E.raw(2, "xy")]["Points2D:positions"].times
+    assert E.HOST_TIME in data[E.plane(2, "xy")]["Points2D:positions"].times
 
 
 def test_corrected_points_on_unit_circle_after_convergence(live):
@@ -70,11 +75,9 @@ def test_corrected_points_on_unit_circle_after_convergence(live):
     assert s.converged, f"no sensor converged: {live['text']}"
     data = live["data"]
     for sid, t_conv in s.converged.items():
-        xy = data[E.corrected(sid, "xy")]["Points2D:positions"]
-        yz = data[E.corrected(sid, "yz")]["Points2D:positions"]
-        t = xy.instance_time(E.device_time(sid))  # one row per batch, holding the batch's points
-        a, b = xy.flat().reshape(-1, 2), yz.flat().reshape(-1, 2)
-        assert t.shape[0] == a.shape[0] == b.shape[0]
+        a, t = plane_points(data, sid, "xy", E.device_time(sid))[E.CORRECTED_CLASS]
+        b, tb = plane_points(data, sid, "yz", E.device_time(sid))[E.CORRECTED_CLASS]
+        assert np.array_equal(t, tb)
         m = np.c_[a[:, 0], a[:, 1], b[:, 1]]
         late = t > t_conv + 1.0
         assert late.sum() > 100
@@ -84,7 +87,7 @@ def test_corrected_points_on_unit_circle_after_convergence(live):
         # the projection on each plane lies inside (or on) the unit circle
         assert np.all(np.linalg.norm(a[late], axis=1) < 1.1)
         # and the raw points do not (they are the distorted field / 50 uT)
-        raw = data[E.raw(sid, "xy")]["Points2D:positions"].flat().reshape(-1, 2)
+        raw = plane_points(data, sid, "xy", E.device_time(sid))[E.RAW_CLASS][0]
         assert np.std(np.linalg.norm(raw, axis=1)) > 0.05
 
 

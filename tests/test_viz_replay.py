@@ -11,7 +11,7 @@ import pytest
 from gyromag.viz import entities as E
 from gyromag.viz.commands import run_replay
 from gyromag.viz.pipeline import PipelineSettings
-from gyromag.viz.readback import logged_digest, read_rrd
+from gyromag.viz.readback import logged_digest, plane_points, read_rrd
 from gyromag.viz.recording import SinkChoice
 
 
@@ -43,7 +43,7 @@ def test_replay_at_max_speed_twice_gives_identical_logged_data(session_log, tmp_
     a, b = logged_digest(str(tmp_path / "a.rrd")), logged_digest(str(tmp_path / "b.rrd"))
     assert len(a) > 50
     assert a == b
-    for key in (f"{E.KNEE}:Scalars:scalars", f"{E.raw(1, 'xy')}:Points2D:positions", f"{E.calib(2)}/G/x:Scalars:scalars"):
+    for key in (f"{E.KNEE}:Scalars:scalars", f"{E.plane(1, 'xy')}:Points2D:positions", f"{E.plane(1, 'xy')}:Points2D:class_ids", f"{E.calib(2)}/G/x:Scalars:scalars"):
         assert key in a
 
 
@@ -55,12 +55,17 @@ def test_per_sample_data_does_not_depend_on_batching(session_log, tmp_path):
     assert a[f"{E.KNEE}:Scalars:scalars"] == b[f"{E.KNEE}:Scalars:scalars"]  # one row per sample
     da, db = read_rrd(str(tmp_path / "small.rrd")), read_rrd(str(tmp_path / "big.rrd"))
     for sid in (1, 2):
-        # point clouds (file sink): one point per decimated sample, at that sample's times
-        for ent, comp in [(E.raw(sid, "xy"), "Points2D:positions"), (f"{E.sphere(sid)}/field", "Points3D:positions")]:
+        # point clouds (file sink): one row per decimated sample, at that sample's times (a plane's
+        # row: the raw point and the corrected one, which uses the batch's calibration snapshot)
+        for ent, comp, per_row in [(E.plane(sid, "xy"), "Points2D:positions", 4), (E.plane(sid, "xy"), "Points2D:class_ids", 2),
+                                   (f"{E.sphere(sid)}/field", "Points3D:positions", 3)]:
             pa, pb = da[ent][comp], db[ent][comp]
-            assert pa.rows() == pb.rows() == len(pa.flat()) // (2 if "2D" in comp else 3)
-            assert np.array_equal(pa.flat(), pb.flat()), ent
+            assert pa.rows() == pb.rows() == len(pa.flat()) // per_row
             assert np.array_equal(pa.time(E.device_time(sid)), pb.time(E.device_time(sid)))
+            if comp != "Points2D:positions":
+                assert np.array_equal(pa.flat(), pb.flat()), ent
+        ra, rb = (plane_points(d, sid, "xy", E.device_time(sid))[E.RAW_CLASS] for d in (da, db))
+        assert np.array_equal(ra[0], rb[0]) and np.array_equal(ra[1], rb[1])
         n = E.norm(sid)
         ra, rb = da[n]["Scalars:scalars"].flat().reshape(-1, 2), db[n]["Scalars:scalars"].flat().reshape(-1, 2)
         assert np.array_equal(ra[:, 0], rb[:, 0])  # |M|: per sample; |m| uses its batch's calibration snapshot
@@ -250,7 +255,7 @@ def test_viewer_sink_chunk_budget(session_log, tmp_path, monkeypatch):
     seconds = 20.0
     for sid in (1, 2):
         assert chunks[E.norm(sid)] >= 0.9 * seconds / 0.05  # every 50 ms batch, at once
-        for ent in (E.raw(sid, "xy"), E.corrected(sid, "zx"), f"{E.sphere(sid)}/field", f"{E.sphere(sid)}/world"):
+        for ent in (E.plane(sid, "xy"), E.plane(sid, "zx"), f"{E.sphere(sid)}/field", f"{E.sphere(sid)}/world"):
             assert 10 * seconds <= chunks[ent] <= 20 * seconds + 2, ent
         for ent, comp in ((f"{E.calib(sid)}/G/x", "Scalars:scalars"), (f"{E.calib(sid)}/state", "Scalars:scalars"),
                           (f"{E.sphere(sid)}/vector", "Arrows3D:vectors")):

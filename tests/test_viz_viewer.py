@@ -12,7 +12,7 @@ import pytest
 from gyromag.acquire.importers import load
 from gyromag.acquire.samples import by_sensor
 from gyromag.viz import entities as E
-from gyromag.viz.readback import blueprint_view_names, logged_digest, read_rrd
+from gyromag.viz.readback import blueprint_view_names, logged_digest, plane_points, read_rrd
 from rerun_server import RerunServer, free_port, native_rerun, stop_pid
 
 TIMEOUT_S = 180
@@ -49,8 +49,9 @@ def test_live_connect_sends_every_entity_and_the_blueprint(live_received, tmp_pa
     data = live_received["data"]
     for sid in (1, 2):
         for p in E.PLANES:
-            for ent in (E.raw(sid, p), E.corrected(sid, p)):
-                assert data[ent]["Points2D:positions"].rows() > 0, ent
+            pts = plane_points(data, sid, p, E.HOST_TIME)
+            assert set(pts) == {E.RAW_CLASS, E.CORRECTED_CLASS}, p
+            assert len(pts[E.RAW_CLASS][0]) == len(pts[E.CORRECTED_CLASS][0]) > 0, p
             converged = data[f"{E.calib(sid)}/state"]["Scalars:scalars"].flat().reshape(-1, 2)[:, 0].max() == 1.0
             fit = data.get(E.fit(sid, p), {}).get("LineStrips2D:strips")
             assert (fit is not None and fit.rows() > 0) == converged  # the fitted ellipse once converged

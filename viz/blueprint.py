@@ -30,7 +30,7 @@ def recent(timelines: Sequence[str], window_s: float) -> list[rrb.VisibleTimeRan
 def _plane_view(sid: int, plane: str, ranges) -> rrb.Spatial2DView:
     return rrb.Spatial2DView(
         origin="/",
-        contents=[E.UNIT_CIRCLE, E.fit(sid, plane), E.raw(sid, plane), E.corrected(sid, plane)],
+        contents=[E.UNIT_CIRCLE, E.fit(sid, plane), E.plane_classes(sid), E.plane(sid, plane)],
         name=f"sensor {sid} {plane.upper()}",
         time_ranges=ranges,
         visual_bounds=rrb.VisualBounds2D(x_range=[-2.0, 2.0], y_range=[-2.0, 2.0]),

@@ -19,7 +19,8 @@ from rerun_bindings import log_arrow_msg, send_arrow_chunk
 
 @dataclass(frozen=True, eq=False)  # identity hash: a Kind keys dicts on every batch (hashing its Arrow type is slow)
 class Kind:
-    """One component column kind: values of shape (n, width) per row, float32 or float64."""
+    """One component column kind: per row, one (width,) element, (k, width) elements or, for
+    scalars (width 0), k values in the list's own value type (float64 scalars, uint16 class ids)."""
 
     archetype: str
     component: str
@@ -27,12 +28,15 @@ class Kind:
     list_type: pa.DataType
     width: int  # values per fixed-size element (2 for Position2D); 0 = scalars; -2 = one 2D strip per row
     descriptor: object = None  # rerun's ComponentDescriptor (for log_row)
+    dtype: np.dtype = np.dtype(np.float32)  # numpy type of the values as sent
 
 
 def _kind(cols, width: int) -> Kind:
     c = list(cols)[0]
     d = c.component_descriptor()
-    return Kind(d.archetype, d.component, d.component_type, c.as_arrow_array().type, width, d)
+    t = c.as_arrow_array().type
+    dtype = np.dtype(t.value_type.to_pandas_dtype()) if width == 0 else np.dtype(np.float32)
+    return Kind(d.archetype, d.component, d.component_type, t, width, d, dtype)
 
 
 POINTS2D = _kind(rr.Points2D.columns(positions=np.zeros((1, 2))), 2)
@@ -40,6 +44,7 @@ POINTS3D = _kind(rr.Points3D.columns(positions=np.zeros((1, 3))), 3)
 ARROWS3D = _kind(rr.Arrows3D.columns(vectors=np.zeros((1, 3))), 3)
 QUATERNION = _kind(rr.Transform3D.columns(quaternion=np.zeros((1, 4))), 4)  # xyzw
 SCALARS = _kind(rr.Scalars.columns(scalars=np.zeros(1)), 0)
+CLASS_IDS2D = _kind(rr.Points2D.columns(class_ids=np.zeros(1, np.uint16)), 0)  # Points2D's class ids (uint16)
 STRIPS2D = _kind(rr.LineStrips2D.columns(strips=[np.zeros((2, 2))]), -2)  # one (m,2) strip per row
 
 
@@ -58,13 +63,19 @@ def _data_field(entity: str, kind: Kind) -> pa.Field:
     return pa.field(f"{entity}:{kind.component}", kind.list_type, metadata=meta)
 
 
+_DURATION_NS = pa.duration("ns")
+
+
 def duration_ns(t_s: np.ndarray) -> pa.Array:
     """Seconds (float) -> an Arrow duration[ns] column (rounded to the nearest ns)."""
-    return pa.array(np.rint(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64).view("timedelta64[ns]"))
+    ns = np.rint(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64)
+    # the int64 buffer as it is (half the time of pa.array's conversion of timedelta64)
+    return pa.Array.from_buffers(_DURATION_NS, len(ns), [None, pa.py_buffer(ns)])
 
 
 def _one_per_row(values: np.ndarray, kind: Kind) -> pa.Array:
-    """(n, width) -> one element per row."""
+    """(n, width) -> one element per row; (n, k, width) -> k elements per row; scalars (n, k) -> k
+    values per row."""
     n = values.shape[0]
     if kind.width == -2:  # (n, m, 2): row i holds one strip of m points
         m = values.shape[1]
@@ -73,34 +84,33 @@ def _one_per_row(values: np.ndarray, kind: Kind) -> pa.Array:
         points = pa.FixedSizeListArray.from_arrays(v, type=strip_type.value_type)
         strips = pa.ListArray.from_arrays(pa.array(np.arange(0, n * m + 1, m, dtype=np.int32)), points, type=strip_type)
         return pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32)), strips, type=kind.list_type)
-    if kind.width == 0:
-        v = np.ascontiguousarray(values, dtype=np.float64).reshape(n, -1)
-        k = v.shape[1]
-        offsets = pa.array(np.arange(0, (n + 1) * k, k, dtype=np.int32))
-        return pa.ListArray.from_arrays(offsets, pa.array(v.ravel()), type=kind.list_type)
-    v = pa.array(np.ascontiguousarray(values, dtype=np.float32).ravel())
-    inner = pa.FixedSizeListArray.from_arrays(v, type=kind.list_type.value_type)
-    return pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32)), inner, type=kind.list_type)
+    flat = _instances(values, kind)
+    k = len(flat) // n if n else 0
+    offsets = pa.array(np.arange(0, (n + 1) * k, k, dtype=np.int32)) if k else pa.array(np.zeros(n + 1, np.int32))
+    return pa.ListArray.from_arrays(offsets, flat, type=kind.list_type)
 
 
 def _instances(values: np.ndarray, kind: Kind) -> pa.Array:
-    """The instances of one row: (n, width) points / vectors / quaternions, (k,) scalars, or one
-    (m, 2) strip for LineStrips2D."""
+    """Values as one flat array of instances: (..., width) points / vectors / quaternions, scalars
+    or class ids in the list's value type, or one (m, 2) strip for LineStrips2D."""
     if kind.width == -2:
         return _one_per_row(np.asarray(values)[None], kind).flatten()
     if kind.width == 0:
-        return pa.array(np.ascontiguousarray(values, dtype=np.float64).ravel())
+        return pa.array(np.ascontiguousarray(values, dtype=kind.dtype).ravel())
     v = pa.array(np.ascontiguousarray(values, dtype=np.float32).ravel())
     return pa.FixedSizeListArray.from_arrays(v, type=kind.list_type.value_type)
 
 
-def log_row(rec: rr.RecordingStream, entity: str, kind: Kind, values: np.ndarray) -> None:
-    """One row of ``entity`` holding all of ``values`` as instances, at the stream's current time:
-    what ``rec.log(entity, Archetype(values))`` logs for this one component, at about 35 us
-    instead of 80 us (rerun-sdk 0.41's archetype building and checks are skipped; the component
-    descriptor and Arrow type are rerun's own, tests/test_viz_sink.py compares both)."""
-    log_arrow_msg(entity, components={kind.descriptor: _instances(values, kind)}, static_=False,
-                  recording=rec.to_native())
+def log_row(rec: rr.RecordingStream, entity: str, kind: Kind, values: np.ndarray, *more: tuple) -> None:
+    """One row of ``entity`` holding all of ``values`` as instances, at the stream's current time
+    (``more``: further (kind, values) components of the same row): what ``rec.log(entity,
+    Archetype(values))`` logs for these components, at about 35 us instead of 80 us (rerun-sdk
+    0.41's archetype building and checks are skipped; the component descriptors and Arrow types
+    are rerun's own, tests/test_viz_sink.py compares both)."""
+    components = {kind.descriptor: _instances(values, kind)}
+    for k, v in more:
+        components[k.descriptor] = _instances(v, k)
+    log_arrow_msg(entity, components=components, static_=False, recording=rec.to_native())
 
 
 def send_chunk(rec: rr.RecordingStream, entity: str, times_s: dict[str, np.ndarray], kind: Kind,

@@ -10,8 +10,10 @@ Entity tree::
 
     /unit_circle                       LineStrips2D, static: the unit circle (target of the corrected points)
     /unit_sphere                       LineStrips3D, static: unit-sphere wireframe
-    /sensor/<id>/raw/{xy,yz,zx}        Points2D: raw field M / raw_scale_uT, projected on the plane
-    /sensor/<id>/corrected/{xy,yz,zx}  Points2D: corrected field m = matrix (M - offset) (unit when calibrated)
+    /sensor/<id>/plane                 AnnotationContext, static: class RAW_CLASS "raw", CORRECTED_CLASS "corrected"
+    /sensor/<id>/plane/{xy,yz,zx}      Points2D, projected on the plane, two classes of points (class_ids):
+                                       raw field M / raw_scale_uT (RAW_CLASS) and corrected field
+                                       m = matrix (M - offset) (CORRECTED_CLASS; unit when calibrated)
     /sensor/<id>/fit/{xy,yz,zx}        LineStrips2D: outline of the current fitted ellipsoid / raw_scale_uT (once converged)
     /sensor/<id>/sphere/field          Points3D: corrected unit field direction (sensor frame)
     /sensor/<id>/sphere/vector         Arrows3D: latest corrected field vector (sensor frame)
@@ -43,6 +45,9 @@ UNIT_SPHERE = "/unit_sphere"
 KNEE = "/knee/flexion"
 EVENTS = "/events"
 HEALTH = "/health"
+#: class ids of the plane points (their colours and labels: the annotation context at plane_classes())
+RAW_CLASS = 0
+CORRECTED_CLASS = 1
 LATENCY = "/health/latency_ms"
 
 
@@ -55,12 +60,15 @@ def sensor(sensor_id: int) -> str:
     return f"/sensor/{int(sensor_id)}"
 
 
-def raw(sensor_id: int, plane: str) -> str:
-    return f"{sensor(sensor_id)}/raw/{plane}"
+def plane_classes(sensor_id: int) -> str:
+    """The parent of the plane point entities (its annotation context names their classes)."""
+    return f"{sensor(sensor_id)}/plane"
 
 
-def corrected(sensor_id: int, plane: str) -> str:
-    return f"{sensor(sensor_id)}/corrected/{plane}"
+def plane(sensor_id: int, name: str) -> str:
+    """Raw and corrected field points on plane ``name`` ("xy", "yz", "zx"): one entity, so one
+    rerun chunk per update for both."""
+    return f"{plane_classes(sensor_id)}/{name}"
 
 
 def fit(sensor_id: int, plane: str) -> str:

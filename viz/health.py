@@ -38,7 +38,8 @@ class LatencyStats:
         if self.periods:
             self._period.append(lat)
         idx = np.minimum(np.maximum((lat / self.BIN_MS).astype(np.int64), 0), self.N_BINS - 1)
-        self.hist += np.bincount(idx, minlength=self.N_BINS)  # a fraction of np.add.at's cost
+        b = np.bincount(idx)  # a fraction of np.add.at's cost; only up to the largest bin seen
+        self.hist[:b.size] += b
         self.max_ms = max(self.max_ms, float(lat.max()))
         self.count += lat.size
 

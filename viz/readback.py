@@ -86,6 +86,23 @@ def read_rrd(path: str) -> dict[str, dict[str, Column]]:
     return out
 
 
+def plane_points(data: dict[str, dict[str, Column]], sensor_id: int, plane: str,
+                 timeline: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """The points of ``viz.entities.plane(sensor_id, plane)`` split by class: class id ->
+    ((k, 2) points, (k,) instance times on ``timeline`` in s). E.RAW_CLASS is the raw field,
+    E.CORRECTED_CLASS the corrected one."""
+    from . import entities as E
+
+    comps = data.get(E.plane(sensor_id, plane), {})
+    pos, ids = comps.get("Points2D:positions"), comps.get("Points2D:class_ids")
+    if pos is None or ids is None:
+        return {}
+    xy, cls, t = pos.flat().reshape(-1, 2), ids.flat().astype(np.int64), pos.instance_time(timeline)
+    if cls.shape[0] != xy.shape[0]:
+        raise ValueError(f"{E.plane(sensor_id, plane)}: {xy.shape[0]} points but {cls.shape[0]} class ids")
+    return {int(c): (xy[cls == c], t[cls == c]) for c in np.unique(cls)}
+
+
 def logged_digest(path: str) -> dict[str, str]:
     """(entity:component) -> sha256 of its rows (times + values) in time order: equal digests
     mean equal logged data, whatever the chunking, row ids or recording id."""

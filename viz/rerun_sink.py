@@ -30,6 +30,7 @@ from . import entities as E
 from . import geometry as geo
 from .columns import (
     ARROWS3D,
+    CLASS_IDS2D,
     POINTS2D,
     POINTS3D,
     QUATERNION,
@@ -194,9 +195,12 @@ class RerunSink:
     def _log_sensor_static(self, sid: int) -> None:
         rec = self.rec
         pts = rr.Radius.ui_points(1.5)
+        rec.log(E.plane_classes(sid), rr.AnnotationContext([
+            rr.AnnotationInfo(id=E.RAW_CLASS, label="raw", color=RAW_COLOR),
+            rr.AnnotationInfo(id=E.CORRECTED_CLASS, label="corrected", color=CORRECTED_COLOR)]), static=True)
         for p in E.PLANES:
-            rec.log(E.raw(sid, p), rr.Points2D.from_fields(colors=[RAW_COLOR], radii=pts), static=True)
-            rec.log(E.corrected(sid, p), rr.Points2D.from_fields(colors=[CORRECTED_COLOR], radii=pts), static=True)
+            # the class labels name the points on hover, never drawn beside each point
+            rec.log(E.plane(sid, p), rr.Points2D.from_fields(radii=pts, show_labels=False), static=True)
             rec.log(E.fit(sid, p), rr.LineStrips2D.from_fields(colors=[FIT_COLOR], radii=rr.Radius.ui_points(1.5)), static=True)
         sp = E.sphere(sid)
         rec.log(f"{sp}/field", rr.Points3D.from_fields(colors=[CORRECTED_COLOR], radii=rr.Radius.ui_points(2.0)), static=True)
@@ -297,11 +301,15 @@ class RerunSink:
 
     @staticmethod
     def _point_cols(sid: int, raw_s, m, unit, q) -> list:
-        """The plane points, sphere points and poses of decimated samples, as (entity, kind, values)."""
+        """Files: the plane points, sphere points and poses of decimated samples, as (entity, kind,
+        values) columns with one row per sample; a plane's row holds the sample's raw and
+        corrected points (classes RAW_CLASS, CORRECTED_CLASS)."""
+        n = raw_s.shape[0]
+        classes = np.broadcast_to(np.array([E.RAW_CLASS, E.CORRECTED_CLASS], np.uint16), (n, 2))
         cols = []
         for p in E.PLANES:
-            cols.append((E.raw(sid, p), POINTS2D, geo.project(raw_s, p)))
-            cols.append((E.corrected(sid, p), POINTS2D, geo.project(m, p)))
+            cols.append((E.plane(sid, p), POINTS2D, np.stack((geo.project(raw_s, p), geo.project(m, p)), axis=1)))
+            cols.append((E.plane(sid, p), CLASS_IDS2D, classes))
         cols.append((f"{E.sphere(sid)}/field", POINTS3D, unit))
         cols.append((f"{E.sphere(sid)}/world", QUATERNION, geo.conjugate_xyzw(geo.wxyz_to_xyzw(q))))
         return cols
@@ -314,10 +322,11 @@ class RerunSink:
             self._send_points(sid, st)
 
     def _send_points(self, sid: int, st: _SensorState) -> None:
-        """Live viewer: the buffered point clouds as one ``rr.log`` row per entity (all their points,
+        """Live viewer: the buffered points as one ``rr.log`` row per entity (all their points,
         stamped with the last sample) and the latest pose. Each row becomes one rerun chunk on the
-        way to a viewer (rerun's batcher does not merge rows 50 ms apart), so this is 8 chunks per
-        sensor per send; columns would make as many chunks."""
+        way to a viewer (rerun's batcher does not merge rows 50 ms apart), so this is 5 chunks per
+        sensor per send: a plane's raw and corrected points share one row (first the raw, then the
+        corrected, told apart by their class ids); columns would make as many chunks."""
         if not st.live_points:
             return
         parts, st.live_points = st.live_points, []
@@ -325,8 +334,14 @@ class RerunSink:
         # float32 before projecting: what rerun stores, and the rows are then built without copies
         raw_s, m, unit = (np.concatenate([p[i] for p in parts]).astype(np.float32) for i in (2, 3, 4))
         self._stamp(float(t_host[-1]), sid, float(parts[-1][1][-1]))
-        for ent, kind, v in self._point_cols(sid, raw_s, m, unit, parts[-1][5][-1:]):
-            log_row(self.rec, ent, kind, v)
+        n = raw_s.shape[0]
+        classes = np.repeat(np.array([E.RAW_CLASS, E.CORRECTED_CLASS], np.uint16), n)
+        for p in E.PLANES:
+            both = np.concatenate((geo.project(raw_s, p), geo.project(m, p)))
+            log_row(self.rec, E.plane(sid, p), POINTS2D, both, (CLASS_IDS2D, classes))
+        log_row(self.rec, f"{E.sphere(sid)}/field", POINTS3D, unit)
+        q = parts[-1][5][-1:]
+        log_row(self.rec, f"{E.sphere(sid)}/world", QUATERNION, geo.conjugate_xyzw(geo.wxyz_to_xyzw(q)))
         if self.clock_s is not None:
             self.points_latency.add((self.clock_s() - t_host) * 1e3)
 

@@ -18,6 +18,16 @@ import numpy as np
 from numba.extending import overload, register_jitable
 
 
+def as_record(c: tuple) -> np.ndarray:
+    """A NamedTuple of bool/int/float coefficients as a one-record array: numba reads its fields
+    as fast as the tuple's, but receives it as one pointer (unboxing a tuple of many fields costs
+    microseconds on every call: ~15 us for the calibrator's 45, ~3 us for the filter's 29). Its
+    record has attribute access in Python too (``rec[0].name``: the loops' reference executions)."""
+    kind = {bool: np.bool_, int: np.int64, float: np.float64}
+    dt = np.dtype([(name, kind[type(v)]) for name, v in zip(type(c)._fields, c)])
+    return np.array([tuple(c)], dtype=np.dtype((np.record, dt)))
+
+
 def mm(A, B):
     """Matrix product A @ B."""
     return A @ B

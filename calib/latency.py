@@ -231,7 +231,7 @@ def _use_centre(st, h, max_lag, half_span, tau_s, rate_min_rad_s):
 def run(t_s, gyro_dps, mag_uT, state, max_lag, half_span, tau_s, rate_min_dps, contrast_min, rot_min, hold_s,
         conditioning_min, lag_out):
     """Feed samples in order; lag_out[i] gets the lag (samples) in force after sample i (-1 until
-    seen). ``state`` is one record of ``state_dtype``."""
+    seen; int64). ``state`` is one record of ``state_dtype``."""
     st = state[0]
     rate_min = rate_min_dps * (math.pi / 180.0)
     for i in range(t_s.shape[0]):
@@ -260,6 +260,9 @@ class LatencyEstimator:
         self._state.lag_samples = np.nan
         self._state.candidate_lag = np.nan
         self._state.lag_in_force = -1
+        # the same memory as a plain structured array: what the compiled loop takes, and field
+        # reads without the recarray's Python attribute lookup (per live batch)
+        self._array = self._state.view(np.ndarray)
 
     @property
     def state(self) -> np.record:
@@ -273,21 +276,21 @@ class LatencyEstimator:
         t = np.ascontiguousarray(t_s, dtype=np.float64).reshape(-1)
         g = np.ascontiguousarray(gyro_dps, dtype=np.float64).reshape(-1, 3)
         M = np.ascontiguousarray(mag_uT, dtype=np.float64).reshape(-1, 3)
-        out = np.empty(len(t))
+        out = np.empty(len(t), np.int64)
         if len(t):
-            run(t, g, M, self._state.view(np.ndarray), s.max_lag, s.half_span, s.tau_s, s.rate_min_dps,
+            run(t, g, M, self._array, s.max_lag, s.half_span, s.tau_s, s.rate_min_dps,
                 s.contrast_min, s.rotation_min_deg, s.hold_s, s.conditioning_min, out)
-        return out.astype(np.int64)
+        return out
 
     @property
     def seen(self) -> bool:
         """Whether the data have shown the lag yet."""
-        return bool(self.state.seen)
+        return bool(self._array["seen"][0])
 
     @property
     def lag_samples(self) -> float:
         """Fractional lag (samples) last seen; NaN until the data have shown it."""
-        return float(self.state.lag_samples) if self.seen else math.nan
+        return float(self._array["lag_samples"][0]) if self.seen else math.nan
 
     def residuals(self) -> np.ndarray:
         """Residual per candidate lag (uT^2/s^2, forgetting-weighted): the curve the lag is read from."""

@@ -19,6 +19,7 @@ import math
 import numba
 import numpy as np
 from gyromag.acquire.errors import UserError
+from gyromag.acquire.jitmath import as_record
 
 from . import production_core as core
 from .latency import LatencyEstimator
@@ -36,6 +37,12 @@ def saturated(mag_uT: np.ndarray, limit_uT: float) -> np.ndarray:
     """(n,) True where a field sample has an axis at or beyond the sensor's full scale: a clipped
     sample has no direction (CalibratorSettings.mag_saturation_uT)."""
     return np.abs(mag_uT).max(axis=1) >= limit_uT
+
+
+def may_be_saturated(mag_uT: np.ndarray, limit_uT: float) -> bool:
+    """False when no sample is ``saturated`` (no axis at the limit at all): the quick test for the
+    usual batch (count_nonzero costs a fraction of a row-wise max and .any() per call)."""
+    return bool(np.count_nonzero(np.abs(mag_uT) >= limit_uT))
 
 
 def coefficients(s: CalibratorSettings, fs_hz: float, matrix_form: bool = False) -> core.Coefficients:
@@ -86,11 +93,13 @@ class ProductionCalibrator:
         k = len(pi)
         self.layout = core.Layout(self.full, k, 3, 3 + k, 6 + k, pi.astype(np.int64), pj.astype(np.int64))
         self.coefficients = coefficients(s, fs_hz, matrix_form)
-        self._coef = core.as_record(self.coefficients).view(np.recarray)
+        self._coef = as_record(self.coefficients).view(np.recarray)
+        self._coef_arg = _arg(self._coef)
         self.method = "ekf"
         n = 9 + k
         self._state = np.zeros(1, core.state_dtype(n, 10 if self.full else 7, s.cells_bands * s.cells_sectors))
         self._state = self._state.view(np.recarray)
+        self._state_arg = _arg(self._state)  # the compiled loop's view, made once (the same memory)
         st, lay = self.state, self.layout
         # arbitrary, data-independent initial state (documented in CalibratorSettings)
         st.x[0] = 1.0
@@ -116,17 +125,23 @@ class ProductionCalibrator:
         """The loop's state record now (a view: writing a field changes the calibrator)."""
         return self._state[0]
 
-    m = property(lambda self: self.state.x[0:3].copy(), doc="unit field direction in the sensor frame")
+    @property
+    def _record(self):
+        """The state record for reading by field name (``st["x"]``): a recarray record's attribute
+        lookup costs microseconds a field, and ``result`` reads ~40 (once a chunk, live)."""
+        return self._state_arg[0]
+
+    m = property(lambda self: self._record["x"][0:3].copy(), doc="unit field direction in the sensor frame")
     gain_uT = property(lambda self: self.A_uT.diagonal().copy(), doc="G: the diagonal of A (uT)")
-    offset_uT = property(lambda self: self.state.x[self.layout.iB:self.layout.ib].copy(), doc="B (uT)")
-    gyro_bias_rad_s = property(lambda self: self.state.x[self.layout.ib:].copy(), doc="b (rad/s)")
+    offset_uT = property(lambda self: self._record["x"][self.layout.iB:self.layout.ib].copy(), doc="B (uT)")
+    gyro_bias_rad_s = property(lambda self: self._record["x"][self.layout.ib:].copy(), doc="b (rad/s)")
 
     @property
     def A_uT(self) -> np.ndarray:
         """The distortion matrix A (uT): diag(G) for the paper's model."""
         lay = self.layout
         A = np.zeros((3, 3))
-        A[lay.pi, lay.pj] = self.state.x[lay.ia:lay.iB]
+        A[lay.pi, lay.pj] = self._record["x"][lay.ia:lay.iB]
         return A
 
     def _start_from(self, prior: CalibrationResult) -> None:
@@ -159,81 +174,94 @@ class ProductionCalibrator:
             raise ValueError("t_s, gyro_dps and mag_uT must have the same length")
         out = np.empty((len(t), 3))
         if len(t):
-            clipped = saturated(M, self.settings.mag_saturation_uT)
-            if clipped.any():  # skipped like a missing sample
-                self.n_saturated += int(clipped.sum())
-                M = M.copy()
-                M[clipped] = np.nan
+            M = self._unsaturated(M)
             lag = self.latency.update(t, g, M) if lag_samples is None else np.asarray(lag_samples, dtype=np.int64)
-            lag = np.where(lag >= 0, lag, self.default_lag)
-            g = self._delayed_gyro(g, lag)
             # where the lag in force changes, what was learnt with the old pairing is re-examined
-            if lag[0] == self._lag_in_force and (lag == lag[0]).all():
-                cuts = []  # the usual batch: nothing changed (the general path costs ~20 us a call)
+            if not np.count_nonzero(lag != lag[0]):  # the usual batch: one lag throughout (no arrays of lags)
+                lag = int(lag[0]) if lag[0] >= 0 else self.default_lag
+                cuts = [] if lag == self._lag_in_force else [0]
+                self._lag_in_force = lag
             else:
+                lag = np.where(lag >= 0, lag, self.default_lag)
                 cuts = np.flatnonzero(lag != np.concatenate([[self._lag_in_force], lag[:-1]])).tolist()
-            self._lag_in_force = int(lag[-1])
+                self._lag_in_force = int(lag[-1])
+            g = self._delayed_gyro(g, lag)
             for a, b in zip([0] + cuts, cuts + [len(t)]):
                 if a in cuts:
-                    core.relearn(_arg(self._state))
+                    core.relearn(self._state_arg)
                 if b > a:
-                    core.run(t[a:b], g[a:b], M[a:b], out[a:b], _arg(self._state), _arg(self._coef), self.layout)
+                    core.run(t[a:b], g[a:b], M[a:b], out[a:b], self._state_arg, self._coef_arg, self.layout)
         return out
 
-    def _delayed_gyro(self, g: np.ndarray, lag: np.ndarray) -> np.ndarray:
-        """Sample k's gyro delayed by lag[k] samples (the lag in force there); the first sample
-        stands in before the start. Batch-split invariant."""
+    def _unsaturated(self, M: np.ndarray) -> np.ndarray:
+        """The field with its samples at full scale NaN (skipped like a missing sample), counted."""
+        limit = self.settings.mag_saturation_uT
+        if not may_be_saturated(M, limit):
+            return M
+        clipped = saturated(M, limit)
+        if clipped.any():
+            self.n_saturated += int(clipped.sum())
+            M = M.copy()
+            M[clipped] = np.nan
+        return M
+
+    def _delayed_gyro(self, g: np.ndarray, lag: np.ndarray | int) -> np.ndarray:
+        """Sample k's gyro delayed by lag[k] samples (the lag in force there; an int: the one lag
+        of every sample); the first sample stands in before the start. Batch-split invariant."""
         h = self.latency.settings.max_lag
         if self._gyro_hist is None:
             self._gyro_hist = np.repeat(g[:1], h, axis=0)
         gg = np.concatenate([self._gyro_hist, g])
         self._gyro_hist = gg[len(gg) - h:]
+        if isinstance(lag, int):  # the rows the indexing below picks, as a slice (no index arrays)
+            return gg[h - lag:h - lag + len(g)]
         return np.ascontiguousarray(gg[h + np.arange(len(g)) - lag])
 
     # ---- quality figures ---------------------------------------------------------------------
     @property
     def stage(self) -> str:
         """'coarse' (collecting points for the first fit) or 'ekf'."""
-        return "coarse" if self.state.stage == core.S_COARSE else "ekf"
+        return "coarse" if self._record["stage"] == core.S_COARSE else "ekf"
 
     def coverage(self) -> float:
         """Fraction of sphere cells the raw field's direction about the centre visited."""
-        return float(self.state.seen.mean())
+        return float(self._record["seen"].mean())
 
     def _reason(self) -> str | None:
-        st, s = self.state, self.settings
-        if st.converged:
+        st, s = self._record, self.settings
+        if st["converged"]:
             return None
-        if st.n_samples == 0:
+        if st["n_samples"] == 0:
             return "no samples yet"
         if self.stage == "coarse":
             return self._coarse_reason()
         sg = self.param_sigma()
         k = self.layout.k
         diag = self.layout.pi == self.layout.pj
-        gfrac = float(np.max(sg[:k][diag] / np.abs(st.x[self.layout.ia:self.layout.iB][diag])))
+        gfrac = float(np.max(sg[:k][diag] / np.abs(st["x"][self.layout.ia:self.layout.iB][diag])))
         bsig = float(np.max(sg[k:]))
-        if self.coverage() < s.conv_coverage:
-            return f"direction coverage {100 * self.coverage():.0f}% < {100 * s.conv_coverage:.0f}%; rotate through more orientations"
-        if math.sqrt(st.ema_r2) > s.conv_residual:
-            return f"|m| residual {math.sqrt(st.ema_r2):.3f} too high (magnetic disturbance?); move away from metal"
+        cover = self.coverage()
+        if cover < s.conv_coverage:
+            return f"direction coverage {100 * cover:.0f}% < {100 * s.conv_coverage:.0f}%; rotate through more orientations"
+        if math.sqrt(st["ema_r2"]) > s.conv_residual:
+            return f"|m| residual {math.sqrt(st['ema_r2']):.3f} too high (magnetic disturbance?); move away from metal"
         return (f"parameter uncertainty still high (gain 1-sigma {100 * gfrac:.1f}%, offset 1-sigma {bsig:.2f} uT); "
                 "keep rotating through new orientations")
 
     def _coarse_reason(self) -> str:
-        st, s = self.state, self.settings
+        st, s = self._record, self.settings
         lmax = 0.0
-        if st.n_points >= 3:
-            pl, lmax = core.planarity.py_func(st.sum_x, st.sum_xx, st.n_points)
+        if st["n_points"] >= 3:
+            pl, lmax = core.planarity.py_func(st["sum_x"], st["sum_xx"], st["n_points"])
         else:
             pl = 0.0
-        if st.rotation_rad < math.radians(30) or lmax < (3 * s.novelty_uT) ** 2:
+        if st["rotation_rad"] < math.radians(30) or lmax < (3 * s.novelty_uT) ** 2:
             return "sensor has barely moved; rotate it slowly through many orientations"
-        if st.n_points < s.coarse_min_points:
-            return f"collecting distinct field directions ({int(st.n_points)}/{s.coarse_min_points}); keep rotating"
+        if st["n_points"] < s.coarse_min_points:
+            return f"collecting distinct field directions ({int(st['n_points'])}/{s.coarse_min_points}); keep rotating"
         if pl < s.planarity_min:
             return "rotated about one axis only; rotate about another"
-        res = st.last_coarse_residual
+        res = st["last_coarse_residual"]
         if math.isfinite(res) and res > s.coarse_residual_max:
             hint = "try the full soft-iron model (--model full) or " if not self.full else ""
             return (f"field samples fit the {s.model} model poorly (|m| residual {100 * res:.1f}%); "
@@ -242,35 +270,35 @@ class ProductionCalibrator:
 
     def param_sigma(self) -> np.ndarray:
         """1-sigma of [a, B] (uT)."""
-        return np.sqrt(np.clip(np.diag(self.state.P)[self.layout.ia:self.layout.ib], 0, None))
+        return np.sqrt(np.clip(np.diag(self._record["P"])[self.layout.ia:self.layout.ib], 0, None))
 
     def result(self) -> CalibrationResult:
         """The calibration now; ``cov`` is P's [a, B] block."""
-        st, lay = self.state, self.layout
+        st, lay = self._record, self.layout
         B = self.offset_uT
-        cov = st.P[lay.ia:lay.ib, lay.ia:lay.ib].copy()
+        cov = st["P"][lay.ia:lay.ib, lay.ia:lay.ib].copy()
         res = from_matrix(self.A_uT, B, cov=cov) if self.full else from_diag(self.gain_uT, B, cov=cov)
         res.method = self.method
-        res.converged = bool(st.converged)
-        res.converged_at_s = float(st.converged_at_s) if res.converged else None
-        res.residual_norm_rms = float(math.sqrt(st.r2_sum / st.r2_n)) if st.r2_n else float("nan")
+        res.converged = bool(st["converged"])
+        res.converged_at_s = float(st["converged_at_s"]) if res.converged else None
+        res.residual_norm_rms = float(math.sqrt(st["r2_sum"] / st["r2_n"])) if st["r2_n"] else float("nan")
         res.coverage = self.coverage()
         res.reason = self._reason()
-        res.t_s = float(st.t_prev_s) if st.have_t else float("nan")
-        res.n_samples = int(st.n_samples)
-        res.n_rejected = int(st.n_rejected)
+        res.t_s = float(st["t_prev_s"]) if st["have_t"] else float("nan")
+        res.n_samples = int(st["n_samples"])
+        res.n_rejected = int(st["n_rejected"])
         res.gyro_bias_dps = np.rad2deg(self.gyro_bias_rad_s)
         res.extra = {
             "stage": self.stage,
-            "rejection_episodes": int(st.n_episodes),
-            "recoveries": int(st.n_recoveries),
-            "frozen_updates": int(st.n_frozen),
-            "numeric_restores": int(st.n_numeric),
-            "coarse_points": int(st.n_points),
-            "coarse_handovers": int(st.n_handovers),
-            "sphere_handovers": int(st.n_sphere),
-            "restarts": int(st.n_restarts),
-            "recent_residual_rms": float(math.sqrt(st.ema_r2)),
+            "rejection_episodes": int(st["n_episodes"]),
+            "recoveries": int(st["n_recoveries"]),
+            "frozen_updates": int(st["n_frozen"]),
+            "numeric_restores": int(st["n_numeric"]),
+            "coarse_points": int(st["n_points"]),
+            "coarse_handovers": int(st["n_handovers"]),
+            "sphere_handovers": int(st["n_sphere"]),
+            "restarts": int(st["n_restarts"]),
+            "recent_residual_rms": float(math.sqrt(st["ema_r2"])),
             "mag_latency_samples": self.latency.lag_samples if self.latency.seen else None,
             "mag_latency_seen": self.latency.seen,
             "saturated_samples": self.n_saturated,

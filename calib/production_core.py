@@ -101,14 +101,6 @@ class Coefficients(NamedTuple):
     matrix_form: bool
 
 
-def as_record(c: Coefficients) -> np.ndarray:
-    """The coefficients as a one-record array: numba reads its fields as fast as a NamedTuple's,
-    but receives it as one pointer (a 45-field tuple cost ~15 us to unbox on every call)."""
-    kind = {bool: np.bool_, int: np.int64, float: np.float64}
-    dt = np.dtype([(name, kind[type(v)]) for name, v in zip(Coefficients._fields, c)])
-    return np.array([tuple(c)], dtype=dt)
-
-
 def state_dtype(n: int, n_normal: int, n_cells: int) -> np.dtype:
     """The calibrator's state record for an n-state EKF, an n_normal-term coarse fit, n_cells cells."""
     f8, i8 = np.float64, np.int64
@@ -858,7 +850,7 @@ def _ekf_step(st, c, lay, t, M0, M1, M2, w0, w1, w2, dt, gap, R_mag, keep_m, kee
 @njit(cache=True, nogil=True)  # nogil: two sensors can run in two threads
 def run(t_s, gyro_dps, mag_uT, out, state, coef, lay):
     """Process samples in order; all state persists in ``state`` (one record of ``state_dtype``),
-    so any batch split gives identical results. ``coef`` is ``as_record(Coefficients)``."""
+    so any batch split gives identical results. ``coef`` is ``jitmath.as_record(Coefficients)``."""
     st = state[0]
     c = coef[0]
     d2r = math.pi / 180.0

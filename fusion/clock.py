@@ -46,9 +46,10 @@ def host_timeline_s(device_time_s: np.ndarray, host_time_s: np.ndarray, t0_devic
     """Host receive times, each missing (NaN) one replaced by its stand-in ``device_time_s -
     t0_device_s`` (``t0_device_s``: the sensor's first device time) (s)."""
     host = np.asarray(host_time_s, dtype=np.float64)
-    bad = ~np.isfinite(host)
-    if not bad.any():
+    ok = np.isfinite(host)
+    if np.count_nonzero(ok) == len(host):  # every sample has one (count_nonzero: cheaper than .all() per call)
         return host
+    bad = ~ok
     host = host.copy()
     host[bad] = np.asarray(device_time_s, dtype=np.float64)[bad] - t0_device_s
     return host
@@ -82,14 +83,14 @@ def window_minima(device_time_s: np.ndarray, host_time_s: np.ndarray, window_s: 
     d = np.asarray(device_time_s, dtype=np.float64)
     h = np.asarray(host_time_s, dtype=np.float64)
     ok = np.isfinite(h)
-    if not ok.all():
+    if np.count_nonzero(ok) < len(h):  # (count_nonzero: cheaper than .all() per live batch)
         d, h = d[ok], h[ok]
     if len(d) == 0:
         return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
     lag = h - d
     w = np.floor(d / window_s).astype(np.int64)
-    if (w == w[0]).all():  # one window (most live batches): its first minimum, as the sort below picks
-        i = int(np.argmin(lag))
+    if not np.count_nonzero(w != w[0]):  # one window (most live batches): its first minimum, as the sort below picks
+        i = int(lag.argmin())
         return w[:1], d[i:i + 1], lag[i:i + 1]
     order = np.lexsort((lag, w))
     w, d, lag = w[order], d[order], lag[order]
@@ -175,18 +176,20 @@ class ClockTracker:
 
     def common_time(self, dev: np.ndarray, host: np.ndarray) -> np.ndarray:
         """Called with each batch of this sensor (device and host times, s): the common times."""
-        out = np.empty(len(dev))
+        parts = []  # one per fit in force (the usual live batch: one, returned as it is)
         i = 0
         while i < len(dev):
             if self.fit is None:
                 self.fit = ClockFit(float(host[0] - dev[0]), 0.0, 0.0, 1) if np.isfinite(host[0]) else IDENTITY
             nxt = (self.n // self.refit_n + 1) * self.refit_n
             k = min(len(dev), i + (nxt - self.n))
-            out[i:k] = self.fit.to_common(dev[i:k])
+            parts.append(self.fit.to_common(dev[i:k]))
             self.minima.add(dev[i:k], host[i:k])
             self.n += k - i
             i = k
             if self.n % self.refit_n == 0 and self.minima.minima:
                 self.fit = self.minima.fit()
-        return out
+        if len(parts) == 1:
+            return parts[0]
+        return np.concatenate(parts) if parts else np.zeros(0)
 

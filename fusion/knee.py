@@ -215,6 +215,17 @@ def _flexion(q1, q2, z1, z2, delta, delta0, axes, out):  # pragma: no cover - co
         out[i] = np.degrees((a + np.pi) % (2 * np.pi) - np.pi)
 
 
+@njit(cache=True, nogil=True)
+def _unpaired(sc, sd, t, right, max_gap_s, out):  # pragma: no cover - compiled
+    m = sc.shape[0]
+    for q in range(t.shape[0]):
+        gap = 0.0
+        if m > 1:
+            i = min(max(right[q], 1), m - 1)
+            gap = sd[i] - sd[i - 1]
+        out[q] = t[q] < sc[0] or t[q] > sc[m - 1] or gap > max_gap_s
+
+
 def _f64(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
@@ -224,8 +235,20 @@ def _f64(a) -> np.ndarray:
 def interp_compiled(t_s: np.ndarray, q: np.ndarray, t_query_s: np.ndarray) -> np.ndarray:
     """quat.interp (slerp of a series at query times, clamped at the ends), compiled."""
     out = np.empty((len(t_query_s), 4))
-    left = np.searchsorted(t_s, t_query_s, side="right") - 1
-    _interp(_f64(t_s), _f64(q), _f64(t_query_s), left, out)
+    t_s = _f64(t_s)
+    left = t_s.searchsorted(t_query_s, side="right") - 1  # (the method: np.searchsorted's Python layer costs more)
+    _interp(t_s, _f64(q), _f64(t_query_s), left, out)
+    return out
+
+
+def unpaired_compiled(shank_common_s, shank_device_s, t_s, max_gap_s: float) -> np.ndarray:
+    """``unpaired``, compiled (the same booleans): its dozen numpy calls per live batch cost more
+    than the comparisons."""
+    sc, t = _f64(shank_common_s), _f64(t_s)
+    if len(sc) == 0:
+        return np.ones(len(t), bool)
+    out = np.empty(len(t), bool)
+    _unpaired(sc, _f64(shank_device_s), t, sc.searchsorted(t, side="right"), float(max_gap_s), out)
     return out
 
 

@@ -40,14 +40,19 @@ class _PairWindow:
         self.k = 0  # knee samples offered
 
     def add(self, g1, g2, q1, q2, t_s) -> None:
-        m = len(g1)
-        keep = (self.k + np.arange(m)) % self.stride == 0
-        self.k += m
-        rows = np.hstack([g1, g2, q1, q2, np.asarray(t_s, dtype=np.float64).reshape(-1, 1)])[keep]
+        # the knee samples k + i with (k + i) % stride == 0: a slice (no index arrays per live batch)
+        keep = slice(-self.k % self.stride, None, self.stride)
+        self.k += len(g1)
+        kept = (g1[keep], g2[keep], q1[keep], q2[keep], np.asarray(t_s, dtype=np.float64)[keep, None])
+        rows = np.concatenate(kept, axis=1)
         cap = len(self.buf)
         self.n += max(0, len(rows) - cap)
         rows = rows[-cap:]
-        self.buf[(self.n + np.arange(len(rows))) % cap] = rows
+        # into the ring from slot n % cap on: at most two slices (the end of the buffer, its start)
+        i = self.n % cap
+        j = min(cap, i + len(rows))
+        self.buf[i:j] = rows[:j - i]
+        self.buf[:len(rows) - (j - i)] = rows[j - i:]
         self.n += len(rows)
 
     def last(self, count: int | None = None, since_s: float = -np.inf):
@@ -58,6 +63,15 @@ class _PairWindow:
         if since_s > -np.inf:
             r = r[r[:, 14] >= since_s]
         return r[:, 0:3], r[:, 3:6], r[:, 6:10], r[:, 10:14]
+
+
+#: which of two events at one knee sample comes first (settled before delta: it also resets the delta schedule)
+_EVENT_ORDER = {"zero": 0, "first": 1, "fit": 1, "settled": 2, "delta": 3}
+
+
+def _row_norm(v: np.ndarray) -> np.ndarray:
+    """np.linalg.norm(v, axis=1): its own formula (the same numbers), without its Python layer."""
+    return np.sqrt(np.add.reduce(v * v, axis=1))
 
 
 def _since(o: SensorOutput, start_device_s: float):
@@ -139,7 +153,7 @@ class KneeSchedule:
         n = len(c)
         counting = self.next_fit is None  # gait is counted only until the first axis fit
         if counting or not self.zero_final:
-            w1, w2 = np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)
+            w1, w2 = _row_norm(g1), _row_norm(g2)
             still = (w1 < self.ps.zero_gyro_dps) & (w2 < self.ps.zero_gyro_dps)
             moving = np.maximum(w1, w2) > 30.0
         if self.zero is None:
@@ -174,7 +188,9 @@ class KneeSchedule:
         self.k = k0 + n
         self._add_pairs(g1[pk:], g2[pk:], q1[pk:], q2[pk:], c[pk:])
         out = knee.flexion_compiled(q1, q2, z1, z2, delta, delta0, axes)  # NaN before the flexion axis is known
-        out[self._settling(k0, n)] = np.nan
+        hold = self._settling(k0, n)
+        if hold is not None:
+            out[hold] = np.nan
         self._shank_gap_events(self.no_shank, th, tt, events)
         out[self.no_shank] = np.nan
         if final and n and (self.j1 is None or not self.zero_final):
@@ -185,7 +201,7 @@ class KneeSchedule:
         """One event per stretch of thigh samples the shank's data does not cover (a gap, or its
         end), once the stretch is longer than knee_max_shank_gap_s (a sample or two past the
         shank's last one at the end of a stream is not worth one)."""
-        if not gap.any():  # the usual batch
+        if not np.count_nonzero(gap):  # the usual batch (count_nonzero: cheaper than .any())
             self.gap_start = None
             return
         for i in range(len(gap)):  # written as a loop: stretches are rare, and span batches
@@ -213,10 +229,13 @@ class KneeSchedule:
     def _settling(self, k0, n):
         """Knee samples k0..k0+n-1 within heading_settle_s of samples after a heading re-open:
         the relative heading is the old one until the settled refit, and the knee there can be
-        tens of degrees off, so it is withheld (NaN) rather than published."""
+        tens of degrees off, so it is withheld (NaN) rather than published. None: no such sample."""
+        near = [g for g in list(self.reopen_at.values())[-8:] if g < k0 + n and g + self.n_settle > k0]
+        if not near:  # the usual batch
+            return None
         k = k0 + np.arange(n)
         hold = np.zeros(n, bool)
-        for g in list(self.reopen_at.values())[-8:]:
+        for g in near:
             hold |= (k >= g) & (k < g + self.n_settle)
         return hold
 
@@ -229,18 +248,20 @@ class KneeSchedule:
         st_, sc, sq, sg = (self._cat(self.sh[k], s) for k, s in (("t", ()), ("c", ()), ("q", (4,)), ("g", (3,))))
         if len(sc) == 0 or len(tt) == 0:
             return None
-        i1 = len(tt) if final else int(np.searchsorted(tc, sc[-1], side="right"))
+        # (the searchsorted methods: np.searchsorted's Python layer costs more per live batch)
+        i1 = len(tt) if final else int(tc.searchsorted(sc[-1], side="right"))
         if i1 == 0:
             return None
         c = tc[:i1]
         q2 = knee.interp_compiled(sc, sq, c)  # quat.interp
-        j = np.minimum(np.searchsorted(sc, c), len(sc) - 1)  # searchsorted is >= 0 (np.clip's Python layer costs more)
-        self.no_shank = knee.unpaired(sc, st_, c, self.ps.knee_max_shank_gap_s)
+        j = np.minimum(sc.searchsorted(c), len(sc) - 1)  # searchsorted is >= 0 (np.clip's Python layer costs more)
+        self.no_shank = knee.unpaired_compiled(sc, st_, c, self.ps.knee_max_shank_gap_s)
         out = (tt[:i1], th[:i1], c, tq[:i1], q2, tg[:i1], sg[j])
-        # drop what no later knee sample needs: done thigh samples, shank samples before them
-        keep_s = max(0, int(np.searchsorted(sc, tc[i1 - 1], side="right")) - 2)
+        # drop what no later knee sample needs: done thigh samples (none left: an empty list, which
+        # the next _cat need not concatenate), shank samples before them
+        keep_s = max(0, int(sc.searchsorted(tc[i1 - 1], side="right")) - 2)
         for key, v in zip(("t", "h", "c", "q", "g"), (tt, th, tc, tq, tg)):
-            self.th[key] = [v[i1:]]
+            self.th[key] = [v[i1:]] if i1 < len(v) else []
         for key, v in zip(("t", "c", "q", "g"), (st_, sc, sq, sg)):
             self.sh[key] = [v[keep_s:]]
         return out
@@ -288,8 +309,7 @@ class KneeSchedule:
         cand = [c_ for c_ in cand if pos <= c_[0] < n]
         if not cand:
             return None
-        order = {"zero": 0, "first": 1, "fit": 1, "settled": 2, "delta": 3}  # settled first: it also resets the delta schedule
-        return min(cand, key=lambda x: (x[0], order[x[1]]))
+        return min(cand, key=lambda x: (x[0], _EVENT_ORDER[x[1]]))
 
     def _set_zero(self, mark, at, events):
         """The standing pose found: the zero is the mean orientation of its still run.

@@ -56,7 +56,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from gyromag.acquire.jitmath import inv3, mm, mv, qexp, qfrom_mat, qmat, qmul
+from gyromag.acquire.jitmath import as_record, inv3, mm, mv, qexp, qfrom_mat, qmat, qmul
 from numba import njit
 from numba.extending import register_jitable
 
@@ -488,7 +488,11 @@ def _run(state, c, acc_g, gyro_dps, mag, dt_s, mag_delay_s, q_out, b_out, flags_
         b_out[i] = st.gyro_bias_rad_s
 
 
-_run_nb = njit(cache=True, nogil=True)(_run)  # nogil: two sensors can run in two threads
+@njit(cache=True, nogil=True)  # nogil: two sensors can run in two threads
+def _run_nb(state, coef, acc_g, gyro_dps, mag, dt_s, mag_delay_s, q_out, b_out, flags_out):
+    """``_run`` compiled; ``coef`` is ``as_record(coefficients(settings))`` (one pointer to unbox
+    per call instead of a 29-field tuple)."""
+    _run(state, coef[0], acc_g, gyro_dps, mag, dt_s, mag_delay_s, q_out, b_out, flags_out)
 
 
 def initial_state(settings: Settings) -> np.recarray:
@@ -533,7 +537,9 @@ class OrientationFilter:
     def __init__(self, settings: Settings | None = None, reference: bool = False):
         self.settings = settings or Settings()
         self.coefficients = coefficients(self.settings)
+        self._coef_record = as_record(self.coefficients)  # what the compiled loop takes
         self._state = initial_state(self.settings)
+        self._array = self._state.view(np.ndarray)  # what the compiled loop takes, made once (the same memory)
         self._reference = reference
 
     @property
@@ -553,12 +559,12 @@ class OrientationFilter:
         dly = _per_sample(self.settings.mag_delay_s if mag_delay_s is None else mag_delay_s, n)
         q_out = np.empty((n, 4))
         b_out = np.empty((n, 3))
-        f_out = np.zeros(n, dtype=np.int64)
+        f_out = np.zeros(n, dtype=np.uint8)
         if self._reference:  # plain Python on the record array (attribute access)
             _run(self._state, self.coefficients, acc_g, gyro_dps, mag, dt_s, dly, q_out, b_out, f_out)
         else:
-            _run_nb(self._state.view(np.ndarray), self.coefficients, acc_g, gyro_dps, mag, dt_s, dly, q_out, b_out, f_out)
-        return q_out, b_out / D2R, f_out.astype(np.uint8)
+            _run_nb(self._array, self._coef_record, acc_g, gyro_dps, mag, dt_s, dly, q_out, b_out, f_out)
+        return q_out, np.divide(b_out, D2R, out=b_out), f_out
 
     def reopen_heading(self, sigma_deg: float) -> None:
         """Called when the field's calibration changes abruptly (online calibration converged):

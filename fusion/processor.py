@@ -31,7 +31,7 @@ from gyromag.acquire.events import INFO, WARN, Event
 from gyromag.acquire.samples import by_sensor
 from gyromag.calib import apply_calibration
 from gyromag.calib.latency import LatencyEstimator, LatencySettings
-from gyromag.calib.production import ProductionCalibrator, saturated
+from gyromag.calib.production import ProductionCalibrator, may_be_saturated, saturated
 from gyromag.calib.settings import CalibratorSettings
 
 from . import clock
@@ -186,8 +186,9 @@ class _Sensor:
         dt = np.empty_like(t)
         dt[0] = t[0] - (t[0] - 1.0 / self.fs if self.last_t is None else self.last_t)
         np.subtract(t[1:], t[:-1], out=dt[1:])
-        bad = ~((dt > 0) & (dt <= self.ps.max_dt_s))
-        dt[bad] = 1.0 / self.fs
+        ok = (dt > 0) & (dt <= self.ps.max_dt_s)
+        if np.count_nonzero(ok) < len(dt):  # the usual batch has no gap (count_nonzero: cheaper than .all())
+            dt[~ok] = 1.0 / self.fs
         return dt
 
     def _event(self, kind, text, level, timeline, t, i) -> Event:
@@ -201,17 +202,17 @@ class _Sensor:
         so the boundaries do not depend on the batches). Each chunk's field is corrected with the
         parameters at the end of the previous chunk once they have converged (the raw field
         before, see ``mag_before_converged``). Returns (field, indices where the heading re-opens)."""
-        out = np.empty_like(mag)
+        parts = []  # the field of each chunk (the usual live batch: one)
         reopen = []
         i = 0
         while i < len(t):
             k = min(len(t), i + self.chunk - self.n_cal % self.chunk)
             if self.cal_params is not None:
-                out[i:k] = apply_calibration(self.cal_params, mag[i:k], normalize=False)
+                parts.append(apply_calibration(self.cal_params, mag[i:k], normalize=False))
             elif self.ps.mag_before_converged or self.n_cal == 0:
-                out[i:k] = mag[i:k]  # first heading (and, by default, the heading until convergence)
+                parts.append(mag[i:k])  # first heading (and, by default, the heading until convergence)
             else:
-                out[i:k] = np.nan
+                parts.append(np.full((k - i, 3), np.nan))
             if isinstance(self.cal, ProductionCalibrator):
                 self.cal.update(t[i:k], gyro[i:k], mag[i:k], lag_samples=lag[i:k])
             else:
@@ -227,7 +228,9 @@ class _Sensor:
                                                   f"converged at {at:.1f} s (sensor clock)", INFO, timeline, t, k - 1))
                     self.cal_params = res
             i = k
-        return out, reopen
+        if len(parts) == 1:
+            return parts[0], reopen
+        return (np.concatenate(parts) if parts else np.empty_like(mag)), reopen
 
     def update(self, s: np.ndarray, events: list) -> SensorOutput:
         """One batch of this sensor: the usable field, its latency, the calibrated field, the
@@ -253,7 +256,8 @@ class _Sensor:
         else:
             m_used, reopen = apply_calibration(self.fixed_cal, mag, normalize=False), []
             res = self.fixed_cal
-        m_unit = m_used / np.linalg.norm(m_used, axis=1, keepdims=True)
+        # np.linalg.norm's own formula (the same numbers), without its Python layer
+        m_unit = m_used / np.sqrt(np.add.reduce(m_used * m_used, axis=1, keepdims=True))
         if not self.ps.use_magnetometer:
             m_used = np.full_like(mag, np.nan)
         dt = self._dt(t)
@@ -269,6 +273,8 @@ class _Sensor:
 
     def _usable_field(self, mag, timeline, t, events):
         """A field sample at full scale has no direction: NaN (not used), with one event."""
+        if not may_be_saturated(mag, _SATURATION_UT):  # the usual batch
+            return mag
         clipped = saturated(mag, _SATURATION_UT)
         if clipped.any():
             mag = mag.copy()
@@ -284,7 +290,7 @@ class _Sensor:
     def _latency(self, t, timeline, gyro, mag, events):
         """The magnetometer lag in force at each sample (-1: not seen yet), with one event once seen."""
         lag = self.latency.update(t, gyro, mag)
-        if self.latency.seen and not self.lag_event:
+        if not self.lag_event and self.latency.seen:
             self.lag_event = True
             events.append(self._event(
                 "magnetometer-latency", f"sensor {self.sid}: magnetometer latency {self.latency.lag_samples:.1f} "
@@ -296,6 +302,8 @@ class _Sensor:
         """The orientation filter over the batch, its heading re-opened where the calibration took over.
         Returns (q, bias, flags, the indices where the heading was re-opened)."""
         n = len(dt)
+        if not reopen and not self.pending_reopen:  # the usual batch: one stretch
+            return (*self.filt.update(acc, gyro, m_used, dt, delay_s), [])
         if self.pending_reopen:
             reopen = [0] + reopen
             self.pending_reopen = False
@@ -320,8 +328,8 @@ class _Sensor:
         """One event once the field has been rejected for ``disturbance_event_s`` without a break:
         a magnetic disturbance once the field is calibrated; before that, a rejection says only
         that the raw field disagrees with the heading (after a turn, say), so it is named so."""
-        disturbed = (flags & FLAG_MAG_DISTURBED) > 0
-        if not disturbed.any():  # the usual batch: no rejected field sample
+        disturbed = flags & FLAG_MAG_DISTURBED
+        if not np.count_nonzero(disturbed):  # the usual batch: no rejected field sample
             self.rej_s = 0.0
             return
         for i, (f, d) in enumerate(zip(disturbed.tolist(), dt.tolist())):
@@ -395,12 +403,11 @@ class Processor:
     def _knee_ids(self):
         """Thigh and shank: as given, else the two lowest sensor ids seen (lower = thigh)."""
         th, sh = self.thigh_id, self.shank_id
-        ids = sorted(self.sensors)
         if th is None:
-            rest = [i for i in ids if i != sh]
+            rest = [i for i in sorted(self.sensors) if i != sh]
             th = rest[0] if rest else None
         if sh is None:
-            rest = [i for i in ids if i != th]
+            rest = [i for i in sorted(self.sensors) if i != th]
             sh = rest[0] if rest else None
         return th, sh
 

@@ -143,8 +143,9 @@ def test_pair_window_keeps_every_stride_th_pair_whatever_the_batches():
 
 @pytest.mark.parametrize("seed", range(6))
 def test_compiled_knee_series_matches_the_numpy_composition(seed):
-    """knee.interp_compiled + flexion_compiled = quat.interp + relative_pair + flexion_deg, on
-    random orientations, shank times around and beyond the thigh's, and rows without an axis."""
+    """knee.interp_compiled + flexion_compiled = quat.interp + relative_pair + flexion_deg (and
+    unpaired_compiled = unpaired), on random orientations, shank times around and beyond the
+    thigh's, and rows without an axis."""
     from gyromag.fusion import knee
 
     rng = np.random.default_rng(seed)
@@ -173,3 +174,8 @@ def test_compiled_knee_series_matches_the_numpy_composition(seed):
         want[known] = knee.flexion_deg(q_rel[known], q_rel0[known], axes[known])
     assert np.array_equal(np.isnan(got), ~known)
     np.testing.assert_allclose(got[known], want[known], rtol=0, atol=1e-9)
+    # unpaired_compiled = unpaired, exactly: shank device times with gaps either side of the limit
+    sd = np.cumsum(rng.choice([0.01, 0.05, 0.3], m))
+    for max_gap_s in (0.04, 0.1, 1.0):
+        np.testing.assert_array_equal(knee.unpaired_compiled(sc, sd, c, max_gap_s), knee.unpaired(sc, sd, c, max_gap_s))
+    np.testing.assert_array_equal(knee.unpaired_compiled(sc[:0], sd[:0], c, 0.1), np.ones(n, bool))

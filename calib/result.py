@@ -68,7 +68,9 @@ def from_matrix(A, offset, **kw) -> CalibrationResult:
 
 def apply_calibration(res: CalibrationResult, mag_uT: np.ndarray, normalize: bool = True) -> np.ndarray:
     """Raw field (n,3) uT -> corrected field m = matrix @ (M - offset); unit length if ``normalize``."""
-    M = np.atleast_2d(np.asarray(mag_uT, dtype=np.float64))
+    M = np.asarray(mag_uT, dtype=np.float64)
+    if M.ndim < 2:  # (np.atleast_2d's Python layer only when needed: this runs per live batch)
+        M = np.atleast_2d(M)
     m = (M - res.offset) @ np.asarray(res.matrix).T
     if normalize:
         n = np.linalg.norm(m, axis=1, keepdims=True)

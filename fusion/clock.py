@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass
@@ -78,20 +79,43 @@ class StreamTimeline:
         return t
 
 
+@njit(cache=True, nogil=True)
+def _ordered_minima(d, h, window_s, w_out, d_out, lag_out):  # pragma: no cover - compiled
+    """window_minima in one pass when the windows come in order (every live batch, every
+    recording): the first minimum of each. Returns the number of windows, or -1 (a window out of
+    order, or a device time that is not finite or too large for a window index: the sort)."""
+    k = -1
+    for i in range(d.shape[0]):
+        if not np.isfinite(h[i]):
+            continue
+        w_f = np.floor(d[i] / window_s)
+        if not abs(w_f) < 2.0**62:  # NaN too
+            return -1
+        w = np.int64(w_f)
+        lag = h[i] - d[i]
+        if k < 0 or w > w_out[k]:
+            k += 1
+            w_out[k], d_out[k], lag_out[k] = w, d[i], lag
+        elif w < w_out[k]:
+            return -1
+        elif lag < lag_out[k]:
+            d_out[k], lag_out[k] = d[i], lag
+    return k + 1
+
+
 def window_minima(device_time_s: np.ndarray, host_time_s: np.ndarray, window_s: float = 1.0):
     """(window index, device time, host - device) of the minimum of each window (NaN hosts skipped)."""
-    d = np.asarray(device_time_s, dtype=np.float64)
-    h = np.asarray(host_time_s, dtype=np.float64)
+    d = np.ascontiguousarray(device_time_s, dtype=np.float64)
+    h = np.ascontiguousarray(host_time_s, dtype=np.float64)
+    # compiled when the windows come in order: the sort below is a dozen numpy calls per live batch
+    w, dm, lm = np.empty(len(d), np.int64), np.empty(len(d)), np.empty(len(d))
+    k = _ordered_minima(d, h, float(window_s), w, dm, lm)
+    if k >= 0:
+        return w[:k], dm[:k], lm[:k]
     ok = np.isfinite(h)
-    if np.count_nonzero(ok) < len(h):  # (count_nonzero: cheaper than .all() per live batch)
-        d, h = d[ok], h[ok]
-    if len(d) == 0:
-        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    d, h = d[ok], h[ok]
     lag = h - d
     w = np.floor(d / window_s).astype(np.int64)
-    if not np.count_nonzero(w != w[0]):  # one window (most live batches): its first minimum, as the sort below picks
-        i = int(lag.argmin())
-        return w[:1], d[i:i + 1], lag[i:i + 1]
     order = np.lexsort((lag, w))
     w, d, lag = w[order], d[order], lag[order]
     first = np.empty(len(w), dtype=bool)

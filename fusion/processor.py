@@ -332,14 +332,15 @@ class _Sensor:
         if not np.count_nonzero(disturbed):  # the usual batch: no rejected field sample
             self.rej_s = 0.0
             return
+        rej_s, limit_s = self.rej_s, self.ps.disturbance_event_s  # locals: the loop runs per sample
         for i, (f, d) in enumerate(zip(disturbed.tolist(), dt.tolist())):
-            if f:
-                before = self.rej_s
-                self.rej_s += d
-                if before < self.ps.disturbance_event_s <= self.rej_s:
-                    events.append(self._rejection_event(timeline, t, i, i >= calibrated_from))
-            else:
-                self.rej_s = 0.0
+            if not f:
+                rej_s = 0.0
+                continue
+            before, rej_s = rej_s, rej_s + d
+            if before < limit_s <= rej_s:
+                events.append(self._rejection_event(timeline, t, i, i >= calibrated_from))
+        self.rej_s = rej_s
 
     def _rejection_event(self, timeline, t, i, calibrated: bool) -> Event:
         if calibrated:

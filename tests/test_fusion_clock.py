@@ -33,12 +33,15 @@ def test_two_sensors_on_one_axis_and_no_host_times():
 
 
 @pytest.mark.parametrize("seed", range(5))
-def test_window_minima_one_window_shortcut_matches_the_sort(seed):
-    """A batch inside one window takes a shortcut (argmin); it must pick what the general sort
-    picks, ties (the first of equal lags) and NaN host times included."""
+def test_window_minima_one_pass_matches_the_sort(seed):
+    """Windows in order take a compiled one-pass shortcut; it must pick what the general sort
+    picks, ties (the first of equal lags) and NaN host times included; windows out of order take
+    the sort."""
     rng = np.random.default_rng(seed)
-    for span in (0.5, 3.0):  # one window, several
+    for span, shuffle in ((0.5, False), (3.0, False), (3.0, True)):  # one window, several, out of order
         d = np.sort(rng.uniform(10.0, 10.0 + span, 40))
+        if shuffle:
+            d = rng.permutation(d)
         h = d + np.round(rng.uniform(0.0, 0.01, 40), 3)  # rounded: equal lags occur
         h[rng.uniform(size=40) < 0.1] = np.nan
         got = clock.window_minima(d, h, 1.0)

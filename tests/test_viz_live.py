@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from gyromag.viz import entities as E
 from gyromag.viz.commands import run_live
-from gyromag.viz.readback import plane_points, read_rrd
+from gyromag.viz.readback import named_series, plane_points, read_rrd
 from gyromag.viz.recording import SinkChoice
 
 RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
@@ -33,8 +33,8 @@ def live(tmp_path_factory):
 def test_expected_entities_and_archetypes(live):
     data = live["data"]
     expected = {E.UNIT_CIRCLE: "LineStrips2D:strips", E.UNIT_SPHERE: "LineStrips3D:strips",
-                E.KNEE: "Scalars:scalars", E.EVENTS: "TextLog:text", E.rate(1): "Scalars:scalars",
-                E.gaps(2): "Scalars:scalars", E.crc(0): "Scalars:scalars", E.LATENCY: "Scalars:scalars"}
+                E.KNEE: "Scalars:scalars", E.EVENTS: "TextLog:text", E.RATE: "Scalars:scalars",
+                E.ERRORS: "Scalars:scalars", E.LATENCY: "Scalars:scalars"}
     for sid in (1, 2):
         for p in E.PLANES:
             expected[E.plane(sid, p)] = "Points2D:positions"
@@ -122,8 +122,14 @@ def test_stream_health_and_events(live):
     texts = list(live["data"][E.EVENTS]["TextLog:text"].flat())
     assert any("connected" in t for t in texts)
     assert any("calibration converged" in t for t in texts)
-    rate = live["data"][E.rate(1)]["Scalars:scalars"].flat()
-    assert np.median(rate) == pytest.approx(600.0, rel=0.25)  # 100 Hz played 6x faster
+    rates = named_series(live["data"], E.RATE)
+    assert set(rates) == {E.rate(1), E.rate(2)}
+    for _, rate in rates.values():
+        assert np.median(rate) == pytest.approx(600.0, rel=0.25)  # 100 Hz played 6x faster
+    errors = named_series(live["data"], E.ERRORS)
+    assert {E.gaps(1), E.gaps(2), E.overruns(1), E.overruns(2), E.crc(0), E.reconnects(0)} <= set(errors)
+    for name, (t, v) in errors.items():
+        assert len(t) > 10 and np.all(v == 0), name  # a clean stream: every counter 0 in every row
 
 
 def test_session_log_holds_every_processed_sample_and_threads_end(live):

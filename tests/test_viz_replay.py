@@ -262,4 +262,4 @@ def test_viewer_sink_chunk_budget(session_log, tmp_path, monkeypatch):
             rows = data[ent][comp].rows()
             assert rows >= 4 * seconds  # every 0.2 s of host time ...
             assert chunks[ent] <= seconds + 2, ent  # ... sent once a second
-    assert chunks[E.rate(1)] >= 4 * seconds  # health rows as they come
+    assert chunks[E.RATE] >= 4 * seconds  # health rows as they come

@@ -12,7 +12,7 @@ import pytest
 from gyromag.acquire.importers import load
 from gyromag.acquire.samples import by_sensor
 from gyromag.viz import entities as E
-from gyromag.viz.readback import blueprint_view_names, logged_digest, plane_points, read_rrd
+from gyromag.viz.readback import blueprint_view_names, logged_digest, named_series, plane_points, read_rrd
 from rerun_server import RerunServer, free_port, native_rerun, stop_pid
 
 TIMEOUT_S = 180
@@ -58,7 +58,7 @@ def test_live_connect_sends_every_entity_and_the_blueprint(live_received, tmp_pa
         assert data[f"{E.sphere(sid)}/field"]["Points3D:positions"].rows() > 0
         assert data[f"{E.sphere(sid)}/world"]["Transform3D:quaternion"].rows() > 0
         assert data[f"{E.calib(sid)}/state"]["Scalars:scalars"].rows() > 0
-        assert data[E.rate(sid)]["Scalars:scalars"].rows() > 0
+        assert len(named_series(data, E.RATE)[E.rate(sid)][1]) > 0
     assert data[E.LATENCY]["Scalars:scalars"].rows() > 0
     assert any("connected" in t for t in data[E.EVENTS]["TextLog:text"].flat())
     assert sorted(blueprint_view_names(live_received["recv"])) == _expected_views(tmp_path)

@@ -25,12 +25,16 @@ Entity tree::
     /sensor/<id>/calib/B/{x,y,z}       Scalars [B - 1 sigma, B, B + 1 sigma] (uT)
     /sensor/<id>/calib/state           Scalars [converged (0/1), coverage (0..1)]
     /knee/flexion                      Scalars: knee flexion (deg, + = flexion)
-    /health/rate_hz/<id>               Scalars: samples per second received from sensor id
-    /health/errors/gaps/<id>           Scalars: frames lost so far (sequence gaps)
-    /health/errors/crc/p<k>            Scalars: CRC failures so far on port k
-    /health/errors/reconnects/p<k>     Scalars: reconnects so far on port k
-    /health/errors/ring_overruns/<id>  Scalars: samples dropped by the ring buffer so far
+    /health/rate_hz                    Scalars, one series per sensor (rate(id)): samples per second received
+    /health/errors                     Scalars, one series per counter, cumulative: frames lost (sequence
+                                       gaps, gaps(id)), samples dropped by the ring buffer (overruns(id)),
+                                       CRC failures (crc(k)) and reconnects (reconnects(k)) on port k
     /health/latency_ms                 Scalars [p50, p99, max] chunk read -> sink (ms; live only)
+
+A health entity's series are named by its static SeriesLines names, in the order they first
+appeared (a series found later is appended, so a series keeps its index; a row written before it
+appeared is shorter; a value missing from a row is NaN). One entity per quantity, not one per
+counter: every entity is one rerun chunk per 0.2 s row on the way to a viewer.
     /events                            TextLog: connected, disconnected, converged, disturbance rejected, phases, ...
 """
 from __future__ import annotations
@@ -49,6 +53,9 @@ HEALTH = "/health"
 RAW_CLASS = 0
 CORRECTED_CLASS = 1
 LATENCY = "/health/latency_ms"
+LATENCY_SERIES = ("p50", "p99", "max")
+RATE = "/health/rate_hz"
+ERRORS = "/health/errors"
 
 
 def device_time(sensor_id: int) -> str:
@@ -88,20 +95,25 @@ def calib(sensor_id: int) -> str:
 
 
 def rate(sensor_id: int) -> str:
-    return f"{HEALTH}/rate_hz/{int(sensor_id)}"
+    """Series name (in RATE) of sensor ``sensor_id``'s sample rate."""
+    return f"sensor {int(sensor_id)}"
 
 
 def gaps(sensor_id: int) -> str:
-    return f"{HEALTH}/errors/gaps/{int(sensor_id)}"
+    """Series name (in ERRORS) of sensor ``sensor_id``'s frames lost."""
+    return f"frames lost, sensor {int(sensor_id)}"
 
 
 def overruns(sensor_id: int) -> str:
-    return f"{HEALTH}/errors/ring_overruns/{int(sensor_id)}"
+    """Series name (in ERRORS) of sensor ``sensor_id``'s ring overruns."""
+    return f"ring overruns, sensor {int(sensor_id)}"
 
 
 def crc(port_index: int) -> str:
-    return f"{HEALTH}/errors/crc/p{int(port_index)}"
+    """Series name (in ERRORS) of port ``port_index``'s CRC failures."""
+    return f"CRC errors, port {int(port_index)}"
 
 
 def reconnects(port_index: int) -> str:
-    return f"{HEALTH}/errors/reconnects/p{int(port_index)}"
+    """Series name (in ERRORS) of port ``port_index``'s reconnects."""
+    return f"reconnects, port {int(port_index)}"

@@ -69,7 +69,9 @@ class LiveHealth:
         self.rings = rings
         self._prev: dict[int, tuple[float, int]] = {}
 
-    def snapshot(self, host_time_s: float) -> dict[str, float]:
+    def snapshot(self, host_time_s: float) -> dict[str, dict[str, float]]:
+        """{E.RATE: {series: Hz}, E.ERRORS: {series: count}} (series names: entities.rate, ...)."""
+        rate: dict[str, float] = {}
         out: dict[str, float] = {}
         totals: dict[int, int] = {}
         gaps: dict[int, int] = {}
@@ -83,13 +85,13 @@ class LiveHealth:
         for sid, n in totals.items():
             t_prev, n_prev = self._prev.get(sid, (math.nan, 0))
             if not math.isnan(t_prev) and host_time_s > t_prev:
-                out[E.rate(sid)] = (n - n_prev) / (host_time_s - t_prev)
+                rate[E.rate(sid)] = (n - n_prev) / (host_time_s - t_prev)
             self._prev[sid] = (host_time_s, n)
             out[E.gaps(sid)] = float(gaps[sid])
         for rings in self.rings:
             for sid, n in rings.overruns.items():
                 out[E.overruns(sid)] = out.get(E.overruns(sid), 0.0) + float(n)
-        return out
+        return {E.RATE: rate, E.ERRORS: out}
 
 
 class SampleHealth:
@@ -113,12 +115,14 @@ class SampleHealth:
             self._gaps[sid] = self._gaps.get(sid, 0) + int(np.clip(d - 1, 0, None).sum())
             self._last_seq[sid] = int(seq[-1])
 
-    def snapshot(self, host_time_s: float) -> dict[str, float]:
+    def snapshot(self, host_time_s: float) -> dict[str, dict[str, float]]:
+        """{E.RATE: {series: Hz}, E.ERRORS: {series: frames lost}}."""
+        rate: dict[str, float] = {}
         out: dict[str, float] = {}
         for sid, n in self._count.items():
             t_prev, n_prev = self._prev.get(sid, (math.nan, 0))
             if not math.isnan(t_prev) and host_time_s > t_prev:
-                out[E.rate(sid)] = (n - n_prev) / (host_time_s - t_prev)
+                rate[E.rate(sid)] = (n - n_prev) / (host_time_s - t_prev)
             self._prev[sid] = (host_time_s, n)
             out[E.gaps(sid)] = float(self._gaps[sid])
-        return out
+        return {E.RATE: rate, E.ERRORS: out}

@@ -280,9 +280,9 @@ class LivePipeline:
             h = self.health.snapshot(now)
             lat = self.latency.take_period()
             if lat is not None:
-                from .entities import LATENCY
+                from .entities import LATENCY, LATENCY_SERIES
 
-                h[LATENCY] = lat
+                h[LATENCY] = dict(zip(LATENCY_SERIES, lat.tolist()))
             self.sink.log_health(now, h)
 
     def _loop(self) -> None:

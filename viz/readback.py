@@ -103,6 +103,26 @@ def plane_points(data: dict[str, dict[str, Column]], sensor_id: int, plane: str,
     return {int(c): (xy[cls == c], t[cls == c]) for c in np.unique(cls)}
 
 
+def named_series(data: dict[str, dict[str, Column]], entity: str,
+                 timeline: str = "host_time") -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """A Scalars entity with several named series (the health entities): series name -> ((k,)
+    row times on ``timeline`` in s, (k,) values) for the rows that hold that series (a row written
+    before a series appeared is shorter; entities.py)."""
+    comps = data.get(entity, {})
+    names, sc = comps.get("SeriesLines:names"), comps.get("Scalars:scalars")
+    if names is None or sc is None:
+        return {}
+    lengths = np.concatenate(sc.lengths) if sc.lengths else np.zeros(0, np.int64)
+    starts = np.concatenate(([0], np.cumsum(lengths)))[:-1]
+    vals, t = sc.flat(), sc.time(timeline)
+    out = {}
+    every = names.flat()[-int(np.concatenate(names.lengths)[-1]):]  # the last static row names every series
+    for j, name in enumerate(every):
+        has = lengths > j
+        out[str(name)] = (t[has], vals[starts[has] + j])
+    return out
+
+
 def logged_digest(path: str) -> dict[str, str]:
     """(entity:component) -> sha256 of its rows (times + values) in time order: equal digests
     mean equal logged data, whatever the chunking, row ids or recording id."""

@@ -152,6 +152,8 @@ class RerunSink:
         self.rows_logged = 0
         self._groups: dict[tuple, _Group] = {}
         self._pending_since_s = math.nan
+        #: health entity -> its series names, in the order they first appeared (entities.py)
+        self._series: dict[str, list[str]] = {E.LATENCY: list(E.LATENCY_SERIES)}
 
     def _add(self, key: tuple, times: dict[str, np.ndarray], cols: list) -> None:
         g = self._groups.get(key)
@@ -190,7 +192,7 @@ class RerunSink:
         rec.log(E.UNIT_CIRCLE, rr.LineStrips2D([geo.circle()], colors=[UNIT_COLOR], radii=rr.Radius.ui_points(1.0)), static=True)
         rec.log(E.UNIT_SPHERE, rr.LineStrips3D(geo.sphere_wireframe(), colors=[UNIT_COLOR], radii=rr.Radius.ui_points(0.5)), static=True)
         rec.log(E.KNEE, rr.SeriesLines(names=["knee flexion (deg)"], colors=[(200, 60, 200)]), static=True)
-        rec.log(E.LATENCY, rr.SeriesLines(names=["p50", "p99", "max"], widths=[1.0, 2.0, 1.0]), static=True)
+        rec.log(E.LATENCY, rr.SeriesLines(names=list(E.LATENCY_SERIES), widths=[1.0, 2.0, 1.0]), static=True)
 
     def _log_sensor_static(self, sid: int) -> None:
         rec = self.rec
@@ -410,18 +412,28 @@ class RerunSink:
         return host_time_s >= self._next_health_s
 
     def log_health(self, host_time_s: float, health: dict) -> None:
-        """One health row: ``health`` maps entity path -> value (or list of values)."""
+        """One health row: ``health`` maps entity path -> {series name: value}; each entity's row
+        holds its series in the order they first appeared (NaN where a value is missing)."""
         self._next_health_s = (math.floor(host_time_s / self.settings.slow_period_s) + 1) * self.settings.slow_period_s
-        if not health:
+        rows = [(ent, self._health_row(ent, values)) for ent, values in sorted(health.items()) if values]
+        if not rows:
             return
-        if self.settings.flush_period_s > 0:  # buffered: columns with the next flush (rows with the same keys share a batch)
-            keys = tuple(sorted(health))
-            cols = [(k, SCALARS, np.asarray(health[k], dtype=np.float64).reshape(1, -1)) for k in keys]
-            self._add(("health", keys), {E.HOST_TIME: np.array([float(host_time_s)])}, cols)
+        if self.settings.flush_period_s > 0:  # buffered: columns with the next flush (rows of the same widths share a batch)
+            key = ("health",) + tuple((ent, v.shape[0]) for ent, v in rows)
+            self._add(key, {E.HOST_TIME: np.array([float(host_time_s)])}, [(ent, SCALARS, v[None]) for ent, v in rows])
             return
         self._stamp(float(host_time_s))
-        for k in sorted(health):
-            log_row(self.rec, k, SCALARS, np.asarray(health[k], dtype=np.float64).reshape(-1))
+        for ent, v in rows:
+            log_row(self.rec, ent, SCALARS, v)
+
+    def _health_row(self, ent: str, values: dict) -> np.ndarray:
+        """One entity's values in its series order; a new series is appended and the names re-logged."""
+        names = self._series.setdefault(ent, [])
+        new = [k for k in values if k not in names]
+        if new:
+            names += sorted(new)
+            self.rec.log(ent, rr.SeriesLines(names=names), static=True)
+        return np.array([values.get(k, math.nan) for k in names], dtype=np.float64)
 
     def close(self) -> None:
         """Called once at the end: send everything buffered and start the recording's flush

@@ -152,6 +152,10 @@ class RerunSink:
         self.rows_logged = 0
         self._groups: dict[tuple, _Group] = {}
         self._pending_since_s = math.nan
+        # built here, before a live session starts: its first conversion takes rerun-sdk 0.41 ~50 ms
+        self._plane_classes = rr.AnnotationContext([
+            rr.AnnotationInfo(id=E.RAW_CLASS, label="raw", color=RAW_COLOR),
+            rr.AnnotationInfo(id=E.CORRECTED_CLASS, label="corrected", color=CORRECTED_COLOR)])
         #: health entity -> its series names, in the order they first appeared (entities.py)
         self._series: dict[str, list[str]] = {E.LATENCY: list(E.LATENCY_SERIES)}
 
@@ -197,9 +201,7 @@ class RerunSink:
     def _log_sensor_static(self, sid: int) -> None:
         rec = self.rec
         pts = rr.Radius.ui_points(1.5)
-        rec.log(E.plane_classes(sid), rr.AnnotationContext([
-            rr.AnnotationInfo(id=E.RAW_CLASS, label="raw", color=RAW_COLOR),
-            rr.AnnotationInfo(id=E.CORRECTED_CLASS, label="corrected", color=CORRECTED_COLOR)]), static=True)
+        rec.log(E.plane_classes(sid), self._plane_classes, static=True)
         for p in E.PLANES:
             # the class labels name the points on hover, never drawn beside each point
             rec.log(E.plane(sid, p), rr.Points2D.from_fields(radii=pts, show_labels=False), static=True)

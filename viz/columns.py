@@ -29,14 +29,18 @@ class Kind:
     width: int  # values per fixed-size element (2 for Position2D); 0 = scalars; -2 = one 2D strip per row
     descriptor: object = None  # rerun's ComponentDescriptor (for log_row)
     dtype: np.dtype = np.dtype(np.float32)  # numpy type of the values as sent
+    elem_type: pa.DataType = None  # one instance: a fixed-size list of width leaf values, or the scalar
+    leaf_type: pa.DataType = None  # the values' own Arrow type (float32, float64, uint16)
 
 
 def _kind(cols, width: int) -> Kind:
     c = list(cols)[0]
     d = c.component_descriptor()
     t = c.as_arrow_array().type
-    dtype = np.dtype(t.value_type.to_pandas_dtype()) if width == 0 else np.dtype(np.float32)
-    return Kind(d.archetype, d.component, d.component_type, t, width, d, dtype)
+    elem = leaf = t.value_type
+    while hasattr(leaf, "value_type"):  # through the (fixed-size) lists down to the numbers
+        leaf = leaf.value_type
+    return Kind(d.archetype, d.component, d.component_type, t, width, d, np.dtype(leaf.to_pandas_dtype()), elem, leaf)
 
 
 POINTS2D = _kind(rr.Points2D.columns(positions=np.zeros((1, 2))), 2)
@@ -73,21 +77,30 @@ def duration_ns(t_s: np.ndarray) -> pa.Array:
     return pa.Array.from_buffers(_DURATION_NS, len(ns), [None, pa.py_buffer(ns)])
 
 
+def _leaf_array(values: np.ndarray, kind: Kind) -> pa.Array:
+    """All values, flat, in the kind's Arrow type: the numpy buffer as it is (``pa.array``'s
+    conversion costs about twice as much per call, and the sink makes hundreds a second)."""
+    flat = np.ascontiguousarray(values, dtype=kind.dtype).ravel()
+    return pa.Array.from_buffers(kind.leaf_type, flat.size, [None, pa.py_buffer(flat)])
+
+
+def _lists(list_type: pa.DataType, n: int, k: int, child: pa.Array) -> pa.Array:
+    """``n`` rows of ``k`` elements of ``child`` each, as a list column (its offsets built here)."""
+    offsets = np.arange(0, (n + 1) * k, k, dtype=np.int32) if k else np.zeros(n + 1, np.int32)
+    return pa.Array.from_buffers(list_type, n, [None, pa.py_buffer(offsets)], children=[child])
+
+
 def _one_per_row(values: np.ndarray, kind: Kind) -> pa.Array:
     """(n, width) -> one element per row; (n, k, width) -> k elements per row; scalars (n, k) -> k
     values per row."""
     n = values.shape[0]
     if kind.width == -2:  # (n, m, 2): row i holds one strip of m points
         m = values.shape[1]
-        v = pa.array(np.ascontiguousarray(values, dtype=np.float32).ravel())
         strip_type = kind.list_type.value_type
-        points = pa.FixedSizeListArray.from_arrays(v, type=strip_type.value_type)
-        strips = pa.ListArray.from_arrays(pa.array(np.arange(0, n * m + 1, m, dtype=np.int32)), points, type=strip_type)
-        return pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32)), strips, type=kind.list_type)
+        points = pa.Array.from_buffers(strip_type.value_type, n * m, [None], children=[_leaf_array(values, kind)])
+        return _lists(kind.list_type, n, 1, _lists(strip_type, n, m, points))
     flat = _instances(values, kind)
-    k = len(flat) // n if n else 0
-    offsets = pa.array(np.arange(0, (n + 1) * k, k, dtype=np.int32)) if k else pa.array(np.zeros(n + 1, np.int32))
-    return pa.ListArray.from_arrays(offsets, flat, type=kind.list_type)
+    return _lists(kind.list_type, n, len(flat) // n if n else 0, flat)
 
 
 def _instances(values: np.ndarray, kind: Kind) -> pa.Array:
@@ -95,10 +108,10 @@ def _instances(values: np.ndarray, kind: Kind) -> pa.Array:
     or class ids in the list's value type, or one (m, 2) strip for LineStrips2D."""
     if kind.width == -2:
         return _one_per_row(np.asarray(values)[None], kind).flatten()
+    leaf = _leaf_array(values, kind)
     if kind.width == 0:
-        return pa.array(np.ascontiguousarray(values, dtype=kind.dtype).ravel())
-    v = pa.array(np.ascontiguousarray(values, dtype=np.float32).ravel())
-    return pa.FixedSizeListArray.from_arrays(v, type=kind.list_type.value_type)
+        return leaf
+    return pa.Array.from_buffers(kind.elem_type, len(leaf) // kind.width, [None], children=[leaf])
 
 
 def log_row(rec: rr.RecordingStream, entity: str, kind: Kind, values: np.ndarray, *more: tuple) -> None:

@@ -10,7 +10,10 @@ Conventions: quaternions scalar-first (w, x, y, z), Hamilton product; ``qmat(q)`
 v_world = R @ v_sensor for q = q_world_sensor.
 
 ``mm``/``mv`` are numpy ``@`` in Python and explicit loops in numba: numba's ``@`` calls BLAS,
-whose per-call overhead dominates at 3x3 and 6x6 (why by hand).
+whose per-call overhead dominates at 3x3 and 6x6 (why by hand). The ``*_to`` variants write into a
+given array instead of allocating one (for per-sample loops, where allocating the many small
+results costs more than the arithmetic); each allocating function is its ``*_to`` twin on a new
+array, so both give the same bits.
 """
 from __future__ import annotations
 
@@ -38,18 +41,49 @@ def mv(A, v):
     return A @ v
 
 
-@overload(mm)
-def _mm_nb(A, B):
-    def impl(A, B):
+def mm_to(C, A, B):
+    """C <- A @ B (C must not overlap A or B)."""
+    np.matmul(A, B, out=C)
+
+
+def mv_to(out, A, v):
+    """out <- A @ v (out must not overlap A or v)."""
+    np.matmul(A, v, out=out)
+
+
+@overload(mm_to)
+def _mm_to_nb(C, A, B):
+    def impl(C, A, B):
         n, k = A.shape
         m = B.shape[1]
-        C = np.zeros((n, m))
         for i in range(n):
             for j in range(m):
                 s = 0.0
                 for t in range(k):
                     s += A[i, t] * B[t, j]
                 C[i, j] = s
+
+    return impl
+
+
+@overload(mv_to)
+def _mv_to_nb(out, A, v):
+    def impl(out, A, v):
+        n, k = A.shape
+        for i in range(n):
+            s = 0.0
+            for t in range(k):
+                s += A[i, t] * v[t]
+            out[i] = s
+
+    return impl
+
+
+@overload(mm)
+def _mm_nb(A, B):
+    def impl(A, B):
+        C = np.empty((A.shape[0], B.shape[1]))
+        mm_to(C, A, B)
         return C
 
     return impl
@@ -58,48 +92,62 @@ def _mm_nb(A, B):
 @overload(mv)
 def _mv_nb(A, v):
     def impl(A, v):
-        n, k = A.shape
-        out = np.zeros(n)
-        for i in range(n):
-            s = 0.0
-            for t in range(k):
-                s += A[i, t] * v[t]
-            out[i] = s
+        out = np.empty(A.shape[0])
+        mv_to(out, A, v)
         return out
 
     return impl
 
 
 @register_jitable
+def qmul_to(out, a, b):
+    """out <- a * b, the Hamilton product of two quaternions (4,) (out may be a or b)."""
+    w = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3]
+    x = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2]
+    y = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1]
+    z = a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]
+    out[0], out[1], out[2], out[3] = w, x, y, z
+
+
+@register_jitable
 def qmul(a, b):
     """Hamilton product a * b of two quaternions (4,)."""
-    return np.array(
-        [
-            a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
-            a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
-            a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
-            a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0],
-        ]
-    )
+    out = np.empty(4)
+    qmul_to(out, a, b)
+    return out
+
+
+@register_jitable
+def qnormalise(q):
+    """q <- q / |q| in place (4,)."""
+    n = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    q[0], q[1], q[2], q[3] = q[0] / n, q[1] / n, q[2] / n, q[3] / n
+
+
+@register_jitable
+def qexp_to(q, v0, v1, v2):
+    """q <- the unit quaternion of the rotation vector (v0, v1, v2) (rad)."""
+    a = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if a < 1e-12:
+        q[0], q[1], q[2], q[3] = 1.0, 0.5 * v0, 0.5 * v1, 0.5 * v2
+    else:
+        s = np.sin(0.5 * a) / a
+        q[0], q[1], q[2], q[3] = np.cos(0.5 * a), s * v0, s * v1, s * v2
+    qnormalise(q)
 
 
 @register_jitable
 def qexp(v):
     """Rotation vector (rad) -> unit quaternion."""
-    a = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    if a < 1e-12:
-        q = np.array([1.0, 0.5 * v[0], 0.5 * v[1], 0.5 * v[2]])
-    else:
-        s = np.sin(0.5 * a) / a
-        q = np.array([np.cos(0.5 * a), s * v[0], s * v[1], s * v[2]])
-    return q / np.sqrt(np.sum(q * q))
+    q = np.empty(4)
+    qexp_to(q, v[0], v[1], v[2])
+    return q
 
 
 @register_jitable
-def qmat(q):
-    """Unit quaternion -> rotation matrix R (v_world = R v_sensor)."""
+def qmat_to(R, q):
+    """R <- the rotation matrix of the unit quaternion q (v_world = R v_sensor)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
-    R = np.empty((3, 3))
     R[0, 0] = 1 - 2 * (y * y + z * z)
     R[0, 1] = 2 * (x * y - w * z)
     R[0, 2] = 2 * (x * z + w * y)
@@ -109,6 +157,13 @@ def qmat(q):
     R[2, 0] = 2 * (x * z - w * y)
     R[2, 1] = 2 * (y * z + w * x)
     R[2, 2] = 1 - 2 * (x * x + y * y)
+
+
+@register_jitable
+def qmat(q):
+    """Unit quaternion -> rotation matrix R (v_world = R v_sensor)."""
+    R = np.empty((3, 3))
+    qmat_to(R, q)
     return R
 
 
@@ -134,8 +189,9 @@ def qfrom_mat(R):
 
 
 @register_jitable
-def inv3(S):
-    """3x3 inverse by cofactors (callers pass well-conditioned matrices: bounded gains, S > 0)."""
+def inv3_to(out, S):
+    """out <- S^-1, 3x3 by cofactors (callers pass well-conditioned matrices: bounded gains, S > 0;
+    out must not overlap S)."""
     a, b, c = S[0, 0], S[0, 1], S[0, 2]
     d, e, f = S[1, 0], S[1, 1], S[1, 2]
     g, h, k = S[2, 0], S[2, 1], S[2, 2]
@@ -143,7 +199,6 @@ def inv3(S):
     B = -(d * k - f * g)
     C = d * h - e * g
     det = a * A + b * B + c * C
-    out = np.empty((3, 3))
     out[0, 0] = A / det
     out[1, 0] = B / det
     out[2, 0] = C / det
@@ -153,6 +208,13 @@ def inv3(S):
     out[0, 2] = (b * f - c * e) / det
     out[1, 2] = -(a * f - c * d) / det
     out[2, 2] = (a * e - b * d) / det
+
+
+@register_jitable
+def inv3(S):
+    """3x3 inverse by cofactors (callers pass well-conditioned matrices: bounded gains, S > 0)."""
+    out = np.empty((3, 3))
+    inv3_to(out, S)
     return out
 
 

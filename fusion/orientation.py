@@ -46,9 +46,13 @@ noise covariance matrices based on sensor output", ROBOMECH J. 7:36; notation of
 
 The per-sample loop is written once (``_run``) and executed two ways: compiled with numba
 (``run`` / :class:`OrientationFilter`, < 10 us per sample) and as plain Python+numpy
-(``run_reference``). The 3x3/6x6 products go through ``_mm``/``_mv``: numpy ``@`` in Python,
-explicit loops in numba (numba's ``@`` would call BLAS, whose per-call overhead dominates at
-this size). tests/test_fusion_orientation.py checks that both agree.
+(``run_reference``). The 3x3/6x6 products go through jitmath's ``mm_to``/``mv_to``: numpy ``@``
+in Python, explicit loops in numba (numba's ``@`` would call BLAS, whose per-call overhead
+dominates at this size). They write into the scratch arrays of one WORK_DTYPE record, allocated
+once per ``_run`` call, so the per-sample code allocates nothing (allocating its small
+temporaries cost more than their arithmetic). tests/test_fusion_orientation.py checks that both
+executions agree; benchmarks/bench_orientation_kernel.py times the compiled loop and prints a
+digest of its outputs.
 """
 from __future__ import annotations
 
@@ -56,7 +60,19 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from gyromag.acquire.jitmath import as_record, inv3, mm, mv, qexp, qfrom_mat, qmat, qmul
+from gyromag.acquire.jitmath import (
+    as_record,
+    inv3_to,
+    mm_to,
+    mv,
+    mv_to,
+    qexp_to,
+    qfrom_mat,
+    qmat,
+    qmat_to,
+    qmul_to,
+    qnormalise,
+)
 from numba import njit
 from numba.extending import register_jitable
 
@@ -236,6 +252,65 @@ STATE_DTYPE = np.dtype([
 ])
 
 
+#: The loop's scratch arrays, one record allocated per ``_run`` call (for speed: the per-sample code
+#: then allocates nothing; allocating its ~95 small temporaries cost more than their arithmetic).
+WORK_DTYPE = np.dtype((np.record, [
+    ("wm", np.float64, 3),  # w_m, the gyro sample (rad/s)
+    ("w", np.float64, 3),  # w = w_m - b
+    ("dq", np.float64, 4),  # exp(0.5 w dt), the predict step's rotation
+    ("e", np.float64, 4),  # exp(dtheta) of an update, or the latency's rotation [eq. M0]
+    ("v", np.float64, 3),  # R(dq)^T v [eq. A0]
+    ("y", np.float64, 3),  # an update's innovation
+    ("m", np.float64, 3),  # the field as it is now [eq. M0]
+    ("mw", np.float64, 3),  # m_w = R m / |m|
+    ("dx", np.float64, 6),  # K y
+    ("Rm", np.float64, (3, 3)),  # a rotation matrix R
+    ("F", np.float64, (6, 6)),  # [[I, -R dt], [0, I]]: the identity parts set once
+    ("AP", np.float64, (6, 6)),  # F P, or (I - K H) P (not "T": a numpy record attribute)
+    ("IKH", np.float64, (6, 6)),  # K H, then I - K H
+    ("KHP", np.float64, (6, 6)),  # K H P, or K R K^T
+    ("H_acc", np.float64, (3, 6)),  # gravity H: columns 2-5 stay 0
+    ("H_rest", np.float64, (3, 6)),  # zero-rate H = [0, I], constant
+    ("R", np.float64, (3, 3)),
+    ("HP", np.float64, (3, 6)),
+    ("PHt", np.float64, (6, 3)),
+    ("S", np.float64, (3, 3)),
+    ("Si", np.float64, (3, 3)),  # S^-1
+    ("K", np.float64, (6, 3)),
+    ("H_mag", np.float64, (1, 6)),  # heading H = [0 0 1 0 0 0], constant
+    ("K_mag", np.float64, (6, 1)),
+    ("R_mag", np.float64, (1, 1)),
+    ("KR_mag", np.float64, (6, 1)),
+]))
+
+
+@register_jitable
+def _workspace():
+    """A one-record array of WORK_DTYPE with the constant parts of F, H_rest, H_mag set."""
+    work = np.zeros(1, dtype=WORK_DTYPE)
+    ws = work[0]
+    for k in range(6):
+        ws.F[k, k] = 1.0
+    for k in range(3):
+        ws.H_rest[k, 3 + k] = 1.0
+    ws.H_mag[0, 2] = 1.0
+    return work
+
+
+@register_jitable
+def _norm3(v):
+    """|v| of a 3-vector."""
+    return np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
+@register_jitable
+def _eye_times(R, r):
+    """R <- I r, as np.eye(n) * r computes it (0 * r off the diagonal)."""
+    for i in range(R.shape[0]):
+        for j in range(R.shape[1]):
+            R[i, j] = (1.0 if i == j else 0.0) * r
+
+
 @register_jitable
 def _initial_q(a, m, use_m):
     """TRIAD from one accelerometer (and magnetometer) sample: rows of R are E, N, U in sensor axes."""
@@ -260,27 +335,50 @@ def _initial_q(a, m, use_m):
 
 
 @register_jitable
-def _joseph(P, K, H, R):
-    """P <- (I - K H) P (I - K H)^T + K R K^T  [eq. K3']."""
-    IKH = np.eye(P.shape[0]) - mm(K, H)
-    return mm(mm(IKH, P), IKH.T) + mm(mm(K, R), K.T)
+def _joseph(P, K, H, R, ws):
+    """P <- (I - K H) P (I - K H)^T + K R K^T  [eq. K3'] (in place, through ws)."""
+    IKH, KRKt = ws.IKH, ws.KHP
+    mm_to(IKH, K, H)
+    for i in range(6):
+        for j in range(6):
+            IKH[i, j] = (1.0 if i == j else 0.0) - IKH[i, j]  # I - K H
+    mm_to(ws.AP, IKH, P)
+    mm_to(P, ws.AP, IKH.T)
+    mm_to(ws.KR_mag, K, R)
+    mm_to(KRKt, ws.KR_mag, K.T)
+    for i in range(6):
+        for j in range(6):
+            P[i, j] += KRKt[i, j]
 
 
 @register_jitable
-def _apply(st, dx):
+def _apply(st, ws, dx):
     """x <- x (+) dx: q <- exp(dtheta) * q (world-axis error), b <- b + db."""
-    qn = qmul(qexp(dx[0:3]), st.q)
-    st.q[:] = qn / np.sqrt(np.sum(qn * qn))
-    st.gyro_bias_rad_s[:] = st.gyro_bias_rad_s + dx[3:6]
+    qexp_to(ws.e, dx[0], dx[1], dx[2])
+    qmul_to(st.q, ws.e, st.q)
+    qnormalise(st.q)
+    for k in range(3):
+        st.gyro_bias_rad_s[k] += dx[3 + k]
 
 
 @register_jitable
-def _kalman_update(st, H, R, y):
+def _kalman_update(st, ws, H, R, y):
     """S = H P H^T + R, K = P H^T S^-1, x <- x (+) K y, P <- (I - K H) P  [eq. K1-K3]."""
-    S = mm(mm(H, st.P), H.T) + R
-    K = mm(mm(st.P, H.T), inv3(S))
-    _apply(st, mv(K, y))
-    st.P[:, :] = st.P - mm(K, mm(H, st.P))
+    P, S, K, HP, KHP = st.P, ws.S, ws.K, ws.HP, ws.KHP
+    mm_to(HP, H, P)
+    mm_to(S, HP, H.T)
+    for i in range(3):
+        for j in range(3):
+            S[i, j] += R[i, j]
+    mm_to(ws.PHt, P, H.T)
+    inv3_to(ws.Si, S)
+    mm_to(K, ws.PHt, ws.Si)
+    mv_to(ws.dx, K, y)
+    _apply(st, ws, ws.dx)
+    mm_to(KHP, K, HP)  # HP: P is not changed by _apply
+    for i in range(6):
+        for j in range(6):
+            P[i, j] -= KHP[i, j]
 
 
 @register_jitable
@@ -300,84 +398,101 @@ def _initialise(st, a, wm, m, has_m):
 
 
 @register_jitable
-def _predict(st, c, wm, dt):
-    """q <- q * exp(0.5 (w_m - b) dt), P <- F P F^T + Q [eq. P1, P2, Q]. Returns (w, |w|, dq)."""
-    w = wm - st.gyro_bias_rad_s
-    wn = np.sqrt(np.sum(w * w))
-    dq = qexp(w * dt)
-    qn = qmul(st.q, dq)
-    st.q[:] = qn / np.sqrt(np.sum(qn * qn))
-    F = np.eye(6)
-    F[0:3, 3:6] = -qmat(st.q) * dt
-    Q = np.zeros((6, 6))
+def _predict(st, c, ws, dt):
+    """q <- q * exp(0.5 (w_m - b) dt), P <- F P F^T + Q [eq. P1, P2, Q]. Leaves w and dq in ws;
+    returns |w|."""
+    w, F, P = ws.w, ws.F, st.P
+    for k in range(3):
+        w[k] = ws.wm[k] - st.gyro_bias_rad_s[k]
+    wn = _norm3(w)
+    qexp_to(ws.dq, w[0] * dt, w[1] * dt, w[2] * dt)
+    qmul_to(st.q, st.q, ws.dq)
+    qnormalise(st.q)
+    qmat_to(ws.Rm, st.q)
+    for i in range(3):
+        for j in range(3):
+            F[i, 3 + j] = -ws.Rm[i, j] * dt  # F = [[I, -R dt], [0, I]]: only this block changes
+    mm_to(ws.AP, F, P)
+    mm_to(P, ws.AP, F.T)
     q_theta = dt * (c.sigma_g * c.sigma_g + (c.k_s * wn) ** 2)
     q_b = c.sigma_bw ** 2 * dt
-    for k in range(3):
-        Q[k, k] = q_theta
-        Q[3 + k, 3 + k] = q_b
-    st.P[:, :] = mm(mm(F, st.P), F.T) + Q
-    return w, wn, dq
+    for k in range(3):  # + Q, which is diagonal (+ 0.0 elsewhere changes no bit of a sum)
+        P[k, k] += q_theta
+        P[3 + k, 3 + k] += q_b
+    return wn
 
 
 @register_jitable
-def _accel_lowpass(st, c, a, dq, dt):
+def _accel_lowpass(st, c, ws, a, dt):
     """v <- R(dq)^T v, then v <- v + (dt / tau) (a - v) [eq. A0]. Returns |a - v| (g)."""
-    v = mv(qmat(dq).T, st.acc_inertial_g.copy())
+    v = ws.v
+    qmat_to(ws.Rm, ws.dq)
+    mv_to(v, ws.Rm.T, st.acc_inertial_g)
     if c.acc_lp_tau_s > 0.0:
-        v = v + min(1.0, dt / c.acc_lp_tau_s) * (a - v)
+        al = min(1.0, dt / c.acc_lp_tau_s)
+        for k in range(3):
+            v[k] = v[k] + al * (a[k] - v[k])
     else:
-        v = a.copy()
+        v[:] = a
     st.acc_inertial_g[:] = v
-    d = a - v
-    return np.sqrt(np.sum(d * d))
+    d0, d1, d2 = a[0] - v[0], a[1] - v[1], a[2] - v[2]
+    return np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
 
 
 @register_jitable
-def _zero_rate_update(st, c, wm, a, dt):
+def _zero_rate_update(st, c, ws, a, dt):
     """Rest detection, and at rest z = w_m, h = b, H = [0, I], R = sigma_r^2 I [eq. B1]."""
+    wm, w_lp, a_lp = ws.wm, st.gyro_lp_rad_s, st.acc_lp_g
     al = min(1.0, dt / c.rest_lp_tau_s)
-    st.gyro_lp_rad_s[:] = st.gyro_lp_rad_s + al * (wm - st.gyro_lp_rad_s)
-    st.acc_lp_g[:] = st.acc_lp_g + al * (a - st.acc_lp_g)
-    dg = wm - st.gyro_lp_rad_s
-    da = a - st.acc_lp_g
-    if np.sqrt(np.sum(dg * dg)) < c.rest_gyro_rad_s and np.sqrt(np.sum(da * da)) < c.rest_acc_g:
+    for k in range(3):
+        w_lp[k] += al * (wm[k] - w_lp[k])
+        a_lp[k] += al * (a[k] - a_lp[k])
+    dg0, dg1, dg2 = wm[0] - w_lp[0], wm[1] - w_lp[1], wm[2] - w_lp[2]  # w_m - lowpass(w_m), unrolled
+    da0, da1, da2 = a[0] - a_lp[0], a[1] - a_lp[1], a[2] - a_lp[2]
+    if np.sqrt(dg0 * dg0 + dg1 * dg1 + dg2 * dg2) < c.rest_gyro_rad_s \
+            and np.sqrt(da0 * da0 + da1 * da1 + da2 * da2) < c.rest_acc_g:
         st.rest_s += dt
     else:
         st.rest_s = 0.0
     if st.rest_s < c.rest_time_s:
         return False
-    H = np.zeros((3, 6))
+    y = ws.y
     for k in range(3):
-        H[k, 3 + k] = 1.0
-    _kalman_update(st, H, np.eye(3) * c.sigma_r ** 2, wm - st.gyro_bias_rad_s)
+        y[k] = wm[k] - st.gyro_bias_rad_s[k]
+    _eye_times(ws.R, c.sigma_r ** 2)
+    _kalman_update(st, ws, ws.H_rest, ws.R, y)
     return True
 
 
 @register_jitable
-def _gravity_update(st, c, anorm, wn, hp, dt):
+def _gravity_update(st, c, ws, anorm, wn, hp, dt):
     """z = v / |v|, h = R^T e_z, H = [R^T [e_z]x, 0], R_a per eq. A2 [eq. A1, A2]."""
-    v = st.acc_inertial_g.copy()
-    vn = np.sqrt(np.sum(v * v))
+    v = st.acc_inertial_g
+    vn = _norm3(v)
     if not (vn > 1e-9 and abs(anorm - 1.0) < c.acc_reject_g):
         return False
-    Rm = qmat(st.q)
-    H = np.zeros((3, 6))
-    H[:, 0] = Rm[1, :]  # R^T [e_z]x: columns R^T e_y, -R^T e_x, 0
-    H[:, 1] = -Rm[0, :]
+    Rm, H, y = ws.Rm, ws.H_acc, ws.y
+    qmat_to(Rm, st.q)
+    for k in range(3):
+        H[k, 0] = Rm[1, k]  # R^T [e_z]x: columns R^T e_y, -R^T e_x, 0
+        H[k, 1] = -Rm[0, k]
     dev = abs(vn - 1.0)
     sa2 = (c.sigma_a ** 2 + (c.k_n * dev) ** 2 + (c.k_w * wn) ** 2 + (c.k_h * hp) ** 2) / dt
-    y = v / vn - Rm[2, :]
+    for k in range(3):
+        y[k] = v[k] / vn - Rm[2, k]
     st.gravity_innovation[:] = y
-    _kalman_update(st, H, np.eye(3) * sa2, y)
+    _eye_times(ws.R, sa2)
+    _kalman_update(st, ws, H, ws.R, y)
     return True
 
 
 @register_jitable
-def _set_heading(st, c, mw, mn, dip):
+def _set_heading(st, c, ws, mw, mn, dip):
     """First field sample after a 6-axis start: the heading is set directly."""
-    dth = np.zeros(6)
+    dth = ws.dx
+    dth[:] = 0.0
     dth[2] = np.arctan2(mw[0], mw[1])
-    _apply(st, dth)
+    _apply(st, ws, dth)
     for k in range(6):
         st.P[2, k] = 0.0
         st.P[k, 2] = 0.0
@@ -396,18 +511,53 @@ def _field_consistency(st, c, dn, wn, dt):
 
 
 @register_jitable
-def _heading_update(st, c, m, w, wn, dt, delay_s):
+def _field_now(st, ws, m, delay_s):
+    """The field carried forward over the latency, m <- R(exp(w d))^T m [eq. M0], into ws.m, and
+    m_w = R m / |m| into ws.mw. Returns |m|."""
+    if delay_s > 0.0:
+        w = ws.w
+        qexp_to(ws.e, w[0] * delay_s, w[1] * delay_s, w[2] * delay_s)
+        qmat_to(ws.Rm, ws.e)
+        mv_to(ws.m, ws.Rm.T, m)
+    else:
+        ws.m[:] = m
+    mn = _norm3(ws.m)
+    qmat_to(ws.Rm, st.q)
+    mv_to(ws.mw, ws.Rm, ws.m)
+    for k in range(3):
+        ws.mw[k] = ws.mw[k] / mn
+    return mn
+
+
+@register_jitable
+def _heading_gain_update(st, c, ws, y, r_h, S):
+    """K = P H^T / S with K[0:2] (and, without bias coupling, K[3:6]) = 0, x <- x (+) K y,
+    Joseph form [eq. M1, K3']."""
+    K = ws.K_mag
+    for k in range(6):
+        K[k, 0] = st.P[k, 2] / S
+    K[0, 0] = 0.0  # heading only: roll/pitch untouched by the field [eq. M1]
+    K[1, 0] = 0.0
+    if not c.mag_bias_coupling:
+        K[3:6, 0] = 0.0  # and the field may not teach the gyro bias either
+    for k in range(6):
+        ws.dx[k] = K[k, 0] * y
+    _apply(st, ws, ws.dx)
+    ws.R_mag[0, 0] = r_h
+    _joseph(st.P, K, ws.H_mag, ws.R_mag, ws)
+
+
+@register_jitable
+def _heading_update(st, c, ws, m, wn, dt, delay_s):
     """z = atan2(m_w,x, m_w,y), h = dtheta_z, heading-only gain, Joseph form [eq. M0-M3, K3'].
     Returns the flag of what happened (FLAG_MAG, FLAG_MAG_DISTURBED or 0)."""
-    if delay_s > 0.0:
-        m = mv(qmat(qexp(w * delay_s)).T, m)  # latency: the field as it is now [eq. M0]
-    mn = np.sqrt(np.sum(m * m))
-    mw = mv(qmat(st.q), m) / mn
+    mn = _field_now(st, ws, m, delay_s)
+    mw = ws.mw
     dip = np.arcsin(min(1.0, max(-1.0, mw[2])))
     hh = np.sqrt(mw[0] * mw[0] + mw[1] * mw[1])
     if not st.heading_set:
         if hh > 0.05:
-            _set_heading(st, c, mw, mn, dip)
+            _set_heading(st, c, ws, mw, mn, dip)
         return 0
     if np.isnan(st.mag_norm_ref) or st.mag_rejected_s >= c.mag_recovery_s:
         # calibration changed, or every sample rejected for mag_recovery_s: the field as it is now
@@ -432,15 +582,7 @@ def _heading_update(st, c, m, w, wn, dt, delay_s):
     if not ok:
         st.mag_rejected_s += dt
         return FLAG_MAG_DISTURBED
-    H = np.zeros((1, 6))
-    H[0, 2] = 1.0
-    K = st.P[:, 2:3] / S
-    K[0, 0] = 0.0  # heading only: roll/pitch untouched by the field [eq. M1]
-    K[1, 0] = 0.0
-    if not c.mag_bias_coupling:
-        K[3:6, 0] = 0.0  # and the field may not teach the gyro bias either
-    _apply(st, K[:, 0] * y)
-    st.P[:, :] = _joseph(st.P, K, H, np.full((1, 1), r_h))
+    _heading_gain_update(st, c, ws, y, r_h, S)
     al = min(1.0, dt / c.mag_ref_tau_s)
     st.mag_norm_ref += al * (mn - st.mag_norm_ref)
     st.dip_ref_rad += al * (dip - st.dip_ref_rad)
@@ -449,27 +591,37 @@ def _heading_update(st, c, m, w, wn, dt, delay_s):
 
 
 @register_jitable
-def _step(st, c, a, wm, m, dt, delay_s):
-    """One sample, as FusionAhrsUpdate reads: predict, the accelerometer low-pass, the zero-rate,
-    gravity and heading updates. Returns the sample's flags."""
+def _symmetrise(P):
+    """P <- 0.5 (P + P^T), in place."""
+    for i in range(6):
+        for j in range(i, 6):
+            v = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = v
+            P[j, i] = v
+
+
+@register_jitable
+def _step(st, c, ws, a, m, dt, delay_s):
+    """One sample (the gyro's in ws.wm), as FusionAhrsUpdate reads: predict, the accelerometer
+    low-pass, the zero-rate, gravity and heading updates. Returns the sample's flags."""
     has_m = not (np.isnan(m[0]) or np.isnan(m[1]) or np.isnan(m[2]))
-    if has_m and np.sum(m * m) < 1e-18:
+    if has_m and m[0] * m[0] + m[1] * m[1] + m[2] * m[2] < 1e-18:
         has_m = False
-    anorm = np.sqrt(np.sum(a * a))
+    anorm = _norm3(a)
     if not st.initialised:
         if anorm >= 1e-9:
-            _initialise(st, a, wm, m, has_m)
+            _initialise(st, a, ws.wm, m, has_m)
         return 0
     flags = 0
-    w, wn, dq = _predict(st, c, wm, dt)
-    hp = _accel_lowpass(st, c, a, dq, dt)
-    if _zero_rate_update(st, c, wm, a, dt):
+    wn = _predict(st, c, ws, dt)
+    hp = _accel_lowpass(st, c, ws, a, dt)
+    if _zero_rate_update(st, c, ws, a, dt):
         flags |= FLAG_REST
-    if _gravity_update(st, c, anorm, wn, hp, dt):
+    if _gravity_update(st, c, ws, anorm, wn, hp, dt):
         flags |= FLAG_ACC
     if has_m:
-        flags |= _heading_update(st, c, m, w, wn, dt, delay_s)
-    st.P[:, :] = 0.5 * (st.P + st.P.T)
+        flags |= _heading_update(st, c, ws, m, wn, dt, delay_s)
+    _symmetrise(st.P)
     return flags
 
 
@@ -482,8 +634,12 @@ def _run(state, c, acc_g, gyro_dps, mag, dt_s, mag_delay_s, q_out, b_out, flags_
     latency behind the gyro at each sample (s) [eq. M0]; c = coefficients(settings).
     """
     st = state[0]
+    work = _workspace()
     for i in range(acc_g.shape[0]):
-        flags_out[i] = _step(st, c, acc_g[i].copy(), gyro_dps[i] * D2R, mag[i].copy(), dt_s[i], mag_delay_s[i])
+        ws = work[0]  # indexed here, so that ``work`` (which owns the memory) stays alive
+        for k in range(3):
+            ws.wm[k] = gyro_dps[i, k] * D2R
+        flags_out[i] = _step(st, c, ws, acc_g[i], mag[i], dt_s[i], mag_delay_s[i])
         q_out[i] = st.q
         b_out[i] = st.gyro_bias_rad_s
 

@@ -1,0 +1,111 @@
+"""CPU cost of the orientation filter's compiled loop alone (``orientation._run_nb``), as the live
+Processor calls it: the 40 s synthetic walk at 1 kHz, both sensors, fed in 30-sample calls, with
+a calibrated field (the true direction plus noise) and a field latency, so every update runs.
+
+Prints us of this thread's CPU per sample (best of ``--repeats``, a fresh state each run) and a
+sha256 digest of every output (q, bias, flags and the final state record) of the timed run plus
+three more configurations (6-axis, the raw uncalibrated field, a jittered dt with reopened
+headings), so a change can be checked to leave the numbers bit-identical.
+
+Run: .venv/bin/python benchmarks/bench_orientation_kernel.py [--repeats 7] [--duration 40]
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import time
+
+import numpy as np
+from gyromag.acquire.sim import scenarios
+from gyromag.fusion import orientation as o
+
+FS_HZ = 1000.0
+
+
+def inputs(duration_s: float) -> list[dict]:
+    """Per sensor: acc, gyro, calibrated field (true direction + noise), raw field, dt, delay."""
+    sim = scenarios.generate("walk", seed=0, fs_hz=FS_HZ, duration_s=duration_s)
+    rng = np.random.default_rng(0)
+    out = []
+    for tr in sim.truth.values():
+        rows = sim.samples[sim.samples["sensor_id"] == tr.sensor_id]
+        n = len(rows)
+        out.append({
+            "acc": np.ascontiguousarray(rows["acc_g"]), "gyro": np.ascontiguousarray(rows["gyro_dps"]),
+            "mag": np.ascontiguousarray(tr.m_unit + rng.normal(0.0, 0.01, (n, 3))),
+            "mag_raw": np.ascontiguousarray(rows["mag_uT"]),
+            "dt": np.full(n, 1.0 / FS_HZ), "delay": np.full(n, 0.004)})
+    return out
+
+
+def run_kernel(sensors: list[dict], chunk: int) -> tuple[float, list]:
+    """(thread CPU s in _run_nb over all calls, per sensor (q, b, flags, final state))."""
+    flt = o.OrientationFilter()
+    cpu, res = 0.0, []
+    for s in sensors:
+        state = o.initial_state(flt.settings).view(np.ndarray)
+        n = len(s["dt"])
+        q, b, f = np.empty((n, 4)), np.empty((n, 3)), np.zeros(n, dtype=np.uint8)
+        for a in range(0, n, chunk):
+            e = min(n, a + chunk)
+            args = (state, flt._coef_record, s["acc"][a:e], s["gyro"][a:e], s["mag"][a:e], s["dt"][a:e],
+                    s["delay"][a:e], q[a:e], b[a:e], f[a:e])
+            c0 = time.thread_time()
+            o._run_nb(*args)
+            cpu += time.thread_time() - c0
+        res.append((q, b, f, state.copy()))
+    return cpu, res
+
+
+def other_configurations(sensors: list[dict], chunk: int) -> list:
+    """6-axis; the raw field (mostly rejected); jittered dt with the heading reopened every 5 s."""
+    rng = np.random.default_rng(1)
+    outs = []
+    for s in sensors:
+        n = len(s["dt"])
+        for kind in ("6axis", "raw", "jitter"):
+            flt = o.OrientationFilter()
+            mag = None if kind == "6axis" else s["mag_raw"] if kind == "raw" else s["mag"]
+            dt = s["dt"] * (1.0 + 0.2 * rng.standard_normal(n)) if kind == "jitter" else s["dt"]
+            for a in range(0, n, chunk):
+                e = min(n, a + chunk)
+                if kind == "jitter" and a % 5000 < chunk and a > 0:
+                    flt.reopen_heading(60.0)
+                outs.append(flt.update(s["acc"][a:e], s["gyro"][a:e], None if mag is None else mag[a:e],
+                                       dt[a:e], s["delay"][a:e]))
+            outs.append((flt._array.copy(),))
+    return outs
+
+
+def digest(parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        for arr in p:
+            h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=40.0, help="walk length (s); default 40")
+    ap.add_argument("--repeats", type=int, default=7, help="timed runs, best taken; default 7")
+    ap.add_argument("--chunk", type=int, default=30, help="samples per call; default 30 (a live batch)")
+    a = ap.parse_args()
+    sensors = inputs(a.duration)
+    run_kernel([{k: v[:100] for k, v in s.items()} for s in sensors], a.chunk)  # compile or load the cache
+    n = sum(len(s["dt"]) for s in sensors)
+    times, digests = [], set()
+    for _ in range(a.repeats):
+        cpu, res = run_kernel(sensors, a.chunk)
+        times.append(cpu)
+        digests.add(digest(res))
+    per = [1e6 * t / n for t in times]
+    print(f"{len(sensors)} sensors x {a.duration:g} s x {FS_HZ:.0f} Hz = {n} samples in {a.chunk}-sample calls")
+    print(f"_run_nb: {min(per):.3f} us/sample (best of {a.repeats}; all: {', '.join(f'{x:.3f}' for x in per)})")
+    print(f"= {100 * min(per) * 1e-6 * 2 * FS_HZ:.2f} % of one core for 2 sensors x {FS_HZ:.0f} Hz")
+    print("digest " + (digests.pop() if len(digests) == 1 else f"DIFFERS between runs: {sorted(digests)}"))
+    print("digest of the other configurations " + digest(other_configurations(sensors, a.chunk)))
+
+
+if __name__ == "__main__":
+    main()

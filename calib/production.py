@@ -100,6 +100,7 @@ class ProductionCalibrator:
         self._state = np.zeros(1, core.state_dtype(n, 10 if self.full else 7, s.cells_bands * s.cells_sectors))
         self._state = self._state.view(np.recarray)
         self._state_arg = _arg(self._state)  # the compiled loop's view, made once (the same memory)
+        self._work_arg = _arg(np.zeros(1, core.work_dtype(n)).view(np.recarray))  # its scratch, made once
         st, lay = self.state, self.layout
         # arbitrary, data-independent initial state (documented in CalibratorSettings)
         st.x[0] = 1.0
@@ -190,7 +191,8 @@ class ProductionCalibrator:
                 if a in cuts:
                     core.relearn(self._state_arg)
                 if b > a:
-                    core.run(t[a:b], g[a:b], M[a:b], out[a:b], self._state_arg, self._coef_arg, self.layout)
+                    core.run(t[a:b], g[a:b], M[a:b], out[a:b], self._state_arg, self._coef_arg, self.layout,
+                             self._work_arg)
         return out
 
     def _unsaturated(self, M: np.ndarray) -> np.ndarray:

@@ -18,7 +18,9 @@ b gyro bias (rad/s). Equations (Simon, "Optimal State Estimation", 2006):
 Everything that persists between samples is one record of ``state_dtype`` (x, P, the coarse fit's
 normal matrix, coverage cells, counters), read from Python as ``ProductionCalibrator.state.<name>``;
 the settings enter as ``Coefficients`` (a NamedTuple derived once by calib.production) and the
-state vector's layout as ``Layout``. The loop is ``run``: the time step, the coarse stage, then
+state vector's layout as ``Layout``. The per-sample code of the structured form allocates nothing:
+its small matrices are the scratch arrays of one ``work_dtype`` record, made once per calibrator
+(allocating them every sample cost more than their arithmetic). The loop is ``run``: the time step, the coarse stage, then
 ``_ekf_step`` (propagate, field update, norm update, clip or restore, degeneracy and convergence).
 """
 from __future__ import annotations
@@ -27,7 +29,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from gyromag.acquire.jitmath import inv3, qexp, qmul
+from gyromag.acquire.jitmath import inv3_to, qexp_to, qmul_to, qnormalise
 from numba import njit
 
 from .coverage import cell_index
@@ -130,13 +132,30 @@ def state_dtype(n: int, n_normal: int, n_cells: int) -> np.dtype:
     ])
 
 
+def work_dtype(n: int) -> np.dtype:
+    """The loop's scratch arrays for an n-state EKF (nothing in it persists from one sample to the
+    next); a 3-row update (the field) and a 1-row one (the norm) each have their own."""
+    f8 = np.float64
+    return np.dtype([
+        ("dq", f8, 4),  # exp(w dt / 2) of the rotation since the start
+        ("A", f8, (3, 3)), ("Ai", f8, (3, 3)),  # the distortion and its inverse
+        ("Rm", f8, (3, 3)), ("Fb", f8, (3, 3)), ("T", f8, (3, n)),  # the predict's F blocks and F P
+        ("H", f8, (3, n)), ("y", f8, 3), ("S", f8, (3, 3)), ("Si", f8, (3, 3)),  # the field rows
+        ("PHt", f8, (n, 3)), ("Siu", f8, (3, 3)), ("K", f8, (n, 3)), ("KS", f8, (n, 3)),
+        ("Hn", f8, (1, n)), ("yn", f8, 1), ("Rn", f8, (1, 1)),  # the norm row
+        ("PHt1", f8, (n, 1)), ("S1", f8, (1, 1)), ("Si1", f8, (1, 1)), ("K1", f8, (n, 1)), ("KS1", f8, (n, 1)),
+        ("nz", np.int64, (3, n)),  # the non-zero columns of each row of H
+    ])
+
+
 @njit(cache=True)
-def _rot_exp_neg(th0: float, th1: float, th2: float) -> np.ndarray:
-    """exp(-[th x]) (Rodrigues): rotates a sensor-frame vector by -th (the frame turned by +th)."""
+def _rot_exp_neg_to(R: np.ndarray, th0: float, th1: float, th2: float) -> None:
+    """R <- exp(-[th x]) (Rodrigues): rotates a sensor-frame vector by -th (the frame turned by +th)."""
     a = math.sqrt(th0 * th0 + th1 * th1 + th2 * th2)
-    R = np.eye(3)
+    R[:, :] = 0.0
+    R[0, 0], R[1, 1], R[2, 2] = 1.0, 1.0, 1.0
     if a < 1e-15:
-        return R
+        return
     k0, k1, k2 = -th0 / a, -th1 / a, -th2 / a
     s, c = math.sin(a), 1.0 - math.cos(a)
     # R = I + s [k x] + c [k x]^2, with [k x]^2 = k k' - I written out
@@ -149,16 +168,14 @@ def _rot_exp_neg(th0: float, th1: float, th2: float) -> np.ndarray:
     R[2, 0] += -s * k1 + c * k0 * k2
     R[1, 2] += -s * k0 + c * k1 * k2
     R[2, 1] += s * k0 + c * k1 * k2
-    return R
 
 
 @njit(cache=True)
-def _amat(x: np.ndarray, ia: int, pi: np.ndarray, pj: np.ndarray) -> np.ndarray:
-    """The 3x3 distortion A from the parameter states."""
-    A = np.zeros((3, 3))
+def _amat_to(A: np.ndarray, x: np.ndarray, ia: int, pi: np.ndarray, pj: np.ndarray) -> None:
+    """A <- the 3x3 distortion from the parameter states."""
+    A[:, :] = 0.0
     for q in range(pi.shape[0]):
         A[pi[q], pj[q]] = x[ia + q]
-    return A
 
 
 # ---- the EKF, matrix form (reference) -------------------------------------------------------
@@ -195,20 +212,20 @@ def _update_matrix(x, P, H, y, R, keep):
 
 # ---- the EKF, structured form (fast) --------------------------------------------------------
 @njit(cache=True)
-def _predict_fast(x, P, Rm, dt, q_ang, q_bias, q_off, im, ib):
-    """P = F P F' + Q where F = I except rows m: [Rm ... -dt[m x] ...] (same result as the matrix form)."""
+def _predict_fast(x, P, Rm, dt, q_ang, q_bias, q_off, im, ib, Fb, T):
+    """P = F P F' + Q where F = I except rows m: [Rm ... -dt[m x] ...] (same result as the matrix form);
+    Fb (3,3) and T (3,n) are scratch."""
     n = x.shape[0]
     m0, m1, m2 = x[im], x[im + 1], x[im + 2]
     mn0 = Rm[0, 0] * m0 + Rm[0, 1] * m1 + Rm[0, 2] * m2
     mn1 = Rm[1, 0] * m0 + Rm[1, 1] * m1 + Rm[1, 2] * m2
     mn2 = Rm[2, 0] * m0 + Rm[2, 1] * m1 + Rm[2, 2] * m2
-    Fb = np.empty((3, 3))  # -dt [m_new x]
+    # Fb = -dt [m_new x]
     Fb[0, 0], Fb[0, 1], Fb[0, 2] = 0.0, dt * mn2, -dt * mn1
     Fb[1, 0], Fb[1, 1], Fb[1, 2] = -dt * mn2, 0.0, dt * mn0
     Fb[2, 0], Fb[2, 1], Fb[2, 2] = dt * mn1, -dt * mn0, 0.0
     x[im], x[im + 1], x[im + 2] = mn0, mn1, mn2
     # T = F P: only the m rows change
-    T = np.empty((3, n))
     for r in range(3):
         for c in range(n):
             v = 0.0
@@ -238,57 +255,52 @@ def _predict_fast(x, P, Rm, dt, q_ang, q_bias, q_off, im, ib):
 
 
 @njit(cache=True)
-def _innov_cov_fast(P, H, R):
-    """S = H P H' + R skipping the zeros of H (same result as the matrix form)."""
+def _innov_fast(P, H, R, PHt, S, nz):
+    """PHt <- P H' and S <- H P H' + R = H (P H') + R, skipping the zeros of H (same result as the
+    matrix form); nz (p, n) int scratch: the columns of each row of H that are not 0, in order."""
     n = P.shape[0]
     p = H.shape[0]
-    S = R.copy()
-    for i in range(p):
-        for a in range(n):
-            ha = H[i, a]
-            if ha == 0.0:
-                continue
-            for j in range(p):
-                v = 0.0
-                for b in range(n):
-                    hb = H[j, b]
-                    if hb != 0.0:
-                        v += P[a, b] * hb
-                S[i, j] += ha * v
-    return S
-
-
-@njit(cache=True)
-def _update_fast(x, P, H, y, R, keep):
-    """Same as ``_update_matrix`` with P' = P - K(HP) - (PH')K' + K S K' (Joseph, expanded)."""
-    n = x.shape[0]
-    p = H.shape[0]
-    PHt = np.zeros((n, p))
+    for j in range(p):  # for speed: H has 1-7 non-zeros a row, the loops below visit only those
+        k = 0
+        for c in range(n):
+            if H[j, c] != 0.0:
+                nz[j, k] = c
+                k += 1
+        if k < n:
+            nz[j, k] = -1
     for r in range(n):
         for j in range(p):
             v = 0.0
-            for c in range(n):
-                hc = H[j, c]
-                if hc != 0.0:
-                    v += P[r, c] * hc
+            for k in range(n):
+                c = nz[j, k]
+                if c < 0:
+                    break
+                v += P[r, c] * H[j, c]
             PHt[r, j] = v
-    S = np.zeros((p, p))
     for i in range(p):
         for j in range(p):
             v = R[i, j]
-            for c in range(n):
-                hc = H[i, c]
-                if hc != 0.0:
-                    v += hc * PHt[c, j]
+            for k in range(n):
+                c = nz[i, k]
+                if c < 0:
+                    break
+                v += H[i, c] * PHt[c, j]
             S[i, j] = v
+
+
+@njit(cache=True)
+def _gain_update_fast(x, P, y, keep, PHt, S, Si, K, KS):
+    """Given PHt = P H' and S (``_innov_fast``): K = P H' S^-1 with the rows masked by ``keep``,
+    x += K y, P' = P - K(HP) - (PH')K' + K S K' (Joseph, expanded); Si, K, KS are scratch."""
+    n = x.shape[0]
+    p = S.shape[0]
     if p == 1:
-        Si = np.empty((1, 1))
         Si[0, 0] = 1.0 / S[0, 0]
     elif p == 3:
-        Si = inv3(S)
+        inv3_to(Si, S)
     else:
-        Si = np.linalg.inv(S)
-    K = np.zeros((n, p))
+        Si[:, :] = np.linalg.inv(S)
+    K[:, :] = 0.0  # the rows not kept stay 0
     for r in range(n):
         if keep[r] == 0.0:
             continue
@@ -302,7 +314,6 @@ def _update_fast(x, P, H, y, R, keep):
         for j in range(p):
             v += K[r, j] * y[j]
         x[r] += v
-    KS = np.zeros((n, p))
     for r in range(n):
         for j in range(p):
             v = 0.0
@@ -316,6 +327,14 @@ def _update_fast(x, P, H, y, R, keep):
                 v += -K[r, j] * PHt[c, j] - PHt[r, j] * K[c, j] + KS[r, j] * K[c, j]
             P[r, c] = v
             P[c, r] = v
+
+
+@njit(cache=True)
+def _update_fast(x, P, H, y, R, keep, PHt, S, Si, K, KS, nz):
+    """Same as ``_update_matrix``, through ``_innov_fast`` and ``_gain_update_fast``; PHt, K, KS
+    (n,p), S, Si (p,p) and nz (p,n) are scratch."""
+    _innov_fast(P, H, R, PHt, S, nz)
+    _gain_update_fast(x, P, y, keep, PHt, S, Si, K, KS)
 
 
 # ---- coarse stage: online algebraic ellipsoid fit ---------------------------------------------
@@ -435,11 +454,12 @@ def planarity(sx, sxx, npts):
 
 
 @njit(cache=True)
-def _integrate_rotation(q, w0, w1, w2, dt):
+def _integrate_rotation(q, dq, w0, w1, w2, dt):
     """q <- q * exp(w dt / 2): the sensor's rotation since the first sample, from the gyro alone,
-    so excitation is measured from what the sensor did, never from the estimate."""
-    qn = qmul(q, qexp(np.array([w0 * dt, w1 * dt, w2 * dt])))
-    q[:] = qn / math.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
+    so excitation is measured from what the sensor did, never from the estimate (dq: scratch)."""
+    qexp_to(dq, w0 * dt, w1 * dt, w2 * dt)
+    qmul_to(q, q, dq)
+    qnormalise(q)
 
 
 @njit(cache=True)
@@ -631,9 +651,11 @@ def _time_step(st, c, t, g0, g1, g2):
 
 
 @njit(cache=True)
-def _corrected(x, lay, M0, M1, M2):
+def _corrected(x, lay, wk, M0, M1, M2):
     """e = M - B (raw field about the centre) and u = A^-1 e with |u|."""
-    Ai = inv3(_amat(x, lay.ia, lay.pi, lay.pj))
+    _amat_to(wk.A, x, lay.ia, lay.pi, lay.pj)
+    Ai = wk.Ai
+    inv3_to(Ai, wk.A)
     e0, e1, e2 = M0 - x[lay.iB], M1 - x[lay.iB + 1], M2 - x[lay.iB + 2]
     u0 = Ai[0, 0] * e0 + Ai[0, 1] * e1 + Ai[0, 2] * e2
     u1 = Ai[1, 0] * e0 + Ai[1, 1] * e1 + Ai[1, 2] * e2
@@ -660,12 +682,13 @@ def _reinit_m(st, c, u0, u1, u2, nu):
 
 
 @njit(cache=True)
-def _propagate(st, c, lay, w0, w1, w2, dt):
+def _propagate(st, c, lay, wk, w0, w1, w2, dt):
     """Predict: m_t = exp(-[(w - b) dt x]) m_{t-1}, P = F P F' + Q (eq. 13.47)."""
     x = st.x
     wb0, wb1, wb2 = w0 - x[lay.ib], w1 - x[lay.ib + 1], w2 - x[lay.ib + 2]
     wn = math.sqrt(wb0 * wb0 + wb1 * wb1 + wb2 * wb2)
-    Rm = _rot_exp_neg(wb0 * dt, wb1 * dt, wb2 * dt)
+    Rm = wk.Rm
+    _rot_exp_neg_to(Rm, wb0 * dt, wb1 * dt, wb2 * dt)
     sq = c.q_quant * dt
     sf = c.gyro_scale_error * wn * dt
     q_ang = c.q_dens * dt + sq * sq + sf * sf
@@ -673,14 +696,14 @@ def _propagate(st, c, lay, w0, w1, w2, dt):
         if c.matrix_form:
             _predict_matrix(x, st.P, Rm, dt, q_ang, c.q_bias * dt, c.q_offset * dt, 0, lay.ib)
         else:
-            _predict_fast(x, st.P, Rm, dt, q_ang, c.q_bias * dt, c.q_offset * dt, 0, lay.ib)
+            _predict_fast(x, st.P, Rm, dt, q_ang, c.q_bias * dt, c.q_offset * dt, 0, lay.ib, wk.Fb, wk.T)
 
 
 @njit(cache=True)
-def _field_model(x, lay, M0, M1, M2):
-    """h = A m + B, its Jacobian H (3 x n) and the innovation y = M - h."""
-    H = np.zeros((3, x.shape[0]))
-    y = np.empty(3)
+def _field_model(x, lay, wk, M0, M1, M2):
+    """h = A m + B, its Jacobian H (3 x n) and the innovation y = M - h (in wk)."""
+    H, y = wk.H, wk.y
+    H[:, :] = 0.0
     Mv = (M0, M1, M2)
     for r in range(3):
         hr = x[lay.iB + r]
@@ -695,14 +718,15 @@ def _field_model(x, lay, M0, M1, M2):
 
 
 @njit(cache=True)
-def _gate(st, c, H, y, R_mag, dt):
+def _gate(st, c, wk, H, y, R_mag, dt):
     """Chi-square gate on y' S^-1 y (3 dof); a rejected sample is counted and only propagates m.
     Returns whether the sample is accepted."""
+    S, Si = wk.S, wk.Si
     if c.matrix_form:
-        S = H @ st.P @ H.T + R_mag
+        S[:, :] = H @ st.P @ H.T + R_mag
     else:
-        S = _innov_cov_fast(st.P, H, R_mag)
-    Si = inv3(S)
+        _innov_fast(st.P, H, R_mag, wk.PHt, S, wk.nz)  # its P H' and S serve the update too (P, H unchanged)
+    inv3_to(Si, S)
     nis = 0.0
     for r in range(3):
         for c2 in range(3):
@@ -744,31 +768,32 @@ def _learning_mask(st, c, t, e0, e1, e2, keep_m, keep_all):
 
 
 @njit(cache=True)
-def _field_update(st, c, H, y, R_mag, keep):
-    """The magnetometer rows h = A m + B (eq. 13.48, Joseph form)."""
+def _field_update(st, c, wk, H, y, R_mag, keep):
+    """The magnetometer rows h = A m + B (eq. 13.48, Joseph form); called after ``_gate`` accepted
+    the sample, whose P H' and S (in wk) it uses."""
     if c.matrix_form:
         _update_matrix(st.x, st.P, H, y, R_mag, keep)
     else:
-        _update_fast(st.x, st.P, H, y, R_mag, keep)
+        _gain_update_fast(st.x, st.P, y, keep, wk.PHt, wk.S, wk.Siu, wk.K, wk.KS)
 
 
 @njit(cache=True)
-def _norm_update(st, c, keep, nu, dt):
+def _norm_update(st, c, wk, keep, nu, dt):
     """The |m| residual statistics, then the paper's 4th observation row |m|^2 = 1."""
     r1 = nu - 1.0
     st.r2_sum += r1 * r1
     st.r2_n += 1
     alpha = dt / (c.residual_tau_s + dt) if st.r2_n > 1 else 1.0
     st.ema_r2 += alpha * (r1 * r1 - st.ema_r2)
-    x = st.x
-    Hn = np.zeros((1, x.shape[0]))
+    x, Hn, yn, Rn = st.x, wk.Hn, wk.yn, wk.Rn
+    Hn[0, :] = 0.0
     Hn[0, 0], Hn[0, 1], Hn[0, 2] = 2 * x[0], 2 * x[1], 2 * x[2]
-    yn = np.array([1.0 - (x[0] ** 2 + x[1] ** 2 + x[2] ** 2)])
-    Rn = np.eye(1) * c.r_norm
+    yn[0] = 1.0 - (x[0] ** 2 + x[1] ** 2 + x[2] ** 2)
+    Rn[0, 0] = 1.0 * c.r_norm  # np.eye(1) * r_norm
     if c.matrix_form:
         _update_matrix(x, st.P, Hn, yn, Rn, keep)
     else:
-        _update_fast(x, st.P, Hn, yn, Rn, keep)
+        _update_fast(x, st.P, Hn, yn, Rn, keep, wk.PHt1, wk.S1, wk.Si1, wk.K1, wk.KS1, wk.nz)
 
 
 @njit(cache=True)
@@ -822,22 +847,22 @@ def _check_convergence(st, c, lay, t):
 
 
 @njit(cache=True)
-def _ekf_step(st, c, lay, t, M0, M1, M2, w0, w1, w2, dt, gap, R_mag, keep_m, keep_all, xs, Ps, out_i):
+def _ekf_step(st, c, lay, wk, t, M0, M1, M2, w0, w1, w2, dt, gap, R_mag, keep_m, keep_all, xs, Ps, out_i):
     """One sample of the EKF stage: propagate, the field update, the norm update, clip or restore,
     the degeneracy and convergence checks."""
-    e0, e1, e2, u0, u1, u2, nu = _corrected(st.x, lay, M0, M1, M2)
+    e0, e1, e2, u0, u1, u2, nu = _corrected(st.x, lay, wk, M0, M1, M2)
     if st.stage == S_EKF_WAIT_M or gap or st.rejected_run_s > c.recovery_s:
         _reinit_m(st, c, u0, u1, u2, nu)
         out_i[0], out_i[1], out_i[2] = st.x[0], st.x[1], st.x[2]
         return
     xs[:] = st.x
     Ps[:, :] = st.P
-    _propagate(st, c, lay, w0, w1, w2, dt)
-    H, y = _field_model(st.x, lay, M0, M1, M2)
-    if _gate(st, c, H, y, R_mag, dt):
+    _propagate(st, c, lay, wk, w0, w1, w2, dt)
+    H, y = _field_model(st.x, lay, wk, M0, M1, M2)
+    if _gate(st, c, wk, H, y, R_mag, dt):
         keep = _learning_mask(st, c, t, e0, e1, e2, keep_m, keep_all)
-        _field_update(st, c, H, y, R_mag, keep)
-        _norm_update(st, c, keep, nu, dt)
+        _field_update(st, c, wk, H, y, R_mag, keep)
+        _norm_update(st, c, wk, keep, nu, dt)
     nm = _clip_or_restore(st, c, lay, xs, Ps)
     if _degenerate(st.x, c, lay):
         _restart(st, c, lay)
@@ -848,11 +873,13 @@ def _ekf_step(st, c, lay, t, M0, M1, M2, w0, w1, w2, dt, gap, R_mag, keep_m, kee
 
 # ---- the per-sample loop ------------------------------------------------------------------------
 @njit(cache=True, nogil=True)  # nogil: two sensors can run in two threads
-def run(t_s, gyro_dps, mag_uT, out, state, coef, lay):
+def run(t_s, gyro_dps, mag_uT, out, state, coef, lay, work):
     """Process samples in order; all state persists in ``state`` (one record of ``state_dtype``),
-    so any batch split gives identical results. ``coef`` is ``jitmath.as_record(Coefficients)``."""
+    so any batch split gives identical results. ``coef`` is ``jitmath.as_record(Coefficients)``;
+    ``work`` one record of ``work_dtype`` (scratch)."""
     st = state[0]
     c = coef[0]
+    wk = work[0]
     d2r = math.pi / 180.0
     n = st.x.shape[0]
     R_mag = np.eye(3) * c.r_mag
@@ -871,13 +898,13 @@ def run(t_s, gyro_dps, mag_uT, out, state, coef, lay):
                 out[i, r] = st.x[r] / nm if nm > 0 else math.nan
             continue
         dt, gap, w0, w1, w2 = _time_step(st, c, t, g0, g1, g2)
-        _integrate_rotation(st.q_rot, w0 - st.x[lay.ib], w1 - st.x[lay.ib + 1], w2 - st.x[lay.ib + 2], dt)
+        _integrate_rotation(st.q_rot, wk.dq, w0 - st.x[lay.ib], w1 - st.x[lay.ib + 1], w2 - st.x[lay.ib + 2], dt)
         if not st.converged and _coarse_step(st, c, lay, M0, M1, M2) and st.stage == S_COARSE:
             st.stage = S_EKF_WAIT_M
         if st.stage == S_COARSE:
-            _e0, _e1, _e2, u0, u1, u2, nu = _corrected(st.x, lay, M0, M1, M2)
+            _e0, _e1, _e2, u0, u1, u2, nu = _corrected(st.x, lay, wk, M0, M1, M2)
             if nu > 0:
                 st.x[0], st.x[1], st.x[2] = u0 / nu, u1 / nu, u2 / nu
             out[i, 0], out[i, 1], out[i, 2] = st.x[0], st.x[1], st.x[2]
             continue
-        _ekf_step(st, c, lay, t, M0, M1, M2, w0, w1, w2, dt, gap, R_mag, keep_m, keep_all, xs, Ps, out[i])
+        _ekf_step(st, c, lay, wk, t, M0, M1, M2, w0, w1, w2, dt, gap, R_mag, keep_m, keep_all, xs, Ps, out[i])

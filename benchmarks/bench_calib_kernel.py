@@ -1,0 +1,94 @@
+"""CPU cost of the production calibrator's compiled loop alone (``production_core.run``), as the
+live Processor drives it: the 40 s synthetic walk at 1 kHz, both sensors, raw field, fed in
+30-sample batches through ``ProductionCalibrator.update`` (only the time inside ``run`` counted).
+
+Prints us of this thread's CPU per sample (best of ``--repeats``, a fresh calibrator each run),
+the stage reached, and a sha256 digest of every output (the unit field and the final state
+record) of the timed run plus the jig data with the diagonal and the full model, so a change
+can be checked to leave the numbers bit-identical.
+
+Run: .venv/bin/python benchmarks/bench_calib_kernel.py [--repeats 7] [--duration 40]
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import time
+
+import numpy as np
+from gyromag.acquire.sim import scenarios
+from gyromag.calib import CalibratorSettings, jigsim
+from gyromag.calib import production as prod
+
+FS_HZ = 1000.0
+_core_run = prod.core.run
+_cpu = [0.0]
+
+
+def _timed_run(*args):
+    c0 = time.thread_time()
+    _core_run(*args)
+    _cpu[0] += time.thread_time() - c0
+
+
+def walk(duration_s: float) -> list[tuple]:
+    """Per sensor (t_s, gyro_dps, mag_uT) of the walk."""
+    sim = scenarios.generate("walk", seed=0, fs_hz=FS_HZ, duration_s=duration_s)
+    out = []
+    for sid in np.unique(sim.samples["sensor_id"]):
+        r = sim.samples[sim.samples["sensor_id"] == sid]
+        out.append(tuple(np.ascontiguousarray(r[k]) for k in ("device_time_s", "gyro_dps", "mag_uT")))
+    return out
+
+
+def calibrate(data: list[tuple], fs_hz: float, chunk: int, settings=None) -> tuple[float, list]:
+    """(CPU s inside production_core.run, per sensor (unit field, final state, stage))."""
+    _cpu[0] = 0.0
+    res = []
+    prod.core.run = _timed_run
+    try:
+        for t, g, m in data:
+            cal = prod.ProductionCalibrator(fs_hz, settings=settings)
+            outs = [cal.update(t[a:a + chunk], g[a:a + chunk], m[a:a + chunk]) for a in range(0, len(t), chunk)]
+            res.append((np.concatenate(outs), cal._state_arg.copy(), int(cal.state.stage)))
+    finally:
+        prod.core.run = _core_run
+    return _cpu[0], res
+
+
+def digest(res) -> str:
+    h = hashlib.sha256()
+    for out, state, _stage in res:
+        h.update(out.tobytes() + state.tobytes())
+    return h.hexdigest()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=40.0, help="walk length (s); default 40")
+    ap.add_argument("--repeats", type=int, default=7, help="timed runs, best taken; default 7")
+    ap.add_argument("--chunk", type=int, default=30, help="samples per call; default 30 (a live batch)")
+    a = ap.parse_args()
+    data = walk(a.duration)
+    calibrate([tuple(x[:200] for x in d) for d in data], FS_HZ, a.chunk)  # compile or load the caches
+    n = sum(len(d[0]) for d in data)
+    times, digests, stages = [], set(), None
+    for _ in range(a.repeats):
+        cpu, res = calibrate(data, FS_HZ, a.chunk)
+        times.append(cpu)
+        digests.add(digest(res))
+        stages = [r[2] for r in res]
+    per = [1e6 * t / n for t in times]
+    print(f"{len(data)} sensors x {a.duration:g} s x {FS_HZ:.0f} Hz = {n} samples in {a.chunk}-sample calls "
+          f"(final stages {stages}: 0 coarse, 1 EKF)")
+    print(f"production_core.run: {min(per):.3f} us/sample (best of {a.repeats}; all: {', '.join(f'{x:.3f}' for x in per)})")
+    print(f"= {100 * min(per) * 1e-6 * 2 * FS_HZ:.2f} % of one core for 2 sensors x {FS_HZ:.0f} Hz")
+    print("digest " + (digests.pop() if len(digests) == 1 else f"DIFFERS between runs: {sorted(digests)}"))
+    jig = jigsim.jig_site("jig-park")
+    jd = [(jig.t_s, jig.gyro_dps, jig.mag_uT)]
+    other = calibrate(jd, jig.fs_hz, a.chunk)[1] + calibrate(jd, jig.fs_hz, a.chunk, CalibratorSettings(model="full"))[1]
+    print(f"digest of the jig data, diagonal and full model (final stages {[r[2] for r in other]}) " + digest(other))
+
+
+if __name__ == "__main__":
+    main()

@@ -156,6 +156,7 @@ class RerunSink:
         self._plane_classes = rr.AnnotationContext([
             rr.AnnotationInfo(id=E.RAW_CLASS, label="raw", color=RAW_COLOR),
             rr.AnnotationInfo(id=E.CORRECTED_CLASS, label="corrected", color=CORRECTED_COLOR)])
+        self._class_ids: dict[int, np.ndarray] = {}  # _classes' arrays by point count
         #: health entity -> its series names, in the order they first appeared (entities.py)
         self._series: dict[str, list[str]] = {E.LATENCY: list(E.LATENCY_SERIES)}
 
@@ -335,19 +336,28 @@ class RerunSink:
             return
         parts, st.live_points = st.live_points, []
         t_host = np.concatenate([p[0] for p in parts])
-        # float32 before projecting: what rerun stores, and the rows are then built without copies
-        raw_s, m, unit = (np.concatenate([p[i] for p in parts]).astype(np.float32) for i in (2, 3, 4))
+        # every raw point, then every corrected one, as float32 (what rerun stores) before projecting:
+        # each plane's row is then one contiguous copy
+        both = np.concatenate([p[2] for p in parts] + [p[3] for p in parts]).astype(np.float32)
+        unit = np.concatenate([p[4] for p in parts]).astype(np.float32)
         self._stamp(float(t_host[-1]), sid, float(parts[-1][1][-1]))
-        n = raw_s.shape[0]
-        classes = np.repeat(np.array([E.RAW_CLASS, E.CORRECTED_CLASS], np.uint16), n)
+        classes = self._classes(t_host.shape[0])
         for p in E.PLANES:
-            both = np.concatenate((geo.project(raw_s, p), geo.project(m, p)))
-            log_row(self.rec, E.plane(sid, p), POINTS2D, both, (CLASS_IDS2D, classes))
+            log_row(self.rec, E.plane(sid, p), POINTS2D, geo.project(both, p), (CLASS_IDS2D, classes))
         log_row(self.rec, f"{E.sphere(sid)}/field", POINTS3D, unit)
         q = parts[-1][5][-1:]
         log_row(self.rec, f"{E.sphere(sid)}/world", QUATERNION, geo.conjugate_xyzw(geo.wxyz_to_xyzw(q)))
         if self.clock_s is not None:
             self.points_latency.add((self.clock_s() - t_host) * 1e3)
+
+    def _classes(self, n: int) -> np.ndarray:
+        """Class ids of n raw points followed by n corrected ones (the few sizes seen are kept)."""
+        c = self._class_ids.get(n)
+        if c is None:
+            c = np.repeat(np.array([E.RAW_CLASS, E.CORRECTED_CLASS], np.uint16), n)
+            if len(self._class_ids) < 64:
+                self._class_ids[n] = c
+        return c
 
     def _outlines(self, sid: int, res) -> list[np.ndarray]:
         """The fitted ellipse's (1, fit_points, 2) outline on each plane. Cached per calibration

@@ -16,6 +16,7 @@ import hashlib
 import time
 
 import numpy as np
+from best_of import best_of, figures
 from gyromag.acquire.sim import scenarios
 from gyromag.calib import CalibratorSettings, jigsim
 from gyromag.calib import production as prod
@@ -72,18 +73,20 @@ def main() -> None:
     data = walk(a.duration)
     calibrate([tuple(x[:200] for x in d) for d in data], FS_HZ, a.chunk)  # compile or load the caches
     n = sum(len(d[0]) for d in data)
-    times, digests, stages = [], set(), None
-    for _ in range(a.repeats):
+    stages = []
+
+    def once():
         cpu, res = calibrate(data, FS_HZ, a.chunk)
-        times.append(cpu)
-        digests.add(digest(res))
-        stages = [r[2] for r in res]
+        stages[:] = [r[2] for r in res]
+        return cpu, digest(res)
+
+    times, dig = best_of(once, a.repeats)
     per = [1e6 * t / n for t in times]
     print(f"{len(data)} sensors x {a.duration:g} s x {FS_HZ:.0f} Hz = {n} samples in {a.chunk}-sample calls "
           f"(final stages {stages}: 0 coarse, 1 EKF)")
-    print(f"production_core.run: {min(per):.3f} us/sample (best of {a.repeats}; all: {', '.join(f'{x:.3f}' for x in per)})")
+    print(f"production_core.run: {figures(per, 'us/sample')}")
     print(f"= {100 * min(per) * 1e-6 * 2 * FS_HZ:.2f} % of one core for 2 sensors x {FS_HZ:.0f} Hz")
-    print("digest " + (digests.pop() if len(digests) == 1 else f"DIFFERS between runs: {sorted(digests)}"))
+    print("digest " + dig)
     jig = jigsim.jig_site("jig-park")
     jd = [(jig.t_s, jig.gyro_dps, jig.mag_uT)]
     other = calibrate(jd, jig.fs_hz, a.chunk)[1] + calibrate(jd, jig.fs_hz, a.chunk, CalibratorSettings(model="full"))[1]

@@ -16,6 +16,7 @@ import hashlib
 import time
 
 import numpy as np
+from best_of import best_of, figures
 from gyromag.acquire.sim import scenarios
 from gyromag.fusion import orientation as o
 
@@ -94,16 +95,17 @@ def main() -> None:
     sensors = inputs(a.duration)
     run_kernel([{k: v[:100] for k, v in s.items()} for s in sensors], a.chunk)  # compile or load the cache
     n = sum(len(s["dt"]) for s in sensors)
-    times, digests = [], set()
-    for _ in range(a.repeats):
+
+    def once():
         cpu, res = run_kernel(sensors, a.chunk)
-        times.append(cpu)
-        digests.add(digest(res))
+        return cpu, digest(res)
+
+    times, dig = best_of(once, a.repeats)
     per = [1e6 * t / n for t in times]
     print(f"{len(sensors)} sensors x {a.duration:g} s x {FS_HZ:.0f} Hz = {n} samples in {a.chunk}-sample calls")
-    print(f"_run_nb: {min(per):.3f} us/sample (best of {a.repeats}; all: {', '.join(f'{x:.3f}' for x in per)})")
+    print(f"_run_nb: {figures(per, 'us/sample')}")
     print(f"= {100 * min(per) * 1e-6 * 2 * FS_HZ:.2f} % of one core for 2 sensors x {FS_HZ:.0f} Hz")
-    print("digest " + (digests.pop() if len(digests) == 1 else f"DIFFERS between runs: {sorted(digests)}"))
+    print("digest " + dig)
     print("digest of the other configurations " + digest(other_configurations(sensors, a.chunk)))
 
 

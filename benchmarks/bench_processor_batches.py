@@ -16,6 +16,7 @@ import pstats
 import time
 
 import numpy as np
+from best_of import best_of, figures
 from gyromag.acquire.sim import scenarios
 from gyromag.fusion.processor import Processor
 
@@ -85,19 +86,20 @@ def main() -> None:
     a = ap.parse_args()
     bs = batches(a.duration, a.batch_ms / 1e3)
     run(bs[: int(3e3 / a.batch_ms)])  # numba: compile or load the caches
-    times, digests = [], set()
-    for _ in range(a.repeats):
+
+    def once():
         cpu, outs = run(bs)
-        times.append(cpu)
-        digests.add(digest(outs))
+        return cpu, digest(outs)
+
+    times, dig = best_of(once, a.repeats)
     per = [1e3 * t / len(bs) for t in times]
     best = min(per)
     print(f"{len(bs)} batches of {a.batch_ms:g} ms, 2 sensors x {FS_HZ:.0f} Hz, "
           f"{sum(len(v) for b in bs for v in b.values())} samples")
-    print(f"Processor.update: {best:.3f} ms/batch (best of {a.repeats}; all: {', '.join(f'{x:.3f}' for x in per)})")
+    print(f"Processor.update: {figures(per, 'ms/batch')}")
     print(f"= {100 * best * 1e-3 * 33:.1f} % of one core at 33 batches/s "
           f"({100 * min(times) / a.duration:.1f} % of the {a.duration:g} s walk's real time)")
-    print("digest " + (digests.pop() if len(digests) == 1 else f"DIFFERS between runs: {sorted(digests)}"))
+    print("digest " + dig)
     if a.profile:
         pr = cProfile.Profile()
         pr.enable()

@@ -30,12 +30,12 @@ Entity tree::
                                        gaps, gaps(id)), samples dropped by the ring buffer (overruns(id)),
                                        CRC failures (crc(k)) and reconnects (reconnects(k)) on port k
     /health/latency_ms                 Scalars [p50, p99, max] chunk read -> sink (ms; live only)
+    /events                            TextLog: connected, disconnected, converged, disturbance rejected, phases, ...
 
 A health entity's series are named by its static SeriesLines names, in the order they first
 appeared (a series found later is appended, so a series keeps its index; a row written before it
 appeared is shorter; a value missing from a row is NaN). One entity per quantity, not one per
 counter: every entity is one rerun chunk per 0.2 s row on the way to a viewer.
-    /events                            TextLog: connected, disconnected, converged, disturbance rejected, phases, ...
 """
 from __future__ import annotations
 

@@ -152,11 +152,10 @@ class RerunSink:
         self.rows_logged = 0
         self._groups: dict[tuple, _Group] = {}
         self._pending_since_s = math.nan
-        # built here, before a live session starts: its first conversion takes rerun-sdk 0.41 ~50 ms
+        # built here, before a live session starts: its first conversion takes rerun-sdk 0.41 ~90 ms
         self._plane_classes = rr.AnnotationContext([
             rr.AnnotationInfo(id=E.RAW_CLASS, label="raw", color=RAW_COLOR),
             rr.AnnotationInfo(id=E.CORRECTED_CLASS, label="corrected", color=CORRECTED_COLOR)])
-        self._class_ids: dict[int, np.ndarray] = {}  # _classes' arrays by point count
         #: health entity -> its series names, in the order they first appeared (entities.py)
         self._series: dict[str, list[str]] = {E.LATENCY: list(E.LATENCY_SERIES)}
 
@@ -341,7 +340,7 @@ class RerunSink:
         both = np.concatenate([p[2] for p in parts] + [p[3] for p in parts]).astype(np.float32)
         unit = np.concatenate([p[4] for p in parts]).astype(np.float32)
         self._stamp(float(t_host[-1]), sid, float(parts[-1][1][-1]))
-        classes = self._classes(t_host.shape[0])
+        classes = np.repeat(np.array([E.RAW_CLASS, E.CORRECTED_CLASS], np.uint16), t_host.shape[0])
         for p in E.PLANES:
             log_row(self.rec, E.plane(sid, p), POINTS2D, geo.project(both, p), (CLASS_IDS2D, classes))
         log_row(self.rec, f"{E.sphere(sid)}/field", POINTS3D, unit)
@@ -349,15 +348,6 @@ class RerunSink:
         log_row(self.rec, f"{E.sphere(sid)}/world", QUATERNION, geo.conjugate_xyzw(geo.wxyz_to_xyzw(q)))
         if self.clock_s is not None:
             self.points_latency.add((self.clock_s() - t_host) * 1e3)
-
-    def _classes(self, n: int) -> np.ndarray:
-        """Class ids of n raw points followed by n corrected ones (the few sizes seen are kept)."""
-        c = self._class_ids.get(n)
-        if c is None:
-            c = np.repeat(np.array([E.RAW_CLASS, E.CORRECTED_CLASS], np.uint16), n)
-            if len(self._class_ids) < 64:
-                self._class_ids[n] = c
-        return c
 
     def _outlines(self, sid: int, res) -> list[np.ndarray]:
         """The fitted ellipse's (1, fit_points, 2) outline on each plane. Cached per calibration

@@ -12,6 +12,7 @@ import numpy as np
 from gyromag.acquire.events import Event
 
 from . import knee, segment
+from .quat import row_norm
 
 if TYPE_CHECKING:
     from .processor import ProcessorSettings, SensorOutput
@@ -67,11 +68,6 @@ class _PairWindow:
 
 #: which of two events at one knee sample comes first (settled before delta: it also resets the delta schedule)
 _EVENT_ORDER = {"zero": 0, "first": 1, "fit": 1, "settled": 2, "delta": 3}
-
-
-def _row_norm(v: np.ndarray) -> np.ndarray:
-    """np.linalg.norm(v, axis=1): its own formula (the same numbers), without its Python layer."""
-    return np.sqrt(np.add.reduce(v * v, axis=1))
 
 
 def _since(o: SensorOutput, start_device_s: float):
@@ -153,7 +149,7 @@ class KneeSchedule:
         n = len(c)
         counting = self.next_fit is None  # gait is counted only until the first axis fit
         if counting or not self.zero_final:
-            w1, w2 = _row_norm(g1), _row_norm(g2)
+            w1, w2 = row_norm(g1), row_norm(g2)
             still = (w1 < self.ps.zero_gyro_dps) & (w2 < self.ps.zero_gyro_dps)
             moving = np.maximum(w1, w2) > 30.0
         if self.zero is None:

@@ -37,6 +37,7 @@ from gyromag.calib.settings import CalibratorSettings
 from . import clock
 from .knee_schedule import KneeOutput, KneeSchedule
 from .orientation import FLAG_MAG_DISTURBED, OrientationFilter, Settings
+from .quat import row_norm
 
 #: field samples with an axis at or beyond this are saturated (calib.settings documents it)
 _SATURATION_UT = CalibratorSettings().mag_saturation_uT
@@ -256,8 +257,7 @@ class _Sensor:
         else:
             m_used, reopen = apply_calibration(self.fixed_cal, mag, normalize=False), []
             res = self.fixed_cal
-        # np.linalg.norm's own formula (the same numbers), without its Python layer
-        m_unit = m_used / np.sqrt(np.add.reduce(m_used * m_used, axis=1, keepdims=True))
+        m_unit = m_used / row_norm(m_used, keepdims=True)
         if not self.ps.use_magnetometer:
             m_used = np.full_like(mag, np.nan)
         dt = self._dt(t)

@@ -21,6 +21,12 @@ def conj(q: np.ndarray) -> np.ndarray:
     return q * np.array([1.0, -1.0, -1.0, -1.0])
 
 
+def row_norm(v: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """np.linalg.norm(v, axis=1): its own formula (the same numbers), without its Python layer,
+    which costs more than the sum on a live batch."""
+    return np.sqrt(np.add.reduce(v * v, axis=1, keepdims=keepdims))
+
+
 def normalise(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     return q / np.linalg.norm(q, axis=-1, keepdims=True)

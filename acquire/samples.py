@@ -49,3 +49,15 @@ def by_sensor(samples: np.ndarray) -> dict[int, np.ndarray]:
     """Split a table into per-sensor tables (arrival order kept), keyed by sensor id."""
     ids = np.unique(samples["sensor_id"])
     return {int(i): samples[samples["sensor_id"] == i] for i in ids}
+
+
+DEFAULT_FS_HZ = 100.0
+"""The rate assumed when it cannot be told from the data (Hz): the sensors' factory setting."""
+
+
+def estimate_fs_hz(t_s: np.ndarray, default_hz: float = DEFAULT_FS_HZ) -> float:
+    """Sample rate from the median time step of one sensor's times ``t_s`` (s) (Hz); ``default_hz``
+    when no step is positive (one sample, a clock that stands still)."""
+    d = np.diff(np.asarray(t_s, dtype=np.float64))
+    d = d[np.isfinite(d) & (d > 0)]
+    return float(1.0 / np.median(d)) if len(d) else float(default_hz)

@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 from gyromag.acquire.errors import UserError, naming
+from gyromag.acquire.samples import estimate_fs_hz
 
 METHODS = ("ekf", "ekf-prior", "ekf-seed", "ellipsoid", "circle")
 
@@ -31,13 +32,6 @@ def _load_samples(path: str) -> np.ndarray:
     from gyromag.acquire.importers import load
 
     return load(path).samples
-
-
-def estimate_fs_hz(t_s: np.ndarray) -> float:
-    """Sample rate from the median time step (Hz); 100 Hz when it cannot be told."""
-    d = np.diff(np.asarray(t_s, dtype=np.float64))
-    d = d[np.isfinite(d) & (d > 0)]
-    return float(1.0 / np.median(d)) if len(d) else 100.0
 
 
 def calibrate_sensor(method: str, t_s, gyro_dps, mag_uT, prior=None, model: str = "diag"):

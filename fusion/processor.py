@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from gyromag.acquire.events import INFO, WARN, Event
-from gyromag.acquire.samples import by_sensor
+from gyromag.acquire.samples import by_sensor, estimate_fs_hz
 from gyromag.calib import apply_calibration
 from gyromag.calib.latency import LatencyEstimator, LatencySettings
 from gyromag.calib.production import ProductionCalibrator, may_be_saturated, saturated
@@ -50,7 +50,9 @@ class ProcessorSettings:
     orientation: Settings = field(default_factory=Settings)
     """orientation filter settings (orientation.Settings)."""
     fs_hz: float = 100.0
-    """nominal sample rate for the calibrator and the first dt (Hz); default 100."""
+    """nominal sample rate (Hz) of a sensor whose rate is neither given (Processor's fs_hz) nor
+    told by its first batch (fewer than two samples); the per-sensor schedules (calibration
+    chunks, clock refits, the knee's) count samples at this rate. Default 100."""
     max_dt_s: float = 0.5
     """a device-time step beyond this (gap, clock jump) is integrated as 1/fs_hz (s); default 0.5."""
     clock_window_s: float = 1.0
@@ -361,7 +363,8 @@ class Processor:
                  knee: bool = True, knee_start_device_s: float = -np.inf):
         """calibration: {sid: CalibrationResult} to apply, or None to calibrate online with
         ``calibrator_factory(sid, fs_hz)`` (default calib.make_calibrator("ekf")).
-        fs_hz: nominal rate (one value or {sid: Hz}); default ProcessorSettings.fs_hz.
+        fs_hz: nominal rate (one value or {sid: Hz}); a sensor without one: from the median device-time
+        step of its first batch (ProcessorSettings.fs_hz if that has fewer than 3 samples).
         threads: run the sensors of a batch in up to this many threads (their compiled loops
         release the GIL); worth it for large batches (``process``), not for 50 ms live batches.
         The output is the same for any value; call ``close`` (or ``finish``) to stop them.
@@ -383,12 +386,18 @@ class Processor:
         self._threads = max(1, int(threads))
         self._pool = None
 
-    def _fs(self, sid):
-        if isinstance(self.fs_hz, dict):
-            return float(self.fs_hz.get(sid, self.settings.fs_hz))
-        return float(self.fs_hz or self.settings.fs_hz)
+    def _fs(self, sid, first=None):
+        """Sensor ``sid``'s rate: as given, else from its first batch ``first`` (the median step of
+        its device times: live from a port whose device-info frame was not seen yet), else
+        settings.fs_hz."""
+        given = self.fs_hz.get(sid) if isinstance(self.fs_hz, dict) else self.fs_hz
+        if given:
+            return float(given)
+        if first is not None and len(first) >= 3:  # to whole Hz, as a device-info frame tells it
+            return float(max(1, round(estimate_fs_hz(first["device_time_s"], self.settings.fs_hz))))
+        return float(self.settings.fs_hz)
 
-    def _sensor(self, sid) -> _Sensor:
+    def _sensor(self, sid, first=None) -> _Sensor:
         if sid not in self.sensors:
             cal = None
             if self.calibration is not None:
@@ -398,7 +407,7 @@ class Processor:
 
                     raise UserError(f"the calibration has no entry for sensor {sid}; "
                                     f"recalibrate or process without --calibration")
-            self.sensors[sid] = _Sensor(sid, self._fs(sid), cal, self.settings, self.factory)
+            self.sensors[sid] = _Sensor(sid, self._fs(sid, first), cal, self.settings, self.factory)
         return self.sensors[sid]
 
     def _knee_ids(self):
@@ -425,7 +434,7 @@ class Processor:
         knee_done = False
         if samples is not None and len(samples):
             split = samples if isinstance(samples, dict) else by_sensor(samples)
-            groups = [(sid, self._sensor(sid), split[sid]) for sid in sorted(split)]
+            groups = [(sid, self._sensor(sid, split[sid]), split[sid]) for sid in sorted(split)]
             events = [[] for _ in groups]  # per sensor, merged in sensor order: same for any threads
             if self._threads > 1 and len(groups) > 1:
                 if self._pool is None:

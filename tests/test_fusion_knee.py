@@ -179,3 +179,20 @@ def test_compiled_knee_series_matches_the_numpy_composition(seed):
     for max_gap_s in (0.04, 0.1, 1.0):
         np.testing.assert_array_equal(knee.unpaired_compiled(sc, sd, c, max_gap_s), knee.unpaired(sc, sd, c, max_gap_s))
     np.testing.assert_array_equal(knee.unpaired_compiled(sc[:0], sd[:0], c, 0.1), np.ones(n, bool))
+
+
+def test_a_sensor_without_a_given_rate_is_scheduled_at_the_rate_of_its_first_batch():
+    """Live from a port whose device-info frame was missed (a late open): the Processor takes each
+    sensor's rate from its first batch, so a 1 kHz stream is scheduled as one whose rate is given
+    (it was scheduled at 100 Hz: knee fits and heading refits ten times too often)."""
+    sim, s = _walk(20.0, fs_hz=1000.0)
+    told = Processor(fs_hz=1000.0)
+    guessed = Processor()
+    a, b = _run(told, s, 60), _run(guessed, s, 60)  # 30 ms live batches of the two sensors
+    assert {sid: sen.fs for sid, sen in guessed.sensors.items()} == {1: 1000.0, 2: 1000.0}
+    assert np.isfinite(a[1]).any()  # the knee is there, not only NaN
+    for x, y in zip(a[:2], b[:2]):
+        np.testing.assert_array_equal(x, y)
+    for sid in (1, 2):
+        np.testing.assert_array_equal(a[2][sid], b[2][sid])
+    assert Processor()._fs(1, s[:2]) == Processor().settings.fs_hz  # too few samples to tell: the default

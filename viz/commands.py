@@ -128,8 +128,11 @@ def _replay_clocks(loaded, ids, thigh_id=None, shank_id=None):
 
 def warm_up(calibration, sensor_ids, fs_hz=None) -> None:
     """Run one throwaway second of still samples through a fresh Processor before going live, so
-    numba's first-call compilation does not land in the first live batches (a latency spike)."""
+    numba's first-call compilation does not land in the first live batches (a latency spike).
+    scipy.optimize (the knee's axis fit) is imported here too: imported at the first fit, it
+    stalled the processing thread mid-session (0.3-0.6 s)."""
     import numpy as np
+    import scipy.optimize  # noqa: F401
     from gyromag.acquire.samples import empty
 
     ids = sorted(int(s) for s in sensor_ids)

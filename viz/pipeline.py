@@ -287,14 +287,18 @@ class LivePipeline:
 
     def _loop(self) -> None:
         period, min_gap = self.settings.batch_period_s, self.settings.min_batch_interval_s
+        last_s = -math.inf
         try:
             while not self._stop.is_set():
-                t = time.monotonic()
                 self._wait_for_samples(period)  # new samples (a reader woke us) or the period is up
-                self._process(self._drain())
-                rest = min_gap - (time.monotonic() - t)
+                # the gap is kept before the drain, not after it: one port's batches come a
+                # coalesce time apart, so the thread wakes once per batch, not twice (each wake-up
+                # costs about 0.1 ms of CPU on these VMs)
+                rest = min_gap - (time.monotonic() - last_s)
                 if rest > 0:
                     time.sleep(rest)  # <= min_batch_interval_s; cheaper than a timed Event wait
+                last_s = time.monotonic()
+                self._process(self._drain())
         except BaseException as e:  # reported by stop(); the readers keep recording meanwhile
             self._error = e
         self.summary.processing_cpu_s = time.thread_time()

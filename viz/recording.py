@@ -20,6 +20,14 @@ FLUSH_STALL_S = 3.0
 for this long, or a viewer that takes this long, counts as stuck (full disk, dead viewer).
 rerun's own flush and disconnect would wait for ever."""
 VIEWER_SCHEMES = ("rerun", "rerun+http", "rerun+https")
+FILE_FLUSH_TICK_S = 1.0
+"""Files: rerun's batcher merges the rows logged with ``rr.log`` into chunks of up to this long (s)."""
+VIEWER_FLUSH_TICK_S = 0.05
+"""A viewer (--spawn, --connect): rerun's batcher sends the rows logged with ``rr.log`` (the 20 Hz
+point clouds and pose, the 5 Hz health rows) every this long (s), instead of rerun's default
+8 ms. Its thread then wakes 20 times a second, not 125: each wake-up costs about 40 us of CPU on
+these VMs, and rows sent at 20 Hz gain nothing from an 8 ms tick. It adds at most this much to
+the points' latency (within their 100 ms target); the time series do not go through the batcher."""
 
 
 @dataclass
@@ -91,11 +99,10 @@ def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = Non
     commands pass a temporary name (acquire.outputs.OutputSet) that is renamed to the target only
     when the recording is complete.
     """
-    batcher = None
-    if choice.kind == "save":
-        import datetime
+    import datetime
 
-        batcher = rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=1.0), flush_num_bytes=8 << 20)
+    tick_s = FILE_FLUSH_TICK_S if choice.kind == "save" else VIEWER_FLUSH_TICK_S
+    batcher = rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=tick_s), flush_num_bytes=8 << 20)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id, batcher_config=batcher)
     # No wall-clock timelines: every row is stamped with data times only (host_time, device_time_<id>),
     # so replaying the same input logs the same data.

@@ -17,6 +17,10 @@ batch, which is what a spawned or connected live viewer gets (lowest latency, ab
 ``--connect`` is ``gyromag live --connect URL``: the bench starts a real rerun server (rerun's own
 binary, ``rerun --port P --save FILE``, tests/rerun_server.py), sends to it, and reports what it
 received; the server's CPU is its own process, not counted.
+``--device process`` runs the synthetic device as ``gyromag simulate walk`` in its own process and
+this one as ``gyromag live --port PTY --thigh 1 --shank 2``: the path of a user with hardware
+(rates learnt from the stream, the knee not held for a calibration phase, no device thread
+sharing this process's GIL). The default, ``thread``, is ``live --simulate walk``.
 
 Soak (issue 15: 2 x 1 kHz for 1 h with 0 lost, 0 overruns, RSS flat after the first 2 minutes;
 a benchmark, not CI). The default sink is ``live --save``'s file sink; it takes about 62 minutes
@@ -35,6 +39,7 @@ from __future__ import annotations
 import argparse
 import io
 import os
+import subprocess
 import sys
 import tempfile
 import threading
@@ -74,7 +79,7 @@ class Monitor(threading.Thread):
         self.period_s = period_s
         self.rows: list[tuple[float, float, float]] = []  # (t_s, rss_MB, process_cpu_s)
         self.device_cpu_s = 0.0
-        self._stop = threading.Event()
+        self._halt = threading.Event()  # not _stop: that name is threading.Thread's own (called after a fork)
         self.t0 = time.monotonic()
         self.cpu0 = time.process_time()
         self.thread_cpu0: dict[int, float] = {}
@@ -114,7 +119,7 @@ class Monitor(threading.Thread):
     def run(self) -> None:
         self.sample_threads()
         next_row = time.monotonic() + self.period_s
-        while not self._stop.wait(1.0):  # threads every second (a reader's CPU until it stops), RSS every period
+        while not self._halt.wait(1.0):  # threads every second (a reader's CPU until it stops), RSS every period
             self._device_cpu()
             self.sample_threads()
             if time.monotonic() >= next_row:
@@ -123,7 +128,35 @@ class Monitor(threading.Thread):
 
     def stop(self) -> None:
         self._device_cpu()
-        self._stop.set()
+        self._halt.set()
+
+
+class DeviceProcess:
+    """``gyromag simulate walk`` in its own process: the pty it serves stands in for the hardware."""
+
+    def __init__(self, proc, port: str) -> None:
+        self.proc, self.port = proc, port
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def start_device_process(fs_hz: float, duration_s: float) -> DeviceProcess:
+    """Start the synthetic device process and wait for the pty path it prints."""
+    cmd = [sys.executable, "-c", "from gyromag.viz.cli import run; run()", "simulate", "walk",
+           "--rate", f"{fs_hz:g}", "--duration", f"{duration_s:g}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    port = proc.stdout.readline().strip()
+    if not port:
+        proc.kill()
+        raise SystemExit("bench_live: the synthetic device process printed no port")
+    # whatever else it prints is read away, so a full pipe never stalls the device
+    threading.Thread(target=proc.stdout.read, name="bench-device-stdout", daemon=True).start()
+    return DeviceProcess(proc, port)
 
 
 def main() -> int:
@@ -134,6 +167,10 @@ def main() -> int:
                     help="sink flush period (s); default: live --save's (1 s); 0 = every batch (the live-viewer setting)")
     ap.add_argument("--connect", action="store_true",
                     help="send to a real rerun server that the bench starts (live --connect's settings)")
+    ap.add_argument("--device", choices=("thread", "process"), default="thread",
+                    help="where the synthetic device runs: 'thread' (live --simulate walk: a thread of this "
+                         "process, its own CPU subtracted) or 'process' (gyromag simulate walk in its own process, "
+                         "and this process runs live --port PTY: the path of a user with hardware)")
     ap.add_argument("--keep", default=None, help="directory to keep live.rrd in")
     ap.add_argument("--coalesce", type=float, default=None, help="reader coalesce time (s); default PipelineSettings'")
     ap.add_argument("--batch", type=float, default=None, help="processing batch period (s); default PipelineSettings'")
@@ -142,7 +179,7 @@ def main() -> int:
     args = ap.parse_args()
 
     from gyromag.viz.commands import run_live
-    from gyromag.viz.recording import SinkChoice
+    from gyromag.viz.recording import VIEWER_FLUSH_TICK_S, SinkChoice
 
     d = args.keep or tempfile.mkdtemp(prefix="gyromag-bench-live-")
     os.makedirs(d, exist_ok=True)
@@ -183,12 +220,19 @@ def main() -> int:
         rrd = os.path.join(d, "received.rrd")
         server = RerunServer(rrd).start()
         choice = SinkChoice("connect", server.url)
+    device = None
+    ports, simulate, ids = None, "walk", {}
+    if args.device == "process":
+        device = start_device_process(args.fs, args.seconds + 15.0)
+        ports, simulate, ids = [device.port], None, {"thigh_id": 1, "shank_id": 2}  # walk's thigh and shank
     try:
-        s = run_live(None, "walk", None, choice, args.seconds, fs_hz=args.fs, out=out,
-                     on_batch=on_batch, flush_period_s=args.flush, settings=ps)
+        s = run_live(ports, simulate, None, choice, args.seconds, fs_hz=args.fs, out=out,
+                     on_batch=on_batch, flush_period_s=args.flush, settings=ps, **ids)
     finally:
         if server is not None:
             server.stop()
+        if device is not None:
+            device.stop()
     mon.stop()
     wall = time.monotonic() - started["t"]
     cpu = time.process_time() - started["cpu"]
@@ -196,7 +240,9 @@ def main() -> int:
     print(out.getvalue().rstrip())
     flush = steps[-1].sink.settings.flush_period_s
     mode = ("live --connect to a real rerun server" if args.connect else "the live-viewer setting") if flush == 0 else "live --save's setting" if args.flush is None else "set"
-    print(f"\nbench_live: 2 sensors x {args.fs:g} Hz over a pty for {args.seconds:g} s (sink flush {flush:g} s, {mode})")
+    where = "its own process (live --port PTY)" if args.device == "process" else "a thread of this process (live --simulate)"
+    print(f"\nbench_live: 2 sensors x {args.fs:g} Hz over a pty for {args.seconds:g} s (sink flush {flush:g} s, {mode}; "
+          f"synthetic device in {where})")
     print(f"  samples processed    {s.samples}  ({s.samples / max(s.duration_s, 1e-9):.0f}/s, "
           f"in {s.batches / max(s.duration_s, 1e-9):.1f} batches/s)")
     print(f"  frames lost          {s.frames_lost}   (target 0)")
@@ -205,8 +251,9 @@ def main() -> int:
     print(f"  latency p50/p99/max  {s.latency_p50_ms:.1f} / {s.latency_p99_ms:.1f} / {s.latency_max_ms:.1f} ms from the read; "
           f"with the OS-buffer wait (<= {co:.0f} ms) p99 <= {s.latency_p99_ms + co:.1f} ms   (target p99 <= 50 ms)")
     if s.points_latency_p99_ms == s.points_latency_p99_ms:
+        tick = 1e3 * VIEWER_FLUSH_TICK_S if flush == 0 else 0.0
         print(f"  points latency p99   {s.points_latency_p99_ms:.1f} ms from the read (point clouds and pose at 20 Hz; "
-              f"target <= 100 ms)")
+              f"with rerun's batcher tick (<= {tick:.0f} ms) <= {s.points_latency_p99_ms + tick:.1f} ms; target <= 100 ms)")
     print(f"  CPU, pipeline        {100 * (cpu - dev) / wall:.1f} % of one core   (target <= 15 %; "
           f"whole process {100 * cpu / wall:.1f} %, synthetic device thread {100 * dev / wall:.1f} %)")
     st = steps[-1]

@@ -43,6 +43,10 @@ from .quat import row_norm
 _SATURATION_UT = CalibratorSettings().mag_saturation_uT
 
 
+_RATE_SAMPLES = 3
+"""Samples a sensor without a given rate waits for before its rate is told from them."""
+
+
 @dataclass
 class ProcessorSettings:
     """Pipeline parameters (unit, default). The filter's own are in ``orientation``."""
@@ -364,7 +368,8 @@ class Processor:
         """calibration: {sid: CalibrationResult} to apply, or None to calibrate online with
         ``calibrator_factory(sid, fs_hz)`` (default calib.make_calibrator("ekf")).
         fs_hz: nominal rate (one value or {sid: Hz}); a sensor without one: from the median device-time
-        step of its first batch (ProcessorSettings.fs_hz if that has fewer than 3 samples).
+        step of its first samples (held over batches until there are 3; ProcessorSettings.fs_hz if
+        the stream ends before).
         threads: run the sensors of a batch in up to this many threads (their compiled loops
         release the GIL); worth it for large batches (``process``), not for 50 ms live batches.
         The output is the same for any value; call ``close`` (or ``finish``) to stop them.
@@ -382,20 +387,42 @@ class Processor:
         self._knee_enabled = knee
         self._knee_start_device_s = float(knee_start_device_s)
         self._pending = {}  # sid -> [SensorOutput] not yet given to the knee
+        self._early: dict[int, np.ndarray] = {}  # sid -> samples of a new sensor held until its rate can be told
         self._finished = False
         self._threads = max(1, int(threads))
         self._pool = None
 
-    def _fs(self, sid, first=None):
-        """Sensor ``sid``'s rate: as given, else from its first batch ``first`` (the median step of
-        its device times: live from a port whose device-info frame was not seen yet), else
-        settings.fs_hz."""
+    def _given_fs(self, sid) -> float | None:
         given = self.fs_hz.get(sid) if isinstance(self.fs_hz, dict) else self.fs_hz
+        return float(given) if given else None
+
+    def _fs(self, sid, first=None):
+        """Sensor ``sid``'s rate: as given, else from its first samples ``first`` (the median step
+        of their device times: live from a port whose device-info frame was not seen yet), else
+        settings.fs_hz."""
+        given = self._given_fs(sid)
         if given:
-            return float(given)
-        if first is not None and len(first) >= 3:  # to whole Hz, as a device-info frame tells it
+            return given
+        if first is not None and len(first) >= _RATE_SAMPLES:  # to whole Hz, as a device-info frame tells it
             return float(max(1, round(estimate_fs_hz(first["device_time_s"], self.settings.fs_hz))))
         return float(self.settings.fs_hz)
+
+    def _until_rate_known(self, split: dict) -> dict:
+        """A new sensor without a given rate waits until it has _RATE_SAMPLES samples to tell the
+        rate from: fewer (a live session's first drain can catch one or two) are held over to
+        the next batch, and processed at the default rate by ``finish`` if no more come."""
+        out = {}
+        for sid, s in split.items():
+            if sid in self.sensors or self._given_fs(sid):
+                out[sid] = s
+                continue
+            held = self._early.pop(sid, None)
+            s = s if held is None else np.concatenate((held, s))
+            if len(s) >= _RATE_SAMPLES:
+                out[sid] = s
+            else:
+                self._early[sid] = s
+        return out
 
     def _sensor(self, sid, first=None) -> _Sensor:
         if sid not in self.sensors:
@@ -434,6 +461,8 @@ class Processor:
         knee_done = False
         if samples is not None and len(samples):
             split = samples if isinstance(samples, dict) else by_sensor(samples)
+            if self._early or any(sid not in self.sensors for sid in split):
+                split = self._until_rate_known(split)
             groups = [(sid, self._sensor(sid, split[sid]), split[sid]) for sid in sorted(split)]
             events = [[] for _ in groups]  # per sensor, merged in sensor order: same for any threads
             if self._threads > 1 and len(groups) > 1:
@@ -491,6 +520,11 @@ class Processor:
     def finish(self) -> Output:
         """End of stream: flush the knee samples still waiting for the shank."""
         out = Output()
+        if self._early:  # sensors that never had _RATE_SAMPLES samples: at the default rate
+            early, self._early = self._early, {}
+            for sid in sorted(early):
+                out.sensors[sid] = self._sensor(sid).update(early[sid], out.events)
+                self._pending.setdefault(sid, []).append(out.sensors[sid])
         out.knee = self._run_knee(True, out.events)
         self.close()
         return out

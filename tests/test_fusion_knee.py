@@ -188,11 +188,22 @@ def test_a_sensor_without_a_given_rate_is_scheduled_at_the_rate_of_its_first_bat
     sim, s = _walk(20.0, fs_hz=1000.0)
     told = Processor(fs_hz=1000.0)
     guessed = Processor()
-    a, b = _run(told, s, 60), _run(guessed, s, 60)  # 30 ms live batches of the two sensors
+    first = guessed.update(s[:2])  # a first drain that caught one sample of each: too few to tell, held
+    assert first.sensors == {} and guessed.sensors == {}
+    a, b = _run(told, s, 60), _run(guessed, s[2:], 60)  # 30 ms live batches of the two sensors
     assert {sid: sen.fs for sid, sen in guessed.sensors.items()} == {1: 1000.0, 2: 1000.0}
     assert np.isfinite(a[1]).any()  # the knee is there, not only NaN
     for x, y in zip(a[:2], b[:2]):
         np.testing.assert_array_equal(x, y)
     for sid in (1, 2):
-        np.testing.assert_array_equal(a[2][sid], b[2][sid])
-    assert Processor()._fs(1, s[:2]) == Processor().settings.fs_hz  # too few samples to tell: the default
+        np.testing.assert_array_equal(a[2][sid], b[2][sid])  # the held samples too: nothing lost
+
+
+def test_a_sensor_that_never_tells_its_rate_is_processed_at_the_default_by_finish():
+    sim, s = _walk(5.0)
+    one = s[s["sensor_id"] == 1][:2]
+    p = Processor()
+    assert p.update(one).sensors == {}
+    out = p.finish()
+    assert p.sensors[1].fs == p.settings.fs_hz
+    np.testing.assert_array_equal(out.sensors[1].device_time_s, one["device_time_s"])

@@ -21,6 +21,9 @@ received; the server's CPU is its own process, not counted.
 this one as ``gyromag live --port PTY --thigh 1 --shank 2``: the path of a user with hardware
 (rates learnt from the stream, the knee not held for a calibration phase, no device thread
 sharing this process's GIL). The default, ``thread``, is ``live --simulate walk``.
+``--idle S`` (default 20) first runs the same session on a silent port for S s and prints the
+pipeline's CPU also net of that idle run (what the pipeline's threads, rerun's and the
+interpreter cost at rest).
 
 Soak (issue 15: 2 x 1 kHz for 1 h with 0 lost, 0 overruns, RSS flat after the first 2 minutes;
 a benchmark, not CI). The default sink is ``live --save``'s file sink; it takes about 62 minutes
@@ -159,6 +162,29 @@ def start_device_process(fs_hz: float, duration_s: float) -> DeviceProcess:
     return DeviceProcess(proc, port)
 
 
+def idle_cpu_pct(run_live, choice, seconds: float, flush, settings) -> float:
+    """CPU (% of one core) of the same live session on a port that sends nothing, for ``seconds``
+    after 5 s of start-up: what the pipeline's threads, rerun's and the interpreter cost at rest
+    (the reference the target is measured against)."""
+    master, slave = os.openpty()  # the master stays open and silent: the reader sees no data, no hang-up
+    marks = []
+
+    def mark() -> None:
+        for wait_s in (5.0, seconds):
+            time.sleep(wait_s)
+            marks.append((time.monotonic(), time.process_time()))
+
+    threading.Thread(target=mark, name="bench-idle-marks", daemon=True).start()
+    try:
+        run_live([os.ttyname(slave)], None, None, choice, seconds + 6.0, out=io.StringIO(), flush_period_s=flush,
+                 settings=settings, thigh_id=1, shank_id=2)
+    finally:
+        os.close(slave)
+        os.close(master)
+    (t0, c0), (t1, c1) = marks[:2]
+    return 100.0 * (c1 - c0) / (t1 - t0)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -171,6 +197,9 @@ def main() -> int:
                     help="where the synthetic device runs: 'thread' (live --simulate walk: a thread of this "
                          "process, its own CPU subtracted) or 'process' (gyromag simulate walk in its own process, "
                          "and this process runs live --port PTY: the path of a user with hardware)")
+    ap.add_argument("--idle", type=float, default=20.0,
+                    help="seconds of an idle run first (the same session on a silent port), whose CPU the "
+                         "pipeline's is also given net of; 0 = none")
     ap.add_argument("--keep", default=None, help="directory to keep live.rrd in")
     ap.add_argument("--coalesce", type=float, default=None, help="reader coalesce time (s); default PipelineSettings'")
     ap.add_argument("--batch", type=float, default=None, help="processing batch period (s); default PipelineSettings'")
@@ -179,7 +208,8 @@ def main() -> int:
     args = ap.parse_args()
 
     from gyromag.viz.commands import run_live
-    from gyromag.viz.recording import VIEWER_FLUSH_TICK_S, SinkChoice
+    from gyromag.viz import recording
+    from gyromag.viz.recording import SinkChoice
 
     d = args.keep or tempfile.mkdtemp(prefix="gyromag-bench-live-")
     os.makedirs(d, exist_ok=True)
@@ -220,6 +250,20 @@ def main() -> int:
         rrd = os.path.join(d, "received.rrd")
         server = RerunServer(rrd).start()
         choice = SinkChoice("connect", server.url)
+    idle = None
+    if args.idle > 0:
+        idle_server = None
+        idle_choice = SinkChoice("save", os.path.join(d, "idle.rrd"))
+        if args.connect:
+            from rerun_server import RerunServer
+
+            idle_server = RerunServer(os.path.join(d, "idle-received.rrd")).start()
+            idle_choice = SinkChoice("connect", idle_server.url)
+        try:
+            idle = idle_cpu_pct(run_live, idle_choice, args.idle, args.flush, ps)
+        finally:
+            if idle_server is not None:
+                idle_server.stop()
     device = None
     ports, simulate, ids = None, "walk", {}
     if args.device == "process":
@@ -251,11 +295,14 @@ def main() -> int:
     print(f"  latency p50/p99/max  {s.latency_p50_ms:.1f} / {s.latency_p99_ms:.1f} / {s.latency_max_ms:.1f} ms from the read; "
           f"with the OS-buffer wait (<= {co:.0f} ms) p99 <= {s.latency_p99_ms + co:.1f} ms   (target p99 <= 50 ms)")
     if s.points_latency_p99_ms == s.points_latency_p99_ms:
-        tick = 1e3 * VIEWER_FLUSH_TICK_S if flush == 0 else 0.0
+        tick = 1e3 * getattr(recording, "VIEWER_FLUSH_TICK_S", 0.008) if flush == 0 else 0.0  # rerun's default 8 ms before
         print(f"  points latency p99   {s.points_latency_p99_ms:.1f} ms from the read (point clouds and pose at 20 Hz; "
               f"with rerun's batcher tick (<= {tick:.0f} ms) <= {s.points_latency_p99_ms + tick:.1f} ms; target <= 100 ms)")
     print(f"  CPU, pipeline        {100 * (cpu - dev) / wall:.1f} % of one core   (target <= 15 %; "
           f"whole process {100 * cpu / wall:.1f} %, synthetic device thread {100 * dev / wall:.1f} %)")
+    if idle is not None:
+        print(f"  CPU, idle run        {idle:.1f} % of one core (the same session on a silent port, {args.idle:g} s); "
+              f"the pipeline net of it: {100 * (cpu - dev) / wall - idle:.1f} %")
     st = steps[-1]
     split = mon.thread_split()
     if split:

@@ -11,12 +11,11 @@ Run: .venv/bin/python benchmarks/bench_calib_kernel.py [--repeats 7] [--duration
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import time
 
 import numpy as np
-from best_of import best_of, figures
+from best_of import best_of, figures, timing_parser
 from gyromag.acquire.sim import scenarios
 from gyromag.calib import CalibratorSettings, jigsim
 from gyromag.calib import production as prod
@@ -65,10 +64,7 @@ def digest(res) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=40.0, help="walk length (s); default 40")
-    ap.add_argument("--repeats", type=int, default=7, help="timed runs, best taken; default 7")
-    ap.add_argument("--chunk", type=int, default=30, help="samples per call; default 30 (a live batch)")
+    ap = timing_parser(__doc__, 7, chunk=True)
     a = ap.parse_args()
     data = walk(a.duration)
     calibrate([tuple(x[:200] for x in d) for d in data], FS_HZ, a.chunk)  # compile or load the caches

@@ -9,14 +9,13 @@ Run: .venv/bin/python benchmarks/bench_processor_batches.py [--repeats 3] [--pro
 """
 from __future__ import annotations
 
-import argparse
 import cProfile
 import hashlib
 import pstats
 import time
 
 import numpy as np
-from best_of import best_of, figures
+from best_of import best_of, figures, timing_parser
 from gyromag.acquire.sim import scenarios
 from gyromag.fusion.processor import Processor
 
@@ -78,9 +77,7 @@ def digest(outs: list) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=40.0, help="walk length (s); default 40")
-    ap.add_argument("--repeats", type=int, default=3, help="timed runs, best taken; default 3")
+    ap = timing_parser(__doc__, 3)
     ap.add_argument("--batch-ms", type=float, default=30.0, help="batch length (ms); default 30 (live)")
     ap.add_argument("--profile", action="store_true", help="also print the top cProfile entries of one run")
     a = ap.parse_args()

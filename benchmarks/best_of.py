@@ -3,6 +3,19 @@ Processor benchmarks (bench_orientation_kernel.py, bench_calib_kernel.py,
 bench_processor_batches.py) share."""
 from __future__ import annotations
 
+import argparse
+
+
+def timing_parser(doc: str, repeats: int, chunk: bool = False) -> argparse.ArgumentParser:
+    """The options these benchmarks share: --duration (s of walk), --repeats (timed runs, best
+    taken; default ``repeats``) and, with ``chunk``, --chunk (samples per kernel call)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=40.0, help="walk length (s); default 40")
+    ap.add_argument("--repeats", type=int, default=repeats, help=f"timed runs, best taken; default {repeats}")
+    if chunk:
+        ap.add_argument("--chunk", type=int, default=30, help="samples per call; default 30 (a live batch)")
+    return ap
+
 
 def best_of(run_once, repeats: int) -> tuple[list[float], str]:
     """``run_once()`` -> (CPU s, digest of its outputs), called ``repeats`` times; returns the CPU

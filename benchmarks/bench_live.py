@@ -213,7 +213,6 @@ def main() -> int:
 
     d = args.keep or tempfile.mkdtemp(prefix="gyromag-bench-live-")
     os.makedirs(d, exist_ok=True)
-    rrd = os.path.join(d, "live.rrd")
     mon = Monitor(args.rss_period or (30.0 if args.seconds > 600 else 5.0))
     started = {}
 
@@ -242,28 +241,28 @@ def main() -> int:
         ps.reader_coalesce_s = args.coalesce
     if args.batch is not None:
         ps.batch_period_s = args.batch
-    server = None
-    choice = SinkChoice("save", rrd)
-    if args.connect:
+
+    def sink(file_name: str, received_name: str):
+        """(SinkChoice, server or None, .rrd path): a real rerun server that the bench starts, which
+        saves what it receives to d/received_name (--connect), or the file d/file_name."""
+        if not args.connect:
+            path = os.path.join(d, file_name)
+            return SinkChoice("save", path), None, path
         from rerun_server import RerunServer
 
-        rrd = os.path.join(d, "received.rrd")
-        server = RerunServer(rrd).start()
-        choice = SinkChoice("connect", server.url)
+        path = os.path.join(d, received_name)
+        server = RerunServer(path).start()
+        return SinkChoice("connect", server.url), server, path
+
     idle = None
     if args.idle > 0:
-        idle_server = None
-        idle_choice = SinkChoice("save", os.path.join(d, "idle.rrd"))
-        if args.connect:
-            from rerun_server import RerunServer
-
-            idle_server = RerunServer(os.path.join(d, "idle-received.rrd")).start()
-            idle_choice = SinkChoice("connect", idle_server.url)
+        idle_choice, idle_server, _ = sink("idle.rrd", "idle-received.rrd")
         try:
             idle = idle_cpu_pct(run_live, idle_choice, args.idle, args.flush, ps)
         finally:
             if idle_server is not None:
                 idle_server.stop()
+    choice, server, rrd = sink("live.rrd", "received.rrd")
     device = None
     ports, simulate, ids = None, "walk", {}
     if args.device == "process":

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from gyromag.acquire.events import INFO, WARN, Event
-from gyromag.acquire.samples import by_sensor, estimate_fs_hz
+from gyromag.acquire.samples import DEFAULT_FS_HZ, by_sensor, estimate_fs_hz
 from gyromag.calib import apply_calibration
 from gyromag.calib.latency import LatencyEstimator, LatencySettings
 from gyromag.calib.production import ProductionCalibrator, may_be_saturated, saturated
@@ -53,10 +53,10 @@ class ProcessorSettings:
 
     orientation: Settings = field(default_factory=Settings)
     """orientation filter settings (orientation.Settings)."""
-    fs_hz: float = 100.0
+    fs_hz: float = DEFAULT_FS_HZ
     """nominal sample rate (Hz) of a sensor whose rate is neither given (Processor's fs_hz) nor
-    told by its first batch (fewer than two samples); the per-sensor schedules (calibration
-    chunks, clock refits, the knee's) count samples at this rate. Default 100."""
+    told by its first _RATE_SAMPLES samples (a stream that ends before); the per-sensor schedules
+    (calibration chunks, clock refits, the knee's) count samples at this rate. Default 100."""
     max_dt_s: float = 0.5
     """a device-time step beyond this (gap, clock jump) is integrated as 1/fs_hz (s); default 0.5."""
     clock_window_s: float = 1.0

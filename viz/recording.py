@@ -25,8 +25,8 @@ FILE_FLUSH_TICK_S = 1.0
 VIEWER_FLUSH_TICK_S = 0.05
 """A viewer (--spawn, --connect): rerun's batcher sends the rows logged with ``rr.log`` (the 20 Hz
 point clouds and pose, the 5 Hz health rows) every this long (s), instead of rerun's default
-8 ms. Its thread then wakes 20 times a second, not 125: each wake-up costs about 40 us of CPU on
-these VMs, and rows sent at 20 Hz gain nothing from an 8 ms tick. It adds at most this much to
+8 ms. Its thread then wakes 20 times a second, not 125: each wake-up costs about 0.1 ms of CPU
+on these VMs (docs/viewer.md, Threads), and rows sent at 20 Hz gain nothing from an 8 ms tick. It adds at most this much to
 the points' latency (within their 100 ms target); the time series do not go through the batcher."""
 
 
@@ -101,8 +101,10 @@ def open_recording(choice: SinkChoice, blueprint, recording_id: str | None = Non
     """
     import datetime
 
-    tick_s = FILE_FLUSH_TICK_S if choice.kind == "save" else VIEWER_FLUSH_TICK_S
-    batcher = rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=tick_s), flush_num_bytes=8 << 20)
+    if choice.kind == "save":
+        batcher = rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=FILE_FLUSH_TICK_S), flush_num_bytes=8 << 20)
+    else:  # rerun's default size threshold, as before the tick was set
+        batcher = rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(seconds=VIEWER_FLUSH_TICK_S))
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id, batcher_config=batcher)
     # No wall-clock timelines: every row is stamped with data times only (host_time, device_time_<id>),
     # so replaying the same input logs the same data.

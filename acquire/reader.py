@@ -112,10 +112,13 @@ class ReaderSettings:
     max_chunk_bytes: int = 1 << 16
     """largest single read (bytes); default 65536."""
     coalesce_s: float = 0.02
-    """after a read that returned data, wait this long so the next read gets a bigger chunk (s).
-    Each decoder call has a fixed cost, so this bounds the reader to <= 50 chunks/s
-    (benchmarks/bench_live_reader.py measures it). It is also the resolution of host_time_s. The
-    OS buffers the waiting bytes (20 ms at 921600 baud = 1.8 kB, well under a tty buffer); default 0.02."""
+    """after a read that returned data, wait until the next multiple of this on the monotonic clock,
+    so the next read gets a bigger chunk (s). Each decoder call has a fixed cost, so this bounds
+    the reader to <= 50 chunks/s (benchmarks/bench_live_reader.py measures it). It is also the
+    resolution of host_time_s. Multiples of one clock, not this long after each read, so that two
+    ports' readers read at the same moments and one processing batch takes both. The OS buffers
+    the waiting bytes (at most this long: 20 ms at 921600 baud = 1.8 kB, well under a tty
+    buffer); default 0.02."""
 
 
 def next_backoff(delay_s: float, down_s: float, settings: ReaderSettings) -> float:
@@ -275,7 +278,8 @@ class ReaderThread(threading.Thread):
             self.protocol.tick(t)
             self.thread_cpu_s = time.thread_time()
             if self.coalesce_s > 0 and data and not self._stop_event.is_set():
-                time.sleep(self.coalesce_s)  # not a timed Event wait (twice the CPU); stop() waits <= coalesce_s more
+                # not a timed Event wait (twice the CPU); stop() waits <= coalesce_s more
+                time.sleep(self.coalesce_s - time.monotonic() % self.coalesce_s)
 
 
 class DecodingProtocol(Protocol):

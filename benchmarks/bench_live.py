@@ -16,7 +16,9 @@ rows are buffered and handed to rerun once a second, which keeps files small); 0
 batch, which is what a spawned or connected live viewer gets (lowest latency, about twice the CPU).
 ``--connect`` is ``gyromag live --connect URL``: the bench starts a real rerun server (rerun's own
 binary, ``rerun --port P --save FILE``, tests/rerun_server.py), sends to it, and reports what it
-received; the server's CPU is its own process, not counted.
+received; the server's CPU is its own process, not counted. It also takes the viewer's cadence
+(``PipelineSettings.for_viewer()``: 40 ms reader coalesce), as ``live --connect`` does;
+``--coalesce`` / ``--batch`` override it.
 ``--device process`` runs the synthetic device as ``gyromag simulate walk`` in its own process and
 this one as ``gyromag live --port PTY --thigh 1 --shank 2``: the path of a user with hardware
 (rates learnt from the stream, the knee not held for a calibration phase, no device thread
@@ -236,7 +238,7 @@ def main() -> int:
     vp.Step.__init__ = init
     from gyromag.viz.pipeline import PipelineSettings
 
-    ps = PipelineSettings()
+    ps = PipelineSettings.for_viewer() if args.connect else PipelineSettings()  # as live's sink chooses
     if args.coalesce is not None:
         ps.reader_coalesce_s = args.coalesce
     if args.batch is not None:
@@ -295,7 +297,7 @@ def main() -> int:
           f"with the OS-buffer wait (<= {co:.0f} ms) p99 <= {s.latency_p99_ms + co:.1f} ms   (target p99 <= 50 ms)")
     if s.points_latency_p99_ms == s.points_latency_p99_ms:
         tick = 1e3 * getattr(recording, "VIEWER_FLUSH_TICK_S", 0.008) if flush == 0 else 0.0  # rerun's default 8 ms before
-        print(f"  points latency p99   {s.points_latency_p99_ms:.1f} ms from the read (point clouds and pose at 20 Hz; "
+        print(f"  points latency p99   {s.points_latency_p99_ms:.1f} ms from the read (point clouds and pose; "
               f"with rerun's batcher tick (<= {tick:.0f} ms) <= {s.points_latency_p99_ms + tick:.1f} ms; target <= 100 ms)")
     print(f"  CPU, pipeline        {100 * (cpu - dev) / wall:.1f} % of one core   (target <= 15 %; "
           f"whole process {100 * cpu / wall:.1f} %, synthetic device thread {100 * dev / wall:.1f} %)")

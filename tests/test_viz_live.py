@@ -141,6 +141,10 @@ def test_session_log_holds_every_processed_sample_and_threads_end(live):
     alive = [t.name for t in threading.enumerate() if t.name.startswith("gyromag-")]
     assert alive == []
     assert "rerun recording: " in live["text"] and live["rrd"] in live["text"]
+    # a file keeps the default cadence (a viewer's is tests/test_viz_viewer.py's)
+    from gyromag.viz.pipeline import PipelineSettings
+
+    assert f"bytes wait up to {1e3 * PipelineSettings().reader_coalesce_s:.0f} ms in the OS buffer" in live["text"]
 
 
 def test_a_streamed_file_gets_its_footer_at_the_end(tmp_path):
@@ -233,9 +237,14 @@ def test_sensor_ids_other_than_1_and_2_on_two_ports(tmp_path):
     th = threading.Thread(target=feed, daemon=True)
     rrd = str(tmp_path / "ids.rrd")
     th.start()
-    run_live([ports[0].path, ports[1].path], None, None, SinkChoice("save", rrd), 20.0 / speed + 0.5, out=io.StringIO(),
-             thigh_id=9, shank_id=5)
+    summary = run_live([ports[0].path, ports[1].path], None, None, SinkChoice("save", rrd), 20.0 / speed + 0.5,
+                       out=io.StringIO(), thigh_id=9, shank_id=5)
     th.join()
+    # the two readers read at the same moments and one batch takes both (viz.pipeline.PipelineSettings.port_settle_s):
+    # about one batch per coalesce time, not one per port
+    from gyromag.viz.pipeline import PipelineSettings
+
+    assert summary.batches < 1.5 * summary.duration_s / PipelineSettings().reader_coalesce_s, summary.batches
     names = blueprint_view_names(rrd)
     assert any("sensor 9" in n for n in names) and any("sensor 5" in n for n in names)
     assert not any("sensor 1" in n or "sensor 2" in n for n in names)

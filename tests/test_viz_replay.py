@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import math
 import re
 import subprocess
 import sys
@@ -231,10 +232,12 @@ def test_scan_of_chunks_gives_the_whole_tables_rates_span_and_timeline():
     assert (scan.t_first_s, scan.t_last_s, scan.n_samples, scan.ids) == (whole.min(), whole.max(), 2 * n, [3, 9])
 
 
-def test_viewer_sink_chunk_budget(session_log, tmp_path, monkeypatch):
-    """What a live viewer gets (no flush period; rerun's batcher merging nothing, as measured for
-    rows 50 ms apart on the way to a viewer): the time series one chunk per batch, the point
-    clouds and poses at most 20 chunks a second per entity, the calibration rows one a second."""
+@pytest.mark.parametrize("batch_s", [0.05, 0.02])
+def test_viewer_sink_chunk_budget(session_log, tmp_path, monkeypatch, batch_s):
+    """What a live viewer gets (no flush period; rerun's batcher merging nothing): the time series
+    one chunk per batch, the point clouds and poses one chunk per batch but at least
+    points_period_s (35 ms) of host time apart (50 ms batches: every one; 20 ms: every other one),
+    the calibration rows one a second."""
     import rerun as rr
     from gyromag.viz.rerun_sink import RerunSink, SinkSettings
     from rerun.chunk import RrdReader
@@ -245,8 +248,10 @@ def test_viewer_sink_chunk_budget(session_log, tmp_path, monkeypatch):
     every_row = rr.ChunkBatcherConfig.ALWAYS_TEST_ONLY()
     monkeypatch.setattr(rr, "ChunkBatcherConfig", lambda **kw: every_row)
     rrd = tmp_path / "viewer.rrd"
-    s = run_replay(session_log, SinkChoice("save", str(rrd)), 1000.0, out=io.StringIO(), progress=False)
+    s = run_replay(session_log, SinkChoice("save", str(rrd)), 1000.0, out=io.StringIO(), progress=False,
+                   settings=PipelineSettings(replay_batch_s=batch_s))
     assert s.samples == 4000
+    period_s = SinkSettings().points_period_s
     chunks: dict[str, int] = {}
     for c in RrdReader(str(rrd)).stream():
         if not c.is_static:
@@ -254,9 +259,10 @@ def test_viewer_sink_chunk_budget(session_log, tmp_path, monkeypatch):
     data = read_rrd(str(rrd))
     seconds = 20.0
     for sid in (1, 2):
-        assert chunks[E.norm(sid)] >= 0.9 * seconds / 0.05  # every 50 ms batch, at once
+        assert chunks[E.norm(sid)] >= 0.9 * seconds / batch_s  # every batch, at once
+        sends = seconds / (batch_s * math.ceil(period_s / batch_s))  # the batches at least period_s apart
         for ent in (E.plane(sid, "xy"), E.plane(sid, "zx"), f"{E.sphere(sid)}/field", f"{E.sphere(sid)}/world"):
-            assert 10 * seconds <= chunks[ent] <= 20 * seconds + 2, ent
+            assert 0.9 * sends <= chunks[ent] <= sends + 2, ent
         for ent, comp in ((f"{E.calib(sid)}/G/x", "Scalars:scalars"), (f"{E.calib(sid)}/state", "Scalars:scalars"),
                           (f"{E.sphere(sid)}/vector", "Arrows3D:vectors")):
             rows = data[ent][comp].rows()

@@ -176,7 +176,8 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
     from .recording import open_recording
     from .rerun_sink import RerunSink
 
-    settings = settings or PipelineSettings(baudrate=baud)
+    if settings is None:
+        settings = PipelineSettings(baudrate=baud) if choice.kind == "save" else PipelineSettings.for_viewer(baudrate=baud)
     device = None
     if simulate:
         from gyromag.acquire.sim import scenarios
@@ -328,7 +329,7 @@ def _print_live_summary(s, choice, out, latency_note: str = "") -> None:
         print(f"live: latency chunk read -> sink: p50 {s.latency_p50_ms:.1f} ms, p99 {s.latency_p99_ms:.1f} ms, "
               f"max {s.latency_max_ms:.1f} ms" + (f" ({latency_note})" if latency_note else ""), file=out)
     if s.points_latency_p99_ms == s.points_latency_p99_ms:
-        print(f"live: point clouds and pose (sent at 20 Hz): p99 {s.points_latency_p99_ms:.1f} ms from the read", file=out)
+        print(f"live: point clouds and pose: p99 {s.points_latency_p99_ms:.1f} ms from the read", file=out)
     for sid, t in sorted(s.converged.items()):
         print(f"live: sensor {sid}: calibration converged" + (f" at {t:.1f} s" if t == t else ""), file=out)
     if s.record_path:

@@ -5,7 +5,8 @@ Live (``LivePipeline``)::
     reader thread per port --(raw chunk)--> session log (first, never behind)
                            \\-> FrameDecoder -> SensorRings (per port; overwrite-oldest, counted)
     processing thread: woken by a reader's new samples (at most every ``min_batch_interval_s``,
-                       at least every ``batch_period_s``): drain all rings -> Processor.update -> RerunSink
+                       at least every ``batch_period_s``; two ports: both, ``port_settle_s``):
+                       drain all rings -> Processor.update -> RerunSink
     main thread: waits for the duration / Ctrl-C, then stops readers, drains, flushes, joins.
 
 Replay (``replay``): ``acquire.source`` decodes the input a chunk at a time exactly as the live
@@ -18,6 +19,7 @@ data at any speed.
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import queue
@@ -43,6 +45,12 @@ class PipelineSettings:
     min_batch_interval_s: float = 0.015
     """Live: ... but at most once per this interval (s), so two ports do not double the batch rate.
     Default 0.015."""
+    port_settle_s: float = 0.01
+    """Live, two ports: after one port's reader pushed samples, the processing thread waits up to
+    this long (s) for the other's, if it pushed for the last batch too. Both readers read at the
+    same multiples of the coalesce time (acquire.reader.ReaderSettings.coalesce_s), so one batch
+    then takes both ports' chunks instead of one batch each (half the batches, each of which costs
+    CPU). It adds at most this to the first port's latency. Default 0.01."""
     replay_batch_s: float = 0.05
     """Replay at a set --speed: batch length in data time (s), like live. Default 0.05."""
     replay_batch_max_s: float = 2.0
@@ -58,6 +66,27 @@ class PipelineSettings:
     stamped, which bounds the latency that the live figures do not show. Default 0.03."""
     baudrate: int = 921600
     """Serial baud rate (ignored by ptys). Default 921600."""
+
+    @classmethod
+    def for_viewer(cls, **overrides) -> PipelineSettings:
+        """The live viewer's cadence (``live`` / ``demo`` with --spawn or --connect): the
+        reader coalesces ``VIEWER_READER_COALESCE_S`` and the processing thread waits up to
+        ``VIEWER_BATCH_PERIOD_S`` for it, so there are fewer batches. Every batch sends each time
+        series as one rerun chunk and the point clouds as one chunk per entity, and each chunk
+        costs CPU on the way to the viewer, so the batch rate is what the viewer's CPU follows
+        (docs/viewer.md, CPU). The file sink hands rows over once a second and keeps the defaults."""
+        return cls(**{"reader_coalesce_s": VIEWER_READER_COALESCE_S, "batch_period_s": VIEWER_BATCH_PERIOD_S,
+                      **overrides})
+
+
+VIEWER_READER_COALESCE_S = 0.04
+"""Live viewer: reader_coalesce_s (s). 40 ms keeps a byte's wait in the OS buffer plus the p99 from
+the read to the sink (7-10 ms) within the 50 ms budget for the time series, with 25 batches/s
+instead of 33 at 30 ms. Not much more: a pty hands over at most 4095 bytes per read, 102 kB/s at
+40 ms against the 62 kB/s of 2 x 1 kHz (31-byte frames); at 80 ms bench_live lost frames."""
+VIEWER_BATCH_PERIOD_S = 0.06
+"""Live viewer: batch_period_s (s), longer than the coalesce time, so the processing thread wakes
+with a reader's chunk rather than on the period just before it."""
 
 
 class Step:
@@ -121,7 +150,7 @@ class LiveSummary:
     latency_p50_ms: float = math.nan
     latency_p99_ms: float = math.nan
     latency_max_ms: float = math.nan
-    points_latency_p99_ms: float = math.nan  # live viewer: chunk read -> the points' rr.log (20 Hz)
+    points_latency_p99_ms: float = math.nan  # live viewer: chunk read -> the points' rr.log
     converged: dict = field(default_factory=dict)
     per_sensor: dict = field(default_factory=dict)
     record_path: str | None = None
@@ -168,9 +197,11 @@ class LivePipeline:
         self.decoders = [FrameDecoder() for _ in self.ports]
         self.rings = [SensorRings(self.settings.ring_capacity) for _ in self.ports]
         self.protocols = [
-            DecodingProtocol(d, r, log_writer, port_index=i, on_event=self._events.put, on_samples=self._wake_up)
+            DecodingProtocol(d, r, log_writer, port_index=i, on_event=self._events.put,
+                             on_samples=functools.partial(self._wake.put, i))
             for i, (d, r) in enumerate(zip(self.decoders, self.rings))
         ]
+        self._ports_last: set[int] = set()  # the ports whose tokens the last wait took
         self.readers = [
             ReaderThread(url, proto, ReaderSettings(baudrate=self.settings.baudrate,
                                                     coalesce_s=self.settings.reader_coalesce_s), t0_monotonic_s=self.t0)
@@ -186,19 +217,38 @@ class LivePipeline:
         self.summary = LiveSummary(record_path=getattr(log_writer, "path", None))
 
     def _wake_up(self) -> None:
-        self._wake.put(True)
+        self._wake.put(-1)  # no port's: stop() wakes the thread
 
     def _wait_for_samples(self, timeout_s: float) -> None:
-        """Until a reader pushed samples or ``timeout_s`` passed; takes every token already there."""
+        """Until a reader pushed samples or ``timeout_s`` passed; takes every token already there
+        (a reader puts its port's index after each push). With two ports, the first token is
+        followed by a wait of up to ``port_settle_s`` for the other port's, if it came last time."""
         try:
-            self._wake.get(timeout=timeout_s)
+            got = {self._wake.get(timeout=timeout_s)}
         except queue.Empty:
+            self._ports_last = set()
             return
-        while True:  # tokens put before the drain that follows: that drain takes their samples too
+        got |= self._tokens_waiting()
+        end = time.monotonic() + self.settings.port_settle_s
+        while not self._ports_last <= got and -1 not in got:
+            rest = end - time.monotonic()
+            if rest <= 0:
+                break
             try:
-                self._wake.get_nowait()
+                got.add(self._wake.get(timeout=rest))
             except queue.Empty:
-                return
+                break
+            got |= self._tokens_waiting()
+        self._ports_last = got - {-1}
+
+    def _tokens_waiting(self) -> set:
+        """Tokens put before the drain that follows (that drain takes their samples too)."""
+        got = set()
+        while True:
+            try:
+                got.add(self._wake.get_nowait())
+            except queue.Empty:
+                return got
 
     def now_s(self) -> float:
         """Host time (s since the session start), the clock of every sample's host_time_s."""

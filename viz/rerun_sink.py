@@ -7,8 +7,8 @@ sample, in one record batch per sensor per flush, and computed at the flush from
 batches; the knee likewise. Calibration parameters, fitted ellipses, the field vector and
 health at most every ``slow_period_s``. A live viewer (no flush period) gets the time series
 (|M| / |m|, knee) every batch, one chunk per entity (``columns.send_chunk``); the point clouds
-and the pose as one ``rr.log`` row per entity at most every ``points_period_s`` (20 Hz; see
-``_send_points``); the health rows as they come (5 Hz); the slow rows as columns every
+and the pose as one ``rr.log`` row per entity with the batches at least ``points_period_s`` apart
+(every batch of one port; see ``_send_points``); the health rows as they come (5 Hz); the slow rows as columns every
 ``viewer_slow_flush_s`` (1 s).
 Every rerun chunk costs CPU on the way to a viewer, so what is for the eye is sent seldom.
 Never one ``rr.log`` per sample. Which rows are logged depends
@@ -61,9 +61,13 @@ class SinkSettings:
     """Calibration parameters, fitted ellipses, field vector and health: at most one row per this (s). Default 0.2."""
     fit_points: int = 97
     """Points per fitted-ellipse outline. Default 97."""
-    points_period_s: float = 0.05
-    """Live viewer (flush_period_s 0): the point clouds, sphere points and pose are sent at most
-    once per this much host time (s; 20 Hz: for the eye), the time series every batch. Default 0.05."""
+    points_period_s: float = 0.035
+    """Live viewer (flush_period_s 0): the point clouds, sphere points and pose go out with a batch
+    whose last sample is at least this much host time (s) after the last one sent, the time series
+    with every batch. Just under the viewer's 40 ms reader coalesce time
+    (``viz.pipeline.VIEWER_READER_COALESCE_S``): they go with every batch of one port (25 Hz, no
+    added wait) and with about every other batch when two ports' readers wake the processing thread
+    in turn, so never more than ~29 Hz: they are for the eye. Default 0.035."""
     flush_period_s: float = 0.0
     """Rows are buffered and sent when they span this much host time (s). 0 = send every batch
     (live viewer: lowest latency); about 1 s for files and fast replay, where fewer, larger
@@ -292,7 +296,7 @@ class RerunSink:
     def _log_samples(self, sid: int, st: _SensorState, t_host, t_dev, M, m, unit, q) -> None:
         """The per-sample entities of one sensor's decimated samples (one point / value / pose
         each), which share one time index: columns of one record batch; live viewer: |M| / |m| as
-        one chunk now, the points and the pose with the next 20 Hz send (``_buffer_points``)."""
+        one chunk now, the points and the pose with the next points send (``_buffer_points``)."""
         raw_s = M / self.settings.raw_scale_uT
         norm = np.stack((np.linalg.norm(raw_s, axis=1), np.linalg.norm(m, axis=1)), axis=1)
         times = {E.HOST_TIME: t_host, E.device_time(sid): t_dev}
@@ -319,17 +323,18 @@ class RerunSink:
         return cols
 
     def _buffer_points(self, sid: int, st: _SensorState, t_host, t_dev, *arrays) -> None:
-        """Live viewer: the points and the pose wait for the next points_period_s bin of host time."""
+        """Live viewer: the points and the pose wait until points_period_s of host time has passed
+        since the last send (by the data's host times, so the same input sends the same rows)."""
         st.live_points.append((t_host, t_dev, *arrays))
         if t_host[-1] >= st.next_points_s:
-            st.next_points_s = (math.floor(t_host[-1] / self.settings.points_period_s) + 1) * self.settings.points_period_s
+            st.next_points_s = float(t_host[-1]) + self.settings.points_period_s
             self._send_points(sid, st)
 
     def _send_points(self, sid: int, st: _SensorState) -> None:
         """Live viewer: the buffered points as one ``rr.log`` row per entity (all their points,
         stamped with the last sample) and the latest pose. Each row becomes one rerun chunk on the
-        way to a viewer (rerun's batcher does not merge rows 50 ms apart), so this is 5 chunks per
-        sensor per send: a plane's raw and corrected points share one row (first the raw, then the
+        way to a viewer (unless rerun's batcher finds two sends in one tick), so this is 5 chunks
+        per sensor per send: a plane's raw and corrected points share one row (first the raw, then the
         corrected, told apart by their class ids); columns would make as many chunks."""
         if not st.live_points:
             return

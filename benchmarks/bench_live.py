@@ -17,7 +17,7 @@ batch, which is what a spawned or connected live viewer gets (lowest latency, ab
 ``--connect`` is ``gyromag live --connect URL``: the bench starts a real rerun server (rerun's own
 binary, ``rerun --port P --save FILE``, tests/rerun_server.py), sends to it, and reports what it
 received; the server's CPU is its own process, not counted. It also takes the viewer's cadence
-(``PipelineSettings.for_viewer()``: 40 ms reader coalesce), as ``live --connect`` does;
+(``PipelineSettings.for_sink("connect")``: 40 ms reader coalesce), as ``live --connect`` does;
 ``--coalesce`` / ``--batch`` override it.
 ``--device process`` runs the synthetic device as ``gyromag simulate walk`` in its own process and
 this one as ``gyromag live --port PTY --thigh 1 --shank 2``: the path of a user with hardware
@@ -238,7 +238,7 @@ def main() -> int:
     vp.Step.__init__ = init
     from gyromag.viz.pipeline import PipelineSettings
 
-    ps = PipelineSettings.for_viewer() if args.connect else PipelineSettings()  # as live's sink chooses
+    ps = PipelineSettings.for_sink("connect" if args.connect else "save")  # as live chooses for its sink
     if args.coalesce is not None:
         ps.reader_coalesce_s = args.coalesce
     if args.batch is not None:

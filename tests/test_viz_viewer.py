@@ -63,7 +63,7 @@ def test_live_connect_sends_every_entity_and_the_blueprint(live_received, tmp_pa
     assert any("connected" in t for t in data[E.EVENTS]["TextLog:text"].flat())
     assert sorted(blueprint_view_names(live_received["recv"])) == _expected_views(tmp_path)
     assert "rerun viewer: rerun+http://127.0.0.1:" in live_received["stdout"]
-    # a viewer session runs at the viewer's cadence (viz.pipeline.PipelineSettings.for_viewer)
+    # a viewer session runs at the viewer's cadence (viz.pipeline.PipelineSettings.for_sink)
     from gyromag.viz.pipeline import VIEWER_READER_COALESCE_S
 
     assert f"bytes wait up to {1e3 * VIEWER_READER_COALESCE_S:.0f} ms in the OS buffer" in live_received["stdout"]

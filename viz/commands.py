@@ -176,8 +176,7 @@ def run_live(ports: list[str] | None, simulate: str | None, record: str | None, 
     from .recording import open_recording
     from .rerun_sink import RerunSink
 
-    if settings is None:
-        settings = PipelineSettings(baudrate=baud) if choice.kind == "save" else PipelineSettings.for_viewer(baudrate=baud)
+    settings = settings or PipelineSettings.for_sink(choice.kind, baudrate=baud)
     device = None
     if simulate:
         from gyromag.acquire.sim import scenarios

@@ -68,15 +68,18 @@ class PipelineSettings:
     """Serial baud rate (ignored by ptys). Default 921600."""
 
     @classmethod
-    def for_viewer(cls, **overrides) -> PipelineSettings:
-        """The live viewer's cadence (``live`` / ``demo`` with --spawn or --connect): the
+    def for_sink(cls, kind: str, **overrides) -> PipelineSettings:
+        """The live cadence for a sink of ``kind`` (``viz.recording.SinkChoice.kind``). A file
+        ("save") keeps the defaults: its sink hands rows over once a second. A viewer ("spawn",
+        "connect": ``live`` / ``demo`` with --spawn or --connect) gets the viewer's cadence: the
         reader coalesces ``VIEWER_READER_COALESCE_S`` and the processing thread waits up to
         ``VIEWER_BATCH_PERIOD_S`` for it, so there are fewer batches. Every batch sends each time
         series as one rerun chunk and the point clouds as one chunk per entity, and each chunk
         costs CPU on the way to the viewer, so the batch rate is what the viewer's CPU follows
-        (docs/viewer.md, CPU). The file sink hands rows over once a second and keeps the defaults."""
-        return cls(**{"reader_coalesce_s": VIEWER_READER_COALESCE_S, "batch_period_s": VIEWER_BATCH_PERIOD_S,
-                      **overrides})
+        (docs/viewer.md, Threads)."""
+        viewer = {} if kind == "save" else {"reader_coalesce_s": VIEWER_READER_COALESCE_S,
+                                            "batch_period_s": VIEWER_BATCH_PERIOD_S}
+        return cls(**{**viewer, **overrides})
 
 
 VIEWER_READER_COALESCE_S = 0.04
@@ -136,6 +139,9 @@ class Step:
 
 
 # --- live ------------------------------------------------------------------------------------
+_STOP = -1
+"""The processing thread's wake-up token from stop(); a reader's token is its port's index."""
+
 @dataclass
 class LiveSummary:
     """What a live run did (printed by ``gyromag live``; read by the tests and bench_live)."""
@@ -201,7 +207,7 @@ class LivePipeline:
                              on_samples=functools.partial(self._wake.put, i))
             for i, (d, r) in enumerate(zip(self.decoders, self.rings))
         ]
-        self._ports_last: set[int] = set()  # the ports whose tokens the last wait took
+        self._ports_last: set[int] = set()  # the ports whose tokens the last wait took (no _STOP)
         self.readers = [
             ReaderThread(url, proto, ReaderSettings(baudrate=self.settings.baudrate,
                                                     coalesce_s=self.settings.reader_coalesce_s), t0_monotonic_s=self.t0)
@@ -217,7 +223,7 @@ class LivePipeline:
         self.summary = LiveSummary(record_path=getattr(log_writer, "path", None))
 
     def _wake_up(self) -> None:
-        self._wake.put(-1)  # no port's: stop() wakes the thread
+        self._wake.put(_STOP)
 
     def _wait_for_samples(self, timeout_s: float) -> None:
         """Until a reader pushed samples or ``timeout_s`` passed; takes every token already there
@@ -230,7 +236,7 @@ class LivePipeline:
             return
         got |= self._tokens_waiting()
         end = time.monotonic() + self.settings.port_settle_s
-        while not self._ports_last <= got and -1 not in got:
+        while not self._ports_last <= got and _STOP not in got:
             rest = end - time.monotonic()
             if rest <= 0:
                 break
@@ -239,7 +245,7 @@ class LivePipeline:
             except queue.Empty:
                 break
             got |= self._tokens_waiting()
-        self._ports_last = got - {-1}
+        self._ports_last = got - {_STOP}
 
     def _tokens_waiting(self) -> set:
         """Tokens put before the drain that follows (that drain takes their samples too)."""

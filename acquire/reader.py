@@ -25,6 +25,16 @@ from .errors import UserError
 from .events import Event, port_event
 
 
+TTY_READ_MAX_BYTES = 4095
+"""The most one read of a tty returns on Linux (its line discipline's 4096-byte read buffer, one
+slot kept free), for a pty and a USB serial adapter alike; the rest waits in the driver's buffer.
+A read that returns this many (or ``ReaderSettings.max_chunk_bytes``, if smaller) is followed by
+another after ``TTY_REFILL_S`` instead of the coalesce sleep (``ReaderSettings.coalesce_s``)."""
+TTY_REFILL_S = 0.001
+"""After a full tty read, the pause before the next (s): the kernel moves the waiting bytes into the
+tty's read buffer from a worker thread, so right after a read ``in_waiting`` is often 0."""
+
+
 class PortError(UserError):
     """A port could not be opened (missing, permission denied, not a serial port)."""
 
@@ -117,8 +127,10 @@ class ReaderSettings:
     the reader to <= 50 chunks/s (benchmarks/bench_live_reader.py measures it). It is also the
     resolution of host_time_s. Multiples of one clock, not this long after each read, so that two
     ports' readers read at the same moments and one processing batch takes both. The OS buffers
-    the waiting bytes (at most this long: 20 ms at 921600 baud = 1.8 kB, well under a tty
-    buffer); default 0.02."""
+    the waiting bytes (at most this long: 20 ms at 921600 baud = 1.8 kB). One read of a tty
+    returns at most ``TTY_READ_MAX_BYTES``; when a coalesce time holds more (50 ms at 921600 baud
+    is 4.6 kB), the reader reads again after ``TTY_REFILL_S`` instead of the coalesce sleep, so it
+    never falls behind the port; default 0.02."""
 
 
 def next_backoff(delay_s: float, down_s: float, settings: ReaderSettings) -> float:
@@ -278,8 +290,12 @@ class ReaderThread(threading.Thread):
             self.protocol.tick(t)
             self.thread_cpu_s = time.thread_time()
             if self.coalesce_s > 0 and data and not self._stop_event.is_set():
-                # not a timed Event wait (twice the CPU); stop() waits <= coalesce_s more
-                time.sleep(self.coalesce_s - time.monotonic() % self.coalesce_s)
+                # not a timed Event wait (twice the CPU); stop() waits <= coalesce_s more. A full
+                # tty read means more is waiting: read it now, or the port falls behind and overflows
+                # (after a pause for the kernel to refill the tty's buffer: at once, in_waiting is
+                # often 0 and the read would take one byte)
+                time.sleep(TTY_REFILL_S if len(data) >= min(TTY_READ_MAX_BYTES, self.max_chunk_bytes)
+                           else self.coalesce_s - time.monotonic() % self.coalesce_s)
 
 
 class DecodingProtocol(Protocol):

@@ -17,7 +17,7 @@ batch, which is what a spawned or connected live viewer gets (lowest latency, ab
 ``--connect`` is ``gyromag live --connect URL``: the bench starts a real rerun server (rerun's own
 binary, ``rerun --port P --save FILE``, tests/rerun_server.py), sends to it, and reports what it
 received; the server's CPU is its own process, not counted. It also takes the viewer's cadence
-(``PipelineSettings.for_sink("connect")``: 40 ms reader coalesce), as ``live --connect`` does;
+(``PipelineSettings.for_sink("connect")``: 50 ms reader coalesce), as ``live --connect`` does;
 ``--coalesce`` / ``--batch`` override it.
 ``--device process`` runs the synthetic device as ``gyromag simulate walk`` in its own process and
 this one as ``gyromag live --port PTY --thigh 1 --shank 2``: the path of a user with hardware
@@ -293,8 +293,9 @@ def main() -> int:
     print(f"  frames lost          {s.frames_lost}   (target 0)")
     print(f"  ring overruns        {s.ring_overruns}   (target 0)")
     co = 1e3 * ps.reader_coalesce_s
-    print(f"  latency p50/p99/max  {s.latency_p50_ms:.1f} / {s.latency_p99_ms:.1f} / {s.latency_max_ms:.1f} ms from the read; "
-          f"with the OS-buffer wait (<= {co:.0f} ms) p99 <= {s.latency_p99_ms + co:.1f} ms   (target p99 <= 50 ms)")
+    print(f"  latency p50/p99/max  {s.latency_p50_ms:.1f} / {s.latency_p99_ms:.1f} / {s.latency_max_ms:.1f} ms from the read "
+          f"(target p99 <= 50 ms); from the bytes' arrival, with their OS-buffer wait before the read "
+          f"(<= {co:.0f} ms), p99 <= {s.latency_p99_ms + co:.1f} ms")
     if s.points_latency_p99_ms == s.points_latency_p99_ms:
         tick = 1e3 * getattr(recording, "VIEWER_FLUSH_TICK_S", 0.008) if flush == 0 else 0.0  # rerun's default 8 ms before
         print(f"  points latency p99   {s.points_latency_p99_ms:.1f} ms from the read (point clouds and pose; "

@@ -18,6 +18,7 @@ from gyromag.acquire.reader import (
     DecodingProtocol,
     PortError,
     ReaderSettings,
+    TTY_READ_MAX_BYTES,
     ReaderThread,
     describe_open_error,
     open_port,
@@ -543,3 +544,35 @@ def test_reconnect_backoff_costs_little_more_than_a_short_outage():
         assert first - outage <= st.backoff_initial_s + 1e-9, outage  # back within one fast retry
     assert np.diff(times).max() == pytest.approx(st.backoff_max_s)  # then it backs off ...
     assert len(times) < st.fast_retry_for_s / st.backoff_initial_s + 120 / st.backoff_max_s + 10  # ... to a bounded rate
+
+
+def test_reader_keeps_up_when_a_coalesce_time_holds_more_than_one_tty_read(tmp_path):
+    """2 x 1 kHz on one pty is 62 kB/s: a 200 ms coalesce time holds 12.4 kB, three times what one
+    read of a tty returns (TTY_READ_MAX_BYTES). The reader reads again right after a full read,
+    so the device never has to drop a byte and every frame arrives (sleeping after each read,
+    the port fell behind by 8 kB a read and overflowed within a second)."""
+    from gyromag.acquire.sim import scenarios
+    from gyromag.acquire.sim.device import DeviceSettings, SyntheticDevice
+
+    assert TTY_READ_MAX_BYTES == 4095
+    sim = scenarios.generate("walk", seed=3, fs_hz=1000.0, duration_s=4.0)
+    rings = SensorRings(1 << 14)
+    with SyntheticDevice(sim, settings=DeviceSettings(link_dir=str(tmp_path), linger_s=2.0)) as dev:
+        r = ReaderThread(dev.port_path, DecodingProtocol(FrameDecoder(), rings), settings=ReaderSettings(coalesce_s=0.2))
+        r.start()
+        with pytest.raises(RuntimeError, match="twice"):
+            dev.start()  # the `with` started it
+        assert dev.done.wait(30)
+        _wait(lambda: r.bytes_read >= dev.counters.bytes_written - 4 * 4095, timeout_s=5,
+              what="the reader to drain the pty")
+        time.sleep(0.5)
+        r.stop()
+    got = rings.read()
+    assert dev.counters.bytes_dropped == 0
+    assert r.chunks > 1.5 * 4.0 / 0.2  # full reads were followed by more reads, not by the sleep
+    for sid in sim.sensor_ids:
+        seq = got[sid]["seq"]
+        sent = sim.samples["seq"][sim.samples["sensor_id"] == sid]
+        # all but what was written before the reader opened the port (pyserial flushes it then)
+        assert seq[-1] == sent[-1] and np.all(np.diff(seq) == 1) and len(seq) > 0.95 * len(sent)
+    assert rings.overruns == {sid: 0 for sid in sim.sensor_ids}

@@ -82,12 +82,16 @@ class PipelineSettings:
         return cls(**{**viewer, **overrides})
 
 
-VIEWER_READER_COALESCE_S = 0.04
-"""Live viewer: reader_coalesce_s (s). 40 ms keeps a byte's wait in the OS buffer plus the p99 from
-the read to the sink (7-10 ms) within the 50 ms budget for the time series, with 25 batches/s
-instead of 33 at 30 ms. Not much more: a pty hands over at most 4095 bytes per read, 102 kB/s at
-40 ms against the 62 kB/s of 2 x 1 kHz (31-byte frames); at 80 ms bench_live lost frames."""
-VIEWER_BATCH_PERIOD_S = 0.06
+VIEWER_READER_COALESCE_S = 0.05
+"""Live viewer: reader_coalesce_s (s). 50 ms makes 20 batches/s instead of 33 at 30 ms. A batch
+costs the sink about as much whatever its length (benchmarks/bench_sink_viewer.py: 1.2 ms of
+Python at 40 and at 50 ms; rerun's threads pay per chunk too), so the viewer's CPU follows the
+batch rate. The p99 from the read to the sink stays 7-10 ms, within the 50 ms target, which is
+measured from the read; before the read a byte waits up to this long in the OS buffer, so it
+reaches the viewer within about 60 ms of its arrival (p99). A coalesce time can hold more than one
+read of a tty returns (50 ms at 921600 baud is 4.6 kB): the reader then reads again right away
+(acquire.reader.TTY_READ_MAX_BYTES)."""
+VIEWER_BATCH_PERIOD_S = 0.075
 """Live viewer: batch_period_s (s), longer than the coalesce time, so the processing thread wakes
 with a reader's chunk rather than on the period just before it."""
 

@@ -64,10 +64,11 @@ class SinkSettings:
     points_period_s: float = 0.035
     """Live viewer (flush_period_s 0): the point clouds, sphere points and pose go out with a batch
     whose last sample is at least this much host time (s) after the last one sent, the time series
-    with every batch. Just under the viewer's 40 ms reader coalesce time
-    (``viz.pipeline.VIEWER_READER_COALESCE_S``): they go with every batch of one port (25 Hz, no
-    added wait) and with about every other batch when two ports' readers wake the processing thread
-    in turn, so never more than ~29 Hz: they are for the eye. Default 0.035."""
+    with every batch. Under the viewer's 50 ms reader coalesce time
+    (``viz.pipeline.VIEWER_READER_COALESCE_S``), with room for the batches' jitter: they go with
+    every batch (20 Hz, the rate they may drop to, no added wait) and with about every other batch
+    when two ports' readers wake the processing thread in turn, so never more than ~29 Hz: they
+    are for the eye. Default 0.035."""
     flush_period_s: float = 0.0
     """Rows are buffered and sent when they span this much host time (s). 0 = send every batch
     (live viewer: lowest latency); about 1 s for files and fast replay, where fewer, larger

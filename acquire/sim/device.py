@@ -108,7 +108,10 @@ class SyntheticDevice:
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> "SyntheticDevice":
-        """Open the pty (port_path exists when this returns) and start streaming."""
+        """Open the pty (port_path exists when this returns) and start streaming. Once only (a
+        second call raises RuntimeError, as threading.Thread's: it would stream everything twice)."""
+        if self._thread is not None:
+            raise RuntimeError("SyntheticDevice.start() called twice (a `with` block starts it)")
         self._open_pty()
         self._thread = threading.Thread(target=self._run, name="gyromag-sim-device", daemon=True)
         self._thread.start()

@@ -22,6 +22,7 @@ import numpy as np
 import rerun as rr
 from best_of import figures, timing_parser
 from bench_processor_batches import batches, processor
+from gyromag.viz import entities as E
 from gyromag.viz.health import LatencyStats
 from gyromag.viz.pipeline import VIEWER_READER_COALESCE_S
 from gyromag.viz.rerun_sink import RerunSink, SinkSettings
@@ -47,8 +48,8 @@ def run(outs: list, batch_s: float) -> float:
         latency.add((now - np.concatenate([so.host_time_s for so in out.sensors.values()])) * 1e3)
         if sink.health_due(now):
             lat = latency.take_period()
-            sink.log_health(now, {"/health/rate_hz": {"sensor 1": 1000.0, "sensor 2": 1000.0},
-                                  "/health/latency_ms": dict(zip(("p50", "p99", "max"), lat.tolist()))})
+            sink.log_health(now, {E.RATE: {E.rate(1): 1000.0, E.rate(2): 1000.0},
+                                  E.LATENCY: dict(zip(E.LATENCY_SERIES, lat.tolist()))})
         cpu += time.thread_time() - c0
     sink.close()
     rec.flush()

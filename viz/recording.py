@@ -24,10 +24,11 @@ FILE_FLUSH_TICK_S = 1.0
 """Files: rerun's batcher merges the rows logged with ``rr.log`` into chunks of up to this long (s)."""
 VIEWER_FLUSH_TICK_S = 0.05
 """A viewer (--spawn, --connect): rerun's batcher sends the rows logged with ``rr.log`` (the point
-clouds and pose, at most ~29 Hz, and the 5 Hz health rows) every this long (s), instead of rerun's default
-8 ms. Its thread then wakes 20 times a second, not 125: each wake-up costs about 0.1 ms of CPU
-on these VMs (docs/viewer.md, Threads), and rows for the eye gain nothing from an 8 ms tick. It adds at most this much to
-the points' latency (within their 100 ms target); the time series do not go through the batcher."""
+clouds and pose, at most ~29 Hz, and the 5 Hz health rows) every this long (s), instead of
+rerun's default 8 ms. Its thread then wakes 20 times a second, not 125: each wake-up costs about
+0.1 ms of CPU on these VMs (docs/viewer.md, Threads), and rows for the eye gain nothing from an
+8 ms tick. It adds at most this much to the points' latency (within their 100 ms target); the
+time series do not go through the batcher."""
 
 
 @dataclass

@@ -7,9 +7,9 @@ sample, in one record batch per sensor per flush, and computed at the flush from
 batches; the knee likewise. Calibration parameters, fitted ellipses, the field vector and
 health at most every ``slow_period_s``. A live viewer (no flush period) gets the time series
 (|M| / |m|, knee) every batch, one chunk per entity (``columns.send_chunk``); the point clouds
-and the pose as one ``rr.log`` row per entity with the batches at least ``points_period_s`` apart
-(every batch of one port; see ``_send_points``); the health rows as they come (5 Hz); the slow rows as columns every
-``viewer_slow_flush_s`` (1 s).
+and the pose as one ``rr.log`` row per entity with the batches at least ``points_period_s``
+apart (every batch of one port; see ``_send_points``); the health rows as they come (5 Hz); the
+slow rows as columns every ``viewer_slow_flush_s`` (1 s).
 Every rerun chunk costs CPU on the way to a viewer, so what is for the eye is sent seldom.
 Never one ``rr.log`` per sample. Which rows are logged depends
 only on the data (device and host times), so the same input batches give the same logged data

@@ -23,6 +23,7 @@ A frame of type 0x01 whose N is not 26, or of type 0x02 whose N is not 20, is co
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, fields
 from typing import Callable
 
@@ -129,7 +130,7 @@ def _fill_row(buf, p, k0, k1, k2, seq, t_us, host_s, r):  # pragma: no cover - c
 _ST_SEQ_RAW, _ST_SEQ, _ST_TIME_RAW, _ST_TIME_US, _ST_SEQ_MAX, _ST_FIRST_US = range(6)  # _ST_SEQ_RAW < 0: no sample yet
 _COUNTER_NAMES = tuple(f.name for f in fields(SensorCounters))  # ok, samples, info, unknown_type, gaps, duplicates, out_of_order, seq_conflicts
 _C_OK, _C_SAMPLES, _C_INFO, _C_UNKNOWN, _C_GAPS, _C_DUP, _C_OOO, _C_CONFLICT = range(8)
-_D_CRC_FAIL, _D_SKIPPED = 0, 1  # the port-level counters the kernel keeps (the rest are sums over sensors)
+_D_CRC_FAIL, _D_SKIPPED, _D_BYTES_IN = 0, 1, 2  # the port-level counters the state keeps (the rest are sums over sensors)
 _DEFAULT_K = np.array([DEFAULT_SCALES.acc_lsb_per_g, DEFAULT_SCALES.gyro_lsb_per_dps_x10, DEFAULT_SCALES.mag_nT_per_lsb], float)
 
 
@@ -138,9 +139,9 @@ _STATE_DTYPE = np.dtype((np.record, [
     ("st", np.int64, (256, 6)),  # per sensor id: _ST_* columns
     ("k", np.float64, (256, 3)),  # per sensor id: current scales
     ("cnt", np.int64, (256, len(_COUNTER_NAMES))),  # per sensor id: cumulative counters
-    ("port", np.int64, 2),  # cumulative crc_fail, bytes_skipped
+    ("port", np.int64, 3),  # cumulative crc_fail, bytes_skipped, bytes_in
     ("seen", np.int64, 257),  # sensor ids in the order they first sent a frame; their count last
-    ("pmeta", np.int64, 2),  # FrameDecoder's pending bytes, the chunks they came from
+    ("pmeta", np.int64, 3),  # FrameDecoder's pending bytes, the chunks they came from, feed's next output row
 ]))
 
 
@@ -236,7 +237,7 @@ def _decode_seq(buf, final, chunk_ends, chunk_times, state, out, info_at):  # pr
     State carried across calls, in the one record of ``state`` (_STATE_DTYPE; one argument to unbox
     instead of six), per sensor id (rows of 256): ``st`` (seq_raw, seq, time_raw, time_us, seq_max,
     first time_us), ``k`` (current scales), ``cnt`` (cumulative SensorCounters); ``port`` the
-    cumulative crc_fail and bytes_skipped; ``seen`` (257: the ids in the order they first sent a
+    cumulative crc_fail and bytes_skipped (and bytes_in, kept by its callers); ``seen`` (257: the ids in the order they first sent a
     CRC-valid frame, their count last). Per call: ``out`` receives the samples, ``info_at`` the
     info frame offsets. Returns (n_samples, n_info, consumed).
     """
@@ -282,29 +283,30 @@ def _decode_seq(buf, final, chunk_ends, chunk_times, state, out, info_at):  # pr
     return n_out, n_info, consumed
 
 
-@numba.njit(cache=True, nogil=True)
-def _feed_seq(data, lengths, times, final, pend, pends, ptimes, state, out, info_at, info_out):  # pragma: no cover - compiled
-    """``FrameDecoder``'s pending bytes and the new chunks through ``_decode_seq``: what a Python
-    call per 4 KiB chunk would cost in numpy calls (~2 us of ~9) done here. ``data`` holds the new
-    chunks, ``lengths``/``times`` their lengths and host times; ``pend`` (capacity) holds the
-    pending bytes, ``state``'s ``pmeta`` = (their count, the count of chunks they came from),
-    ``pends`` and ``ptimes`` those chunks' end offsets and host times. The new bytes are appended to the pending
-    ones, scanned, and what may start a frame the next chunk completes is moved to the front.
-    The info frames' bytes are copied to ``info_out``. Returns (n_samples, n_info, n_pending)."""
+#: the most bytes a call can leave pending: a frame of the longest N but its last byte
+_MAX_PENDING = N_MAX + 4
+
+
+@numba.njit(cache=True, nogil=True, inline="always")  # one loop after compilation
+def _put(dst, at, src):  # pragma: no cover - compiled
+    """``dst[at:at + len(src)] = src`` for a uint8 array or bytes ``src``: a loop, which LLVM makes
+    a block copy (~30 ns for 4 KiB), where numba's slice assignment copies element by element
+    (~0.9 us) and takes no bytes."""
+    d = dst[at:at + len(src)]  # indices from 0: no negative-index check to keep the loop from vectorising
+    for i in range(len(src)):
+        d[i] = src[i]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")  # one function after compilation
+def _scan_pending(L, nc, final, pend, pends, ptimes, state, out, info_at, info_out):  # pragma: no cover - compiled
+    """The first ``L`` bytes of ``pend`` (from ``nc`` chunks: ``pends``, ``ptimes``) through
+    ``_decode_seq``; the info frames' bytes copied to ``info_out``, and what may start a frame
+    the next chunk completes moved to the front (``state``'s ``pmeta`` updated). Returns
+    (n_samples, n_info, n_pending)."""
     pmeta = state[0].pmeta
-    npb, nc = pmeta[0], pmeta[1]
-    L = npb + data.shape[0]
-    pend[npb:L] = data
-    e = npb
-    for i in range(lengths.shape[0]):
-        if lengths[i] > 0:  # an empty chunk completes nothing
-            e += lengths[i]
-            pends[nc] = e
-            ptimes[nc] = times[i]
-            nc += 1
     n_out, n_info, consumed = _decode_seq(pend[:L], final, pends[:nc], ptimes[:nc], state, out, info_at)
     for j in range(n_info):
-        info_out[j, :] = pend[info_at[j]:info_at[j] + INFO_FRAME_BYTES]
+        _put(info_out[j], 0, pend[info_at[j]:info_at[j] + INFO_FRAME_BYTES])
     rem = L - consumed
     for i in range(rem):  # forward: the source is never behind the destination
         pend[i] = pend[consumed + i]
@@ -318,18 +320,80 @@ def _feed_seq(data, lengths, times, final, pend, pends, ptimes, state, out, info
     return n_out, n_info, rem
 
 
+@numba.njit(cache=True, nogil=True)
+def _feed_seq(data, lengths, times, final, pend, pends, ptimes, state, out, info_at, info_out):  # pragma: no cover - compiled
+    """``FrameDecoder``'s pending bytes and the new chunks through ``_decode_seq``: what a Python
+    call per 4 KiB chunk would cost in numpy calls (~2 us of ~9) done here. ``data`` holds the new
+    chunks, ``lengths``/``times`` their lengths and host times; ``pend`` (capacity) holds the
+    pending bytes, ``state``'s ``pmeta`` = (their count, the count of chunks they came from),
+    ``pends`` and ``ptimes`` those chunks' end offsets and host times. The new bytes are appended to the pending
+    ones, scanned, and what may start a frame the next chunk completes is moved to the front.
+    The info frames' bytes are copied to ``info_out``. Returns (n_samples, n_info, n_pending)."""
+    pmeta = state[0].pmeta
+    npb, nc = pmeta[0], pmeta[1]
+    L = npb + data.shape[0]
+    _put(pend, npb, data)
+    e = npb
+    for i in range(lengths.shape[0]):
+        if lengths[i] > 0:  # an empty chunk completes nothing
+            e += lengths[i]
+            pends[nc] = e
+            ptimes[nc] = times[i]
+            nc += 1
+    return _scan_pending(L, nc, final, pend, pends, ptimes, state, out, info_at, info_out)
+
+
+@numba.njit(cache=True, nogil=True)
+def _feed_one(data, host_time_s, out, pend, pends, ptimes, state, info_at, info_out):  # pragma: no cover - compiled
+    """``_feed_seq`` of one chunk (a uint8 array or bytes) received at ``host_time_s`` (s), not the
+    last: feed's usual call, with scalars for the chunk's length and time, its samples written to
+    ``out`` (a block shared by several calls) from row ``pmeta[2]`` on, and the byte count kept
+    here. Returns (first row, end row, n_info), or (-1, -1, 0) having done nothing when the chunk
+    is empty, or the pending bytes and it would overflow ``pend`` or their samples ``out``."""
+    S = state[0]
+    pmeta, port = S.pmeta, S.port
+    npb, nc, at = pmeta[0], pmeta[1], pmeta[2]
+    n = len(data)
+    L = npb + n
+    if n == 0 or L > pend.shape[0] or at + L // SAMPLE_FRAME_BYTES > out.shape[0]:
+        return -1, -1, 0
+    port[_D_BYTES_IN] += n
+    _put(pend, npb, data)
+    pends[nc] = L  # nc < _MAX_PENDING + 1 <= pends' capacity
+    ptimes[nc] = host_time_s
+    n_out, n_info, _ = _scan_pending(L, nc + 1, False, pend, pends, ptimes, state, out[at:], info_at, info_out)
+    pmeta[2] = at + n_out
+    return at, at + n_out, n_info
+
+
+def _entry_point(kernel, *args):
+    """The compiled ``kernel`` for exactly these arguments' types, compiled (or loaded from the
+    cache) now if need be: called with arguments of those types it runs as the dispatcher would,
+    without the dispatcher's type check of each argument (~0.4 us of a ~1 us call with ten
+    arguments). Arguments of other types must never be passed to it: it does not check them."""
+    sig = tuple(numba.typeof(a) for a in args)
+    kernel.compile(sig)
+    return kernel.get_overload(sig)
+
+
+#: rows of feed's output blocks: 9 chunks' samples of 4 KiB, in 128 KiB
+_OUT_BLOCK_ROWS = (128 << 10) // SAMPLE_DTYPE.itemsize
+
+
 class FrameDecoder:
     """Incremental decoder for one port. Call ``feed`` for every chunk as it arrives, ``finish``
-    once at the end of the stream (it judges a cut-off tail). Runs the compiled ``_feed_seq``,
-    which keeps the pending bytes and the counters in arrays; ``counters`` and ``sensor_counters``
-    read them when asked."""
+    once at the end of the stream (it judges a cut-off tail). Runs the compiled ``_feed_one`` or
+    ``_feed_seq``, which keep the pending bytes and the counters in arrays; ``counters`` and
+    ``sensor_counters`` read them when asked. ``feed``'s samples are consecutive rows of an output
+    block shared by the calls until it is full (a structured array's allocation, ~0.5 us, once per
+    block rather than per chunk)."""
 
     def __init__(self) -> None:
         self.info: dict[int, DeviceInfo] = {}  #: latest device info per sensor id
         self.on_info: Callable[[int, DeviceInfo], None] | None = None  #: called with each info frame
-        self._bytes_in = 0
-        self._npend = 0  # pending bytes (that may start a frame the next chunk completes; at most 68)
-        self._pend = np.zeros(0, np.uint8)  # they, at the front (capacity grown to the largest call)
+        # pending bytes (that may start a frame the next chunk completes; at most _MAX_PENDING): their
+        # count in the state's pmeta, they at the front of _pend (capacity grown to the largest call)
+        self._pend = np.zeros(0, np.uint8)
         self._pends = np.zeros(0, np.int64)  # those chunks' end offsets within _pend (grown with _pend)
         self._ptimes = np.zeros(0)  # and their host times
         self._info_at = np.zeros(0, np.int64)
@@ -341,18 +405,26 @@ class FrameDecoder:
         self._st[:, _ST_SEQ_RAW] = -1
         self._k[:] = _DEFAULT_K
         self._len1, self._time1 = np.zeros(1, np.int64), np.zeros(1)  # feed's one chunk
+        self._grow(0, 1)
+        self._out = np.empty(0, SAMPLE_DTYPE)  # feed's output block (its next row: pmeta[2])
+        self._out_refs = sys.getrefcount(self._out)  # its references when no samples of it are held
         # Decode nothing now: this loads the compiled scans (numba's cache, ~0.4 s once per process),
         # so a reader's first chunk is not held up by it while the port's bytes wait unstamped. The
-        # buffers are read-only, as feed's always are (numba compiles one version per array mutability).
+        # buffers are read-only, as _feed's always are (numba compiles one version per array mutability).
         empty = np.frombuffer(b"", np.uint8)
         self._decode(empty, np.zeros(1, np.int64), np.zeros(1), final=True)
         self._feed(empty, self._len1, self._time1, final=False)
+        # feed's two forms of _feed_one, without numba's dispatch: for bytes, and for the 1-d C-contiguous
+        # uint8 array np.frombuffer makes of any other buffer (writable or not: the read-only flag only
+        # restricts what compiled code may do, it changes no layout)
+        self._feed_array, self._feed_bytes = (_entry_point(_feed_one, chunk, 0.0, self._out, *self._bufs)
+                                              for chunk in (empty, b""))
 
     @property
     def counters(self) -> PortCounters:
         """The port's counters now (a snapshot): the sums over its sensors and the byte-level ones."""
         return PortCounters(*self._cnt.sum(axis=0).tolist(), crc_fail=int(self._port[_D_CRC_FAIL]),
-                            bytes_skipped=int(self._port[_D_SKIPPED]), bytes_in=self._bytes_in)
+                            bytes_skipped=int(self._port[_D_SKIPPED]), bytes_in=int(self._port[_D_BYTES_IN]))
 
     @property
     def sensor_counters(self) -> dict[int, SensorCounters]:
@@ -367,26 +439,37 @@ class FrameDecoder:
     @property
     def pending_bytes(self) -> int:
         """Bytes held back because they may start a frame that the next chunk completes."""
-        return self._npend
+        return int(self._pmeta[0])
 
     def feed(self, chunk: bytes, host_time_s: float = float("nan")) -> np.ndarray:
         """Called with each received chunk (any size); returns the samples it completed."""
-        n = len(chunk)
-        if not n:
-            return np.zeros(0, SAMPLE_DTYPE)
-        self._bytes_in += n
-        cap = self._npend + n
-        data = np.frombuffer(chunk, np.uint8)
-        if cap > self._pend.shape[0] or data.flags.writeable:  # the rare cases, the general path
-            self._len1[0], self._time1[0] = n, host_time_s
-            return self._feed(data, self._len1, self._time1, False)
-        self._len1[0], self._time1[0] = n, host_time_s  # the usual chunk: _feed written out (~1 us a chunk)
-        out = np.empty(cap // SAMPLE_FRAME_BYTES, SAMPLE_DTYPE)
-        n_out, n_info, self._npend = _feed_seq(data, self._len1, self._time1, False, self._pend, self._pends,
-                                               self._ptimes, self._state, out, self._info_at, self._info_out)
+        if type(chunk) is bytes:  # a serial port's reads: no array made (~0.2 us)
+            at, end, n_info = self._feed_bytes(chunk, host_time_s, self._out, *self._bufs)
+        else:
+            at, end, n_info = self._feed_array(np.frombuffer(chunk, np.uint8), host_time_s, self._out, *self._bufs)
+        if at < 0:
+            return self._feed_other(chunk, host_time_s)
         if n_info:
             self._take_info(self._info_out[:n_info].copy().view(_INFO_FRAME)[:, 0])
-        return out[:n_out]
+        return self._out[at:end]
+
+    def _feed_other(self, chunk: bytes, host_time_s: float) -> np.ndarray:
+        """``feed`` of the chunks ``_feed_one`` leaves: an empty one, one longer than the pending
+        buffer's room (through ``_feed``, which grows it), or one that finds the output block full
+        (a new block)."""
+        data = np.frombuffer(chunk, np.uint8)
+        n = data.shape[0]
+        if not n:
+            return np.zeros(0, SAMPLE_DTYPE)
+        if self._pmeta[0] + n > self._pend.shape[0]:
+            self._port[_D_BYTES_IN] += n
+            self._len1[0], self._time1[0] = n, host_time_s
+            return self._feed(data, self._len1, self._time1, False)
+        rows = max(_OUT_BLOCK_ROWS, self._pend.shape[0] // SAMPLE_FRAME_BYTES)
+        if sys.getrefcount(self._out) > self._out_refs or self._out.shape[0] < rows:
+            self._out = np.empty(rows, SAMPLE_DTYPE)  # its samples are still held (views of the block): a new one
+        self._pmeta[2] = 0  # else the block again, still in the cache (fresh memory costs ~3 us a block in page faults)
+        return self.feed(chunk, host_time_s)
 
     def feed_many(self, chunks: list[bytes], host_times_s) -> np.ndarray:
         """``feed`` of each chunk in turn (each with its host time), in one call of the compiled
@@ -400,12 +483,12 @@ class FrameDecoder:
         lengths = np.asarray(lengths, dtype=np.int64)
         if not (lengths > 0).any():
             return np.zeros(0, SAMPLE_DTYPE)
-        self._bytes_in += int(lengths.sum())
+        self._port[_D_BYTES_IN] += int(lengths.sum())
         return self._feed(np.frombuffer(data, np.uint8), lengths, np.asarray(host_times_s, dtype=np.float64), False)
 
     def finish(self) -> np.ndarray:
         """Called once at the end of the stream: frames still pending are judged as they are."""
-        if not self._npend:
+        if not self._pmeta[0]:
             return np.zeros(0, SAMPLE_DTYPE)
         return self._feed(np.frombuffer(b"", np.uint8), self._len1[:0], self._time1[:0], True)
 
@@ -414,12 +497,13 @@ class FrameDecoder:
         compiled scan; returns the samples completed."""
         if data.flags.writeable:  # a bytearray's: typed read-only like bytes (one compiled version)
             data.flags.writeable = False
-        cap = self._npend + data.shape[0]
-        if cap > self._pend.shape[0] or self._pends.shape[0] < self._npend + lengths.shape[0]:
+        npend = int(self._pmeta[0])
+        cap = npend + data.shape[0]
+        if cap > self._pend.shape[0] or self._pends.shape[0] < npend + lengths.shape[0]:
             self._grow(cap, lengths.shape[0])
         out = np.empty(cap // SAMPLE_FRAME_BYTES, SAMPLE_DTYPE)  # every field of a row is written, its padding too
-        n_out, n_info, self._npend = _feed_seq(data, lengths, times, final, self._pend, self._pends, self._ptimes,
-                                               self._state, out, self._info_at, self._info_out)
+        n_out, n_info, _ = _feed_seq(data, lengths, times, final, self._pend, self._pends, self._ptimes,
+                                     self._state, out, self._info_at, self._info_out)
         if n_info:
             self._take_info(self._info_out[:n_info].copy().view(_INFO_FRAME)[:, 0])
         return out[:n_out]
@@ -427,15 +511,16 @@ class FrameDecoder:
     def _grow(self, nbytes: int, nchunks: int) -> None:
         """Room for ``nbytes`` pending and new bytes in ``nchunks`` more chunks (kept for later calls)."""
         size = max(nbytes, 2 * self._pend.shape[0], 1 << 13)
+        npend, nc = int(self._pmeta[0]), int(self._pmeta[1])
         pend = np.zeros(size, np.uint8)
-        pend[:self._npend] = self._pend[:self._npend]
-        nc = int(self._pmeta[1])
-        csize = max(self._npend + nchunks, 2 * self._pends.shape[0], 128)  # >= 69 + 1: feed's path needs no check
+        pend[:npend] = self._pend[:npend]
+        csize = max(npend + nchunks, 2 * self._pends.shape[0], 128)  # >= _MAX_PENDING + 1: _feed_one needs no check
         pends, ptimes = np.zeros(csize, np.int64), np.zeros(csize)
         pends[:nc], ptimes[:nc] = self._pends[:nc], self._ptimes[:nc]
         self._pend, self._pends, self._ptimes = pend, pends, ptimes
         self._info_at = np.zeros(size // INFO_FRAME_BYTES + 1, np.int64)
         self._info_out = np.zeros((size // INFO_FRAME_BYTES + 1, INFO_FRAME_BYTES), np.uint8)
+        self._bufs = (self._pend, self._pends, self._ptimes, self._state, self._info_at, self._info_out)  # _feed_one's last arguments
 
     def _take_info(self, frames: np.ndarray) -> None:
         """The info frames found (parsed _INFO_FRAME rows): the latest per sensor, and on_info."""
@@ -474,7 +559,7 @@ def decode_bytes(
     if buf.flags.writeable:  # typed read-only, as feed's buffers (one compiled version)
         buf = buf.view()
         buf.flags.writeable = False
-    dec._bytes_in = int(buf.shape[0])
+    dec._port[_D_BYTES_IN] = buf.shape[0]
     if chunk_ends is None:
         chunk_ends = np.array([buf.shape[0]], dtype=np.int64)
         chunk_host_times_s = np.array([np.nan])

@@ -193,6 +193,30 @@ def test_truncated_tail_is_kept_until_finish():
     assert dec.finish().size == 0 and dec.counters.bytes_skipped == 10
 
 
+
+def test_feed_of_any_buffer_kind_across_output_blocks_keeps_every_call_s_samples():
+    """feed writes the samples of successive calls into one output block until it is full: those
+    returned earlier and still held stay as they were while later calls fill that block and new
+    ones (a block no longer held is used again), for bytes, bytearray, memoryview and uint8 array
+    chunks, and a chunk longer than the pending buffer's room."""
+    n = 6000  # ~5 output blocks
+    k = np.arange(n)
+    rng = np.random.default_rng(1)
+    data = encode_samples(1 + k % 2, k // 2, k * 500, rng.normal(0, 1, (n, 3)), rng.normal(0, 100, (n, 3)),
+                          rng.normal(0, 40, (n, 3))).tobytes() + encode_info(1, 0, 0, DeviceInfo(100))
+    cuts = list(range(0, 50_000, 997)) + [50_000, 70_000] + list(range(70_000, len(data), 1499)) + [len(data)]
+    kinds = [bytes, bytearray, memoryview, lambda b: np.frombuffer(b, np.uint8)]
+    dec, held = FrameDecoder(), []
+    for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
+        s = dec.feed(kinds[i % 4](data[a:b]), float(i))
+        held.append(s if (i // 40) % 2 else s.copy())  # runs of calls not held: their block may be used again
+    held.append(dec.finish())
+    whole, ref = decode_bytes(data, np.array(cuts[1:]), np.arange(len(cuts) - 1, dtype=float))
+    assert np.concatenate(held).tobytes() == whole.tobytes()
+    _assert_same_counters(dec, ref)
+    assert dec.counters.bytes_in == len(data) and dec.info == {1: DeviceInfo(100)}
+
+
 @settings(max_examples=50, deadline=None)
 @given(rows=st.lists(st.binary(min_size=1, max_size=70), min_size=1, max_size=20))
 def test_compiled_crc_matches_binascii(rows):

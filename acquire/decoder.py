@@ -32,6 +32,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from .crc import TABLES_FLAT, crc16_one
+from .jitcall import entry_point
 from .samples import SAMPLE_DTYPE
 from .wire import (
     DEFAULT_SCALES,
@@ -366,16 +367,6 @@ def _feed_one(data, host_time_s, out, pend, pends, ptimes, state, info_at, info_
     return at, at + n_out, n_info
 
 
-def _entry_point(kernel, *args):
-    """The compiled ``kernel`` for exactly these arguments' types, compiled (or loaded from the
-    cache) now if need be: called with arguments of those types it runs as the dispatcher would,
-    without the dispatcher's type check of each argument (~0.4 us of a ~1 us call with ten
-    arguments). Arguments of other types must never be passed to it: it does not check them."""
-    sig = tuple(numba.typeof(a) for a in args)
-    kernel.compile(sig)
-    return kernel.get_overload(sig)
-
-
 #: rows of feed's output blocks: 9 chunks' samples of 4 KiB, in 128 KiB
 _OUT_BLOCK_ROWS = (128 << 10) // SAMPLE_DTYPE.itemsize
 
@@ -417,7 +408,7 @@ class FrameDecoder:
         # feed's two forms of _feed_one, without numba's dispatch: for bytes, and for the 1-d C-contiguous
         # uint8 array np.frombuffer makes of any other buffer (writable or not: the read-only flag only
         # restricts what compiled code may do, it changes no layout)
-        self._feed_array, self._feed_bytes = (_entry_point(_feed_one, chunk, 0.0, self._out, *self._bufs)
+        self._feed_array, self._feed_bytes = (entry_point(_feed_one, chunk, 0.0, self._out, *self._bufs)
                                               for chunk in (empty, b""))
 
     @property

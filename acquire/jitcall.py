@@ -1,0 +1,27 @@
+"""Calling a compiled kernel without numba's dispatch, for kernels called once per small batch.
+
+numba's dispatcher types every argument on every call to pick the compiled version: ~40 ns an
+array, and microseconds for some calls with structured-array arguments (the calibrator's
+``production_core.update``, with four: ~5 us of a 10-sample call, measured in the loop of
+benchmarks/bench_calib.py). ``entry_point`` picks the version once; calling it skips that.
+
+It does not check its arguments: each must have exactly the type (dtype, ndim, layout) it was
+picked with, or the compiled code reads memory wrongly. Callers pass only arrays they made with
+a fixed dtype and shape (their own buffers, or ``np.ascontiguousarray(...).reshape(...)``).
+With NUMBA_DISABLE_JIT (the reference runs) the kernel is a plain function: it is returned as is.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numba
+
+
+def entry_point(kernel, *args) -> Callable:
+    """The compiled ``kernel`` for exactly these arguments' types, compiled (or loaded from
+    numba's cache) now if need be; ``kernel`` itself when it is not compiled."""
+    if not hasattr(kernel, "get_overload"):  # NUMBA_DISABLE_JIT: the Python function
+        return kernel
+    sig = tuple(numba.typeof(a) for a in args)
+    kernel.compile(sig)
+    return kernel.get_overload(sig)

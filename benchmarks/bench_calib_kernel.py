@@ -1,7 +1,8 @@
 """CPU cost of the production calibrator's compiled loop alone (``production_core.update``: the gyro
 paired with each field sample, then ``run``), as the live Processor drives it: the 40 s synthetic
 walk at 1 kHz, both sensors, raw field, fed in 30-sample batches through
-``ProductionCalibrator.update`` (only the time inside the compiled call counted).
+``ProductionCalibrator.update`` (only the time of its call of the compiled ``update``, which it
+makes without numba's dispatch, counted).
 
 Prints us of this thread's CPU per sample (best of ``--repeats``, a fresh calibrator each run),
 the stage reached, and a sha256 digest of every output (the unit field and the final state
@@ -22,15 +23,17 @@ from gyromag.calib import CalibratorSettings, jigsim
 from gyromag.calib import production as prod
 
 FS_HZ = 1000.0
-_core_run = prod.core.update
 _cpu = [0.0]
 
 
-def _timed_run(*args):
-    c0 = time.thread_time()
-    r = _core_run(*args)
-    _cpu[0] += time.thread_time() - c0
-    return r
+def _timed(kernel):
+    """``kernel`` with this thread's CPU time in it added to _cpu."""
+    def run(*args):
+        c0 = time.thread_time()
+        r = kernel(*args)
+        _cpu[0] += time.thread_time() - c0
+        return r
+    return run
 
 
 def walk(duration_s: float) -> list[tuple]:
@@ -47,14 +50,11 @@ def calibrate(data: list[tuple], fs_hz: float, chunk: int, settings=None) -> tup
     """(CPU s inside production_core.update, per sensor (unit field, final state, stage))."""
     _cpu[0] = 0.0
     res = []
-    prod.core.update = _timed_run
-    try:
-        for t, g, m in data:
-            cal = prod.ProductionCalibrator(fs_hz, settings=settings)
-            outs = [cal.update(t[a:a + chunk], g[a:a + chunk], m[a:a + chunk]) for a in range(0, len(t), chunk)]
-            res.append((np.concatenate(outs), cal._state_arg.copy(), int(cal.state.stage)))
-    finally:
-        prod.core.update = _core_run
+    for t, g, m in data:
+        cal = prod.ProductionCalibrator(fs_hz, settings=settings)
+        cal._update = _timed(cal._update)  # the compiled update, as the calibrator calls it
+        outs = [cal.update(t[a:a + chunk], g[a:a + chunk], m[a:a + chunk]) for a in range(0, len(t), chunk)]
+        res.append((np.concatenate(outs), cal._state_arg.copy(), int(cal.state.stage)))
     return _cpu[0], res
 
 

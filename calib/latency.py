@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from gyromag.acquire.jitcall import entry_point
 from gyromag.acquire.jitmath import as_record
 from numba import njit
 
@@ -289,6 +290,8 @@ class LatencyEstimator:
         # reads without the recarray's Python attribute lookup (per live batch)
         self._array = self._state.view(np.ndarray)
         self._settings_arg = settings_record(s)
+        e, e3 = np.empty(0), np.empty((0, 3))
+        self._run = entry_point(run, e, e3, e3, self._array, self._settings_arg, np.empty(0, np.int64))
 
     @property
     def state(self) -> np.record:
@@ -301,9 +304,17 @@ class LatencyEstimator:
         t = np.ascontiguousarray(t_s, dtype=np.float64).reshape(-1)
         g = np.ascontiguousarray(gyro_dps, dtype=np.float64).reshape(-1, 3)
         M = np.ascontiguousarray(mag_uT, dtype=np.float64).reshape(-1, 3)
+        if not (len(t) == len(g) == len(M)):
+            raise ValueError("t_s, gyro_dps and mag_uT must have the same length")
+        return self.update_arrays(t, g, M)
+
+    def update_arrays(self, t: np.ndarray, g: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """``update`` of arrays already as it makes them: float64, C-contiguous, (n,), (n, 3) and
+        (n, 3) (what ProductionCalibrator.update has made; the compiled loop is called without
+        numba's dispatch, so other arrays must not come here)."""
         out = np.empty(len(t), np.int64)
         if len(t):
-            run(t, g, M, self._array, self._settings_arg, out)
+            self._run(t, g, M, self._array, self._settings_arg, out)
         return out
 
     @property

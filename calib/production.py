@@ -19,6 +19,7 @@ import math
 import numba
 import numpy as np
 from gyromag.acquire.errors import UserError
+from gyromag.acquire.jitcall import entry_point
 from gyromag.acquire.jitmath import as_record
 
 from . import production_core as core
@@ -131,6 +132,12 @@ class ProductionCalibrator:
         self._gyro_hist = None
         self._lag_in_force = self.default_lag
         self.n_saturated = 0  # field samples at the sensor's full scale (not used)
+        # update's kernels without numba's dispatch (~5 us of a 10-sample call: jitcall), picked for
+        # the arrays update makes: float64 (n,) and (n, 3), int64 (n,) lags, all C-contiguous
+        e, e3, hist = np.empty(0), np.empty((0, 3)), np.empty((self.latency.settings.max_lag, 3))
+        self._update = entry_point(core.update, e, e3, e3, np.empty(0, np.int64), self.default_lag, self.default_lag,
+                                   hist, e3, self._state_arg, self._coef_arg, self._layout_arg, self._work_arg)
+        self._any_at_least = entry_point(core.any_at_least, e3, float(s.mag_saturation_uT))
         if prior is not None:
             self._start_from(prior)
 
@@ -190,14 +197,18 @@ class ProductionCalibrator:
         out = np.empty((n, 3))
         if n:
             M = self._unsaturated(M)
-            lag = self.latency.update(t, g, M) if lag_samples is None else np.asarray(lag_samples, dtype=np.int64)
+            if lag_samples is None:
+                lag = self.latency.update_arrays(t, g, M)
+            else:
+                lag = np.ascontiguousarray(lag_samples, dtype=np.int64).reshape(-1)
+                if len(lag) != n:
+                    raise ValueError("lag_samples must have one lag per sample")
             # each field sample meets the gyro sample it was measured with (a delay line); where
             # the lag in force changes, what was learnt with the old pairing is re-examined
             if self._gyro_hist is None:  # the first sample stands in before the start
                 self._gyro_hist = np.repeat(g[:1], self.latency.settings.max_lag, axis=0)
-            self._lag_in_force = core.update(t, g, M, np.ascontiguousarray(lag, dtype=np.int64), self.default_lag,
-                                             self._lag_in_force, self._gyro_hist, out, self._state_arg,
-                                             self._coef_arg, self._layout_arg, self._work_arg)
+            self._lag_in_force = self._update(t, g, M, lag, self.default_lag, self._lag_in_force, self._gyro_hist, out,
+                                              self._state_arg, self._coef_arg, self._layout_arg, self._work_arg)
         return out
 
     def _pair(self, g: np.ndarray, lag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -221,7 +232,7 @@ class ProductionCalibrator:
     def _unsaturated(self, M: np.ndarray) -> np.ndarray:
         """The field with its samples at full scale NaN (skipped like a missing sample), counted."""
         limit = self.settings.mag_saturation_uT
-        if not core.any_at_least(M, limit):
+        if not self._any_at_least(M, limit):
             return M
         clipped = saturated(M, limit)
         if clipped.any():

@@ -1,9 +1,10 @@
 """Calling a compiled kernel without numba's dispatch, for kernels called once per small batch.
 
-numba's dispatcher types every argument on every call to pick the compiled version: ~40 ns an
-array, and microseconds for some calls with structured-array arguments (the calibrator's
-``production_core.update``, with four: ~5 us of a 10-sample call, measured in the loop of
-benchmarks/bench_calib.py). ``entry_point`` picks the version once; calling it skips that.
+numba's dispatcher types every argument on every call to pick the compiled version: ~50 ns an
+array (~120 a structured one) called back to back, and far more between other work, whose
+caches it then misses: the calibrator's ``production_core.update`` (twelve arguments, four of
+them structured) cost ~1 us called back to back but ~5 us a call in 10-sample batches, ~0.5
+without it. ``entry_point`` picks the version once; calling it skips that.
 
 It does not check its arguments: each must have exactly the type (dtype, ndim, layout) it was
 picked with, or the compiled code reads memory wrongly. Callers pass only arrays they made with

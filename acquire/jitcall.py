@@ -15,14 +15,12 @@ from __future__ import annotations
 
 from typing import Callable
 
-import numba
-
 
 def entry_point(kernel, *args) -> Callable:
     """The compiled ``kernel`` for exactly these arguments' types, compiled (or loaded from
     numba's cache) now if need be; ``kernel`` itself when it is not compiled."""
     if not hasattr(kernel, "get_overload"):  # NUMBA_DISABLE_JIT: the Python function
         return kernel
-    sig = tuple(numba.typeof(a) for a in args)
+    sig = tuple(kernel.typeof_pyval(a) for a in args)  # the types the dispatcher would give them
     kernel.compile(sig)
     return kernel.get_overload(sig)

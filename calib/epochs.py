@@ -33,7 +33,7 @@ base calibration's distortion (inverse of its matrix).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 from gyromag.acquire.jitmath import qexp_to, qmat_to, qmul_to, qnormalise
@@ -249,22 +249,49 @@ def dip_reference_rad(win: np.ndarray, matrix, offset, s: EpochSettings) -> floa
     return float(np.median(use)) if len(use) else float("nan")
 
 
+def _normal_matrix(win: np.ndarray, s: EpochSettings) -> np.ndarray:
+    """(K, 6, 6) each window's normal matrix of (f, d) [eq. E1]: [[n I, SR], [SR', n I]]; a window
+    that turned less than ``min_turn_deg`` is taken as still (SR = n I). It does not depend on
+    the calibration."""
+    n = win["n"].astype(float)
+    turned = win["turn_rad"] >= math.radians(s.min_turn_deg)
+    SR = np.where(turned[:, None, None], win["SR"], n[:, None, None] * np.eye(3))
+    N6 = np.zeros((len(win), 6, 6))
+    N6[:, :3, :3] = n[:, None, None] * np.eye(3)
+    N6[:, 3:, 3:] = n[:, None, None] * np.eye(3)
+    N6[:, :3, 3:] = SR
+    N6[:, 3:, :3] = np.swapaxes(SR, 1, 2)
+    return N6
+
+
+#: The causal tracker's windows: WINDOW_DTYPE and the pseudo-inverse of each one's normal matrix,
+#: worked out once as the window closes (a third of ``evidence``'s time, and the tracker tests the
+#: same window against every calibration in question for track_windows windows).
+TRACKED_DTYPE = np.dtype(WINDOW_DTYPE.descr + [("N6_pinv", np.float64, (6, 6))])
+
+
+def tracked_windows(win: np.ndarray, s: EpochSettings) -> np.ndarray:
+    """Windows (WINDOW_DTYPE) as TRACKED_DTYPE, with their normal matrices' pseudo-inverses."""
+    out = np.zeros(len(win), TRACKED_DTYPE)
+    for name in WINDOW_DTYPE.names:
+        out[name] = win[name]
+    out["N6_pinv"] = np.linalg.pinv(_normal_matrix(win, s), rcond=1e-9)
+    return out
+
+
 def evidence(win: np.ndarray, matrix, offset, dip_ref_rad: float, s: EpochSettings) -> WindowEvidence:
-    """Each window's information on the hard iron d under the calibration (matrix, offset)."""
+    """Each window's information on the hard iron d under the calibration (matrix, offset).
+    ``win``: WINDOW_DTYPE, or TRACKED_DTYPE (its pseudo-inverses are then used, not worked out)."""
     K = len(win)
     n, SRu, Su, Suu = _field_sums(win, matrix, offset)
     # a window that turned less than min_turn_deg is taken as still (R_i = I: f + d is its mean
     # field, and only the norm and the dip tell d)
     turned = win["turn_rad"] >= math.radians(s.min_turn_deg)
-    SR = np.where(turned[:, None, None], win["SR"], n[:, None, None] * np.eye(3))
     SRu = np.where(turned[:, None], SRu, Su)
-    N6 = np.zeros((K, 6, 6))
-    N6[:, :3, :3] = n[:, None, None] * np.eye(3)
-    N6[:, 3:, 3:] = n[:, None, None] * np.eye(3)
-    N6[:, :3, 3:] = SR
-    N6[:, 3:, :3] = np.swapaxes(SR, 1, 2)
+    N6 = _normal_matrix(win, s)
     r6 = np.concatenate([SRu, Su], axis=1)
-    x = np.einsum("wij,wj->wi", np.linalg.pinv(N6, rcond=1e-9), r6)  # [eq. E1]
+    N6_pinv = win["N6_pinv"] if "N6_pinv" in win.dtype.names else np.linalg.pinv(N6, rcond=1e-9)
+    x = np.einsum("wij,wj->wi", N6_pinv, r6)  # [eq. E1]
     rss = np.maximum(Suu - np.einsum("wi,wi->w", x, r6), 0.0)
     sigma2 = np.maximum(rss / np.maximum(3 * n - 6, 1.0), s.residual_min ** 2)
     dur = np.maximum(win["t1_s"] - win["t0_s"], 1e-3)
@@ -720,7 +747,8 @@ def choose_base(win: np.ndarray, calibration, s: EpochSettings | None = None) ->
 # ---- causal: live and replay ---------------------------------------------------------------------------
 class EpochTracker:
     """The epochs of one sensor found causally, window by window (live, replay; ``find_epochs`` is
-    the offline twin). ``add(windows)`` after each batch; ``epoch`` is the one in force.
+    the offline twin). ``see_raw(windows)`` and ``add(windows)`` after each batch, each window
+    once; ``epoch`` is the one in force.
 
     While the field agrees with the epoch in force (BASE, or CALIBRATED with its change), nothing
     happens. A change is declared when the windows since some recent one, taken together, show a
@@ -739,13 +767,14 @@ class EpochTracker:
         self.s = settings or EpochSettings()
         self.matrix = None
         self.offset = None
-        self._win = np.zeros(0, WINDOW_DTYPE)  # recent windows (track_windows at most)
-        self._raw = np.zeros(0, WINDOW_DTYPE)  # windows for the raw field's consistency (raw_windows at most)
+        self._win = np.zeros(0, TRACKED_DTYPE)  # recent windows (track_windows at most)
+        self._raw = np.zeros(0, TRACKED_DTYPE)  # windows for the raw field's consistency (raw_windows at most)
         self._raw_consistent = False
         self._raw_stale = False  # _raw has changed since raw_consistent was worked out
         self.dip_ref_rad = math.nan
         self.epochs: list[Epoch] = []  # every epoch so far, the one in force last
         self._start_of_change = None  # window index (in _win) where the change in force began
+        self._ev_cache = None  # (calibration key, WindowEvidence of the windows then kept): _evidence
 
     @property
     def epoch(self) -> Epoch | None:
@@ -755,7 +784,7 @@ class EpochTracker:
         """The base calibration from device time t_s on (the epochs found before are kept, as history)."""
         self.matrix = np.asarray(matrix, dtype=np.float64)
         self.offset = np.asarray(offset, dtype=np.float64)
-        self._win = np.zeros(0, WINDOW_DTYPE)
+        self._win = np.zeros(0, TRACKED_DTYPE)
         self.dip_ref_rad = math.nan
         self.epochs.append(Epoch(t_s, math.inf, BASE))
 
@@ -769,20 +798,20 @@ class EpochTracker:
             self._raw_stale = False
         return self._raw_consistent
 
-    def _raw_check(self, win: np.ndarray) -> None:
+    def see_raw(self, win: np.ndarray) -> None:
+        """Closed windows in order, for ``raw_consistent`` (the last ``raw_windows`` are kept)."""
         s = self.s
-        self._raw = np.concatenate([self._raw, win[win["n"] >= s.min_window_samples]])[-s.raw_windows:]
+        self._raw = np.concatenate([self._raw, tracked_windows(win[win["n"] >= s.min_window_samples], s)])[-s.raw_windows:]
         self._raw_stale = True
 
     def add(self, win: np.ndarray) -> list[tuple[float, Epoch]]:
         """Closed windows in order; returns [(device time from which it holds, epoch)] for each epoch
         taking over (the time: the end of the window that decided)."""
         s = self.s
-        self._raw_check(win)
         out = []
         if self.matrix is None:
             return out
-        for w in win[win["n"] >= s.min_window_samples]:
+        for w in tracked_windows(win[win["n"] >= s.min_window_samples], s):
             self._win = np.concatenate([self._win, w[None]])[-s.track_windows:]
             if not math.isfinite(self.dip_ref_rad) and len(self._win) >= s.raw_windows_min:
                 self.dip_ref_rad = dip_reference_rad(self._win, self.matrix, self.offset, s)
@@ -793,8 +822,27 @@ class EpochTracker:
                 out.append((float(w["t1_s"]), replace(new, change_uT=new.change_uT.copy())))
         return out
 
-    def _evidence(self, change_uT: np.ndarray, a: int = 0) -> WindowEvidence:
-        return evidence(self._win[a:], self.matrix, self.offset + change_uT, self.dip_ref_rad, self.s)
+    def _evidence(self, change_uT: np.ndarray) -> WindowEvidence:
+        """``evidence`` of the windows kept under the epoch's calibration, worked out for the windows
+        new since the last call under the same one (each window's evidence is its own: the same
+        bits; the tracker asks this of ~track_windows windows each time one closes)."""
+        offset = self.offset + change_uT
+        key = (self.matrix.tobytes(), offset.tobytes(), self.dip_ref_rad)
+        t1, old = self._win["t1_s"], None
+        if self._ev_cache is not None and self._ev_cache[0] == key:
+            old = self._ev_cache[1]
+            i0 = int(np.searchsorted(old.t1_s, t1[0])) if len(t1) else len(old.t1_s)
+            m = len(old.t1_s) - i0
+            if m > len(t1) or not np.array_equal(old.t1_s[i0:], t1[:m]):
+                old = None
+        if old is None:
+            ev = evidence(self._win, self.matrix, offset, self.dip_ref_rad, self.s)
+        else:
+            new = evidence(self._win[m:], self.matrix, offset, self.dip_ref_rad, self.s)
+            ev = WindowEvidence(*(np.concatenate([getattr(old, f.name)[i0:], getattr(new, f.name)])
+                                  for f in fields(WindowEvidence)))
+        self._ev_cache = (key, ev)
+        return ev
 
     def _decide(self, t: float) -> Epoch | None:
         s, cur = self.s, self.epoch

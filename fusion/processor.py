@@ -286,17 +286,22 @@ class _Sensor:
                                   "agrees with the gyro); no correction applied", INFO, timeline, t, k - 1))
 
     def _raw_check(self, closed: np.ndarray) -> None:
-        """The raw field's consistency on the windows as they close (a latch: once found calibrated)."""
-        if self.tracker is None or self.t_raw_ok is not None or not len(closed):
+        """The raw field's consistency on the windows as they close (a latch: once found calibrated);
+        each window is seen once (EpochTracker.see_raw)."""
+        if self.tracker is None or not len(closed):
+            return
+        if self.t_raw_ok is not None:
+            self.tracker.see_raw(closed)
             return
         if self.t_first_turn is None:
             turned = closed[closed["turn_rad"] >= np.radians(self.ps.epochs.min_turn_deg)]
             if len(turned):
                 self.t_first_turn = float(turned["t1_s"][0])
-        for w in closed:
-            self.tracker._raw_check(w[None])
+        for i in range(len(closed)):
+            self.tracker.see_raw(closed[i:i + 1])
             if self.tracker.raw_consistent:
-                self.t_raw_ok = float(w["t1_s"])
+                self.t_raw_ok = float(closed["t1_s"][i])
+                self.tracker.see_raw(closed[i + 1:])
                 return
 
     def _track_epochs(self, t, closed, m_used, timeline, events):

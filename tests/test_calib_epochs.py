@@ -109,6 +109,37 @@ def test_the_causal_tracker_finds_the_magnet_calibrates_it_and_recognises_the_re
     assert tr.epochs[-1].same_as == 0  # the base again, recognised
 
 
+def test_the_trackers_cached_evidence_gives_the_same_bits_as_working_it_all_out():
+    sim, acc = _walk()
+    win = _windows(sim, acc)
+    W = np.eye(3) / E.raw_field_norm_uT(win)
+    cached, plain = E.EpochTracker(), E.EpochTracker()
+    plain._evidence = lambda ch: E.evidence(plain._win, plain.matrix, plain.offset + ch, plain.dip_ref_rad, plain.s)
+    seen = {}
+    for tr in (cached, plain):
+        tr.set_base(W, np.zeros(3), -1.0)
+        seen[tr] = [(t, e.kind, e.change_uT.tobytes()) for k in range(len(win)) for t, e in tr.add(win[k:k + 1])]
+    assert len(seen[cached]) == 3 and seen[cached] == seen[plain]
+    tw = E.tracked_windows(win, EpochSettings())
+    a, b = E.evidence(win, W, np.zeros(3), 0.4, EpochSettings()), E.evidence(tw[5:], W, np.zeros(3), 0.4, EpochSettings())
+    assert all(np.array_equal(getattr(a, f)[5:], getattr(b, f)) for f in ("J", "b", "c", "residual"))
+
+
+def test_the_processor_gives_the_tracker_each_window_once():
+    from gyromag.acquire.samples import SAMPLE_DTYPE
+    from gyromag.fusion.processor import Processor
+
+    sim, acc = _walk(60.0, None)
+    s = np.zeros(len(sim.t_s), SAMPLE_DTYPE)
+    s["sensor_id"], s["device_time_s"], s["gyro_dps"], s["mag_uT"], s["acc_g"] = 6, sim.t_s, sim.gyro_dps, sim.mag_uT, acc
+    s["host_time_s"] = np.nan
+    p = Processor(fs_hz=FS)
+    for a in range(0, len(s), 250):
+        p.update(s[a:a + 250])
+    raw = p.sensors[6].tracker._raw["t1_s"]
+    assert len(raw) >= 20 and len(np.unique(raw)) == len(raw)
+
+
 def test_an_already_calibrated_field_keeps_no_correction():
     """choose_base: a vendor-calibrated field (here exact) keeps the raw field; one with a hard iron
     of 10-30 uT takes the calibration."""

@@ -63,6 +63,11 @@ class CausalKneeSettings(knee.KneeGates):
     refine_min_pairs: int = 200
     """the axes are refined on the orientations (segment.refine_axes) from at least
     this many gait pairs since the latest heading re-open; default 200 (2 s at 100 Hz)."""
+    refine_max_pairs: int = 3000
+    """the axes are refined on at most this many of those pairs, evenly spaced, as the gyro fit
+    takes at most 3000 (segment.fit_hinge_axes): a refit's cost stays bounded on long walks (a
+    10 min replay: 0.36 s -> 0.1 s for its 24 refits) and a lab walk (under 30 s of gait at 100 Hz)
+    uses all of its pairs; default 3000."""
     reopens_kept: int = 8
     """the latest this many heading re-opens are remembered for withholding the knee while it
     settles (they come one per sensor and calibration: a few a session); default 8."""
@@ -532,6 +537,9 @@ class KneeSchedule:
         _, _, q1, q2 = self._gait_pairs(since_s=self.reopen_c)
         if len(q1) < self.ks.refine_min_pairs:
             return
+        if len(q1) > self.ks.refine_max_pairs:
+            sel = np.linspace(0, len(q1) - 1, self.ks.refine_max_pairs).astype(np.int64)
+            q1, q2 = q1[sel], q2[sel]
         sign = -1.0 if sol.flip else 1.0  # j2's sign for which Rz(delta) R2 j2 is R1 j1
         sol.j1, j2 = segment.refine_axes(q1, q2, sol.j1, sign * sol.j2, sol.delta)
         sol.j2 = sign * j2

@@ -279,50 +279,112 @@ def tracked_windows(win: np.ndarray, s: EpochSettings) -> np.ndarray:
     return out
 
 
+@njit(cache=True)
+def _information(n, turn_rad, SR, S, SM, SMM, SRa, t0_s, t1_s, N6_pinv, W, B, dip_ref_rad, min_turn_rad,
+                 residual_min, effective_rate_hz, sigma_norm, sigma_dip_rad):
+    """Per window: the information I6 (6x6) and vector r6 on (f, d) [eq. E1, E2], and sigma^2.
+    Written as one loop over the windows: as numpy it was some 40 calls on arrays of ~30
+    windows, each one's dispatch costing more than its arithmetic (0.2 ms of the 0.36 ms)."""
+    K = n.shape[0]
+    I6 = np.zeros((K, 6, 6))
+    r6 = np.zeros((K, 6))
+    sigma2 = np.zeros(K)
+    WB, SRu, Su, x, fh, up, Hd = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(6), np.zeros(3), np.zeros(3), np.zeros(3)
+    C = np.zeros((3, 3))
+    for w in range(K):
+        nw = float(n[w])
+        # field sums of u_i = W (M_i - B) from the raw sums (_field_sums)
+        for i in range(3):
+            WB[i] = W[i, 0] * B[w, 0] + W[i, 1] * B[w, 1] + W[i, 2] * B[w, 2]
+        for p in range(3):
+            acc = 0.0
+            for j in range(3):
+                for k in range(3):
+                    acc += W[j, k] * S[w, p, j, k]
+            SRu[p] = acc - (SR[w, p, 0] * WB[0] + SR[w, p, 1] * WB[1] + SR[w, p, 2] * WB[2])
+        for i in range(3):
+            Su[i] = ((SM[w, 0] - nw * B[w, 0]) * W[i, 0] + (SM[w, 1] - nw * B[w, 1]) * W[i, 1]
+                     + (SM[w, 2] - nw * B[w, 2]) * W[i, 2])
+        for j in range(3):
+            for k in range(3):
+                C[j, k] = SMM[w, j, k] - SM[w, j] * B[w, k] - B[w, j] * SM[w, k] + nw * (B[w, j] * B[w, k])
+        Suu = 0.0
+        for i in range(3):
+            for j in range(3):
+                for k in range(3):
+                    Suu += W[i, j] * C[j, k] * W[i, k]
+        # a window that turned less than min_turn_rad is taken as still (R_i = I: f + d is its
+        # mean field, and only the norm and the dip tell d)
+        turned = turn_rad[w] >= min_turn_rad
+        for i in range(3):
+            if not turned:
+                SRu[i] = Su[i]
+            r6[w, i], r6[w, 3 + i] = SRu[i], Su[i]
+        xr = 0.0
+        for i in range(6):
+            acc = 0.0
+            for j in range(6):
+                acc += N6_pinv[w, i, j] * r6[w, j]
+            x[i] = acc  # [eq. E1]
+            xr += x[i] * r6[w, i]
+        rss = max(Suu - xr, 0.0)
+        sig2 = max(rss / max(3.0 * nw - 6.0, 1.0), residual_min ** 2)
+        sigma2[w] = sig2
+        dur = max(t1_s[w] - t0_s[w], 1e-3)
+        scale = max(1.0, effective_rate_hz * dur) / nw / sig2  # correlated samples: fewer independent ones
+        for i in range(3):
+            I6[w, i, i] = nw * scale
+            I6[w, 3 + i, 3 + i] = nw * scale
+            for j in range(3):
+                srij = SR[w, i, j] if turned else (nw if i == j else 0.0)
+                I6[w, i, 3 + j] = srij * scale
+                I6[w, 3 + j, i] = srij * scale
+        for i in range(6):
+            r6[w, i] *= scale
+        # eq. E2: |f| = 1 and dip(f) = dip_ref, linearised at f0 = the window's mean field (d = 0)
+        fn = math.sqrt((SRu[0] / nw) ** 2 + (SRu[1] / nw) ** 2 + (SRu[2] / nw) ** 2)
+        gn = math.sqrt(SRa[w, 0] ** 2 + SRa[w, 1] ** 2 + SRa[w, 2] ** 2)
+        ok = fn > 0.2 and gn > 0
+        if not ok:
+            continue
+        fu = 0.0
+        for i in range(3):
+            fh[i] = SRu[i] / nw / fn
+            up[i] = SRa[w, i] / gn
+            fu += fh[i] * up[i]
+        gam = math.asin(min(max(-fu, -1.0), 1.0))
+        hf = 0.0
+        for i in range(3):
+            Hd[i] = -(up[i] - fu * fh[i]) / (fn * max(math.cos(gam), 1e-3))
+            hf += Hd[i] * (SRu[i] / nw)
+        zd = dip_ref_rad - gam + hf
+        # a window whose field is not one constant vector plus a hard iron (a magnet being attached
+        # within it, a disturbance passing) has no one norm and dip: their 1-sigma grows with its residual
+        resid = math.sqrt(sig2)
+        sn2 = max(sigma_norm, resid) ** 2
+        sd2 = max(sigma_dip_rad, resid) ** 2
+        dip = math.isfinite(dip_ref_rad)
+        for i in range(3):
+            for j in range(3):
+                I6[w, i, j] += (1.0 / sn2) * (fh[i] * fh[j])
+                if dip:
+                    I6[w, i, j] += (1.0 / sd2) * (Hd[i] * Hd[j])
+            r6[w, i] += (1.0 / sn2) * fh[i]  # z = 1 (the norm)
+            if dip:
+                r6[w, i] += (zd / sd2) * Hd[i]
+    return I6, r6, sigma2
+
+
 def evidence(win: np.ndarray, matrix, offset, dip_ref_rad: float, s: EpochSettings) -> WindowEvidence:
     """Each window's information on the hard iron d under the calibration (matrix, offset).
     ``win``: WINDOW_DTYPE, or TRACKED_DTYPE (its pseudo-inverses are then used, not worked out)."""
-    K = len(win)
-    n, SRu, Su, Suu = _field_sums(win, matrix, offset)
-    # a window that turned less than min_turn_deg is taken as still (R_i = I: f + d is its mean
-    # field, and only the norm and the dip tell d)
-    turned = win["turn_rad"] >= math.radians(s.min_turn_deg)
-    SRu = np.where(turned[:, None], SRu, Su)
-    N6 = _normal_matrix(win, s)
-    r6 = np.concatenate([SRu, Su], axis=1)
-    N6_pinv = win["N6_pinv"] if "N6_pinv" in win.dtype.names else np.linalg.pinv(N6, rcond=1e-9)
-    x = np.einsum("wij,wj->wi", N6_pinv, r6)  # [eq. E1]
-    rss = np.maximum(Suu - np.einsum("wi,wi->w", x, r6), 0.0)
-    sigma2 = np.maximum(rss / np.maximum(3 * n - 6, 1.0), s.residual_min ** 2)
-    dur = np.maximum(win["t1_s"] - win["t0_s"], 1e-3)
-    scale = np.maximum(1.0, s.effective_rate_hz * dur) / n / sigma2  # correlated samples: fewer independent ones
-    I6 = N6 * scale[:, None, None]
-    r6 = r6 * scale[:, None]
-    # eq. E2: |f| = 1 and dip(f) = dip_ref, linearised at f0 = the window's mean field (d = 0)
-    f0 = SRu / n[:, None]
-    fn = np.linalg.norm(f0, axis=1)
-    g = win["SRa"]
-    gn = np.linalg.norm(g, axis=1)
-    ok = (fn > 0.2) & (gn > 0)
-    fh = f0 / np.where(fn > 0, fn, 1.0)[:, None]
-    up = g / np.where(gn > 0, gn, 1.0)[:, None]
-    fu = np.einsum("wi,wi->w", fh, up)
-    gam = np.arcsin(np.clip(-fu, -1.0, 1.0))
-    Hd = -(up - fu[:, None] * fh) / (np.where(fn > 0, fn, 1.0) * np.maximum(np.cos(gam), 1e-3))[:, None]
-    zd = dip_ref_rad - gam + np.einsum("wi,wi->w", Hd, f0)
-    if not math.isfinite(dip_ref_rad):
-        ok_dip = np.zeros(K, bool)
-    else:
-        ok_dip = ok
-    # a window whose field is not one constant vector plus a hard iron (a magnet being attached
-    # within it, a disturbance passing) has no one norm and dip: their 1-sigma grows with its residual
-    resid = np.sqrt(sigma2)
-    sn2 = np.maximum(s.sigma_norm, resid) ** 2
-    sd2 = np.maximum(math.radians(s.sigma_dip_deg), resid) ** 2
-    I6[:, :3, :3] += (np.where(ok, 1.0, 0.0) / sn2)[:, None, None] * np.einsum("wi,wj->wij", fh, fh)
-    r6[:, :3] += (np.where(ok, 1.0, 0.0) / sn2)[:, None] * fh  # z = 1 (the norm)
-    I6[:, :3, :3] += (np.where(ok_dip, 1.0, 0.0) / sd2)[:, None, None] * np.einsum("wi,wj->wij", Hd, Hd)
-    r6[:, :3] += (np.where(ok_dip, zd, 0.0) / sd2)[:, None] * Hd
+    N6_pinv = win["N6_pinv"] if "N6_pinv" in win.dtype.names else np.linalg.pinv(_normal_matrix(win, s), rcond=1e-9)
+    W = np.ascontiguousarray(matrix, dtype=np.float64)
+    B = np.ascontiguousarray(np.broadcast_to(np.asarray(offset, float), (len(win), 3)))
+    I6, r6, sigma2 = _information(win["n"], win["turn_rad"], win["SR"], win["S"], win["SM"], win["SMM"], win["SRa"],
+                                  win["t0_s"], win["t1_s"], np.ascontiguousarray(N6_pinv), W, B, float(dip_ref_rad),
+                                  math.radians(s.min_turn_deg), s.residual_min, s.effective_rate_hz, s.sigma_norm,
+                                  math.radians(s.sigma_dip_deg))
     # eq. E3: eliminate f (Schur complement)
     Iff, Ifd, Idd = I6[:, :3, :3], I6[:, :3, 3:], I6[:, 3:, 3:]
     Iffi = np.linalg.inv(Iff)

@@ -3,6 +3,8 @@ epoch, calibrated offline and causally, and its removal a return to the old fiel
 calibrated field keeps no correction; a sensor at rest cannot calibrate a new field, so it is rejected."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from gyromag.calib import epochs as E
@@ -123,6 +125,67 @@ def test_the_trackers_cached_evidence_gives_the_same_bits_as_working_it_all_out(
     tw = E.tracked_windows(win, EpochSettings())
     a, b = E.evidence(win, W, np.zeros(3), 0.4, EpochSettings()), E.evidence(tw[5:], W, np.zeros(3), 0.4, EpochSettings())
     assert all(np.array_equal(getattr(a, f)[5:], getattr(b, f)) for f in ("J", "b", "c", "residual"))
+
+
+def _information_numpy(win, matrix, offset, dip_ref_rad, s):
+    """calib.epochs._information as numpy array expressions (its form before it was compiled)."""
+    K = len(win)
+    n, SRu, Su, Suu = E._field_sums(win, matrix, offset)
+    # a window that turned less than min_turn_deg is taken as still (R_i = I: f + d is its mean
+    # field, and only the norm and the dip tell d)
+    turned = win["turn_rad"] >= math.radians(s.min_turn_deg)
+    SRu = np.where(turned[:, None], SRu, Su)
+    N6 = E._normal_matrix(win, s)
+    r6 = np.concatenate([SRu, Su], axis=1)
+    N6_pinv = win["N6_pinv"] if "N6_pinv" in win.dtype.names else np.linalg.pinv(N6, rcond=1e-9)
+    x = np.einsum("wij,wj->wi", N6_pinv, r6)  # [eq. E1]
+    rss = np.maximum(Suu - np.einsum("wi,wi->w", x, r6), 0.0)
+    sigma2 = np.maximum(rss / np.maximum(3 * n - 6, 1.0), s.residual_min ** 2)
+    dur = np.maximum(win["t1_s"] - win["t0_s"], 1e-3)
+    scale = np.maximum(1.0, s.effective_rate_hz * dur) / n / sigma2  # correlated samples: fewer independent ones
+    I6 = N6 * scale[:, None, None]
+    r6 = r6 * scale[:, None]
+    # eq. E2: |f| = 1 and dip(f) = dip_ref, linearised at f0 = the window's mean field (d = 0)
+    f0 = SRu / n[:, None]
+    fn = np.linalg.norm(f0, axis=1)
+    g = win["SRa"]
+    gn = np.linalg.norm(g, axis=1)
+    ok = (fn > 0.2) & (gn > 0)
+    fh = f0 / np.where(fn > 0, fn, 1.0)[:, None]
+    up = g / np.where(gn > 0, gn, 1.0)[:, None]
+    fu = np.einsum("wi,wi->w", fh, up)
+    gam = np.arcsin(np.clip(-fu, -1.0, 1.0))
+    Hd = -(up - fu[:, None] * fh) / (np.where(fn > 0, fn, 1.0) * np.maximum(np.cos(gam), 1e-3))[:, None]
+    zd = dip_ref_rad - gam + np.einsum("wi,wi->w", Hd, f0)
+    if not math.isfinite(dip_ref_rad):
+        ok_dip = np.zeros(K, bool)
+    else:
+        ok_dip = ok
+    # a window whose field is not one constant vector plus a hard iron (a magnet being attached
+    # within it, a disturbance passing) has no one norm and dip: their 1-sigma grows with its residual
+    resid = np.sqrt(sigma2)
+    sn2 = np.maximum(s.sigma_norm, resid) ** 2
+    sd2 = np.maximum(math.radians(s.sigma_dip_deg), resid) ** 2
+    I6[:, :3, :3] += (np.where(ok, 1.0, 0.0) / sn2)[:, None, None] * np.einsum("wi,wj->wij", fh, fh)
+    r6[:, :3] += (np.where(ok, 1.0, 0.0) / sn2)[:, None] * fh  # z = 1 (the norm)
+    I6[:, :3, :3] += (np.where(ok_dip, 1.0, 0.0) / sd2)[:, None, None] * np.einsum("wi,wj->wij", Hd, Hd)
+    r6[:, :3] += (np.where(ok_dip, zd, 0.0) / sd2)[:, None] * Hd
+    return I6, r6, sigma2
+
+
+def test_the_compiled_information_is_its_numpy_form():
+    sim, acc = _walk()
+    win = _windows(sim, acc)
+    F = E.raw_field_norm_uT(win)
+    s = EpochSettings()
+    for W, B, dip in ((np.eye(3) / F, np.zeros(3), 0.5), (np.diag([1.0, 1.1, 0.9]) / F, np.array([3.0, -2.0, 1.0]), math.nan)):
+        want = _information_numpy(win, W, B, dip, s)
+        got = E._information(win["n"], win["turn_rad"], win["SR"], win["S"], win["SM"], win["SMM"], win["SRa"],
+                             win["t0_s"], win["t1_s"], np.linalg.pinv(E._normal_matrix(win, s), rcond=1e-9), W,
+                             np.tile(B, (len(win), 1)), dip, math.radians(s.min_turn_deg), s.residual_min,
+                             s.effective_rate_hz, s.sigma_norm, math.radians(s.sigma_dip_deg))
+        for a, b in zip(want, got):
+            np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12 * np.abs(a).max())
 
 
 def test_the_processor_gives_the_tracker_each_window_once():

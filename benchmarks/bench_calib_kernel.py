@@ -52,6 +52,7 @@ def calibrate(data: list[tuple], fs_hz: float, chunk: int, settings=None) -> tup
     res = []
     for t, g, m in data:
         cal = prod.ProductionCalibrator(fs_hz, settings=settings)
+        cal._pick_kernels()
         cal._update = _timed(cal._update)  # the compiled update, as the calibrator calls it
         outs = [cal.update(t[a:a + chunk], g[a:a + chunk], m[a:a + chunk]) for a in range(0, len(t), chunk)]
         res.append((np.concatenate(outs), cal._state_arg.copy(), int(cal.state.stage)))

@@ -133,11 +133,11 @@ class ProductionCalibrator:
         self._lag_in_force = self.default_lag
         self.n_saturated = 0  # field samples at the sensor's full scale (not used)
         # update's kernels without numba's dispatch (~5 us of a 10-sample call: jitcall), picked for
-        # the arrays update makes: float64 (n,) and (n, 3), int64 (n,) lags, all C-contiguous
-        e, e3, hist = np.empty(0), np.empty((0, 3)), np.empty((self.latency.settings.max_lag, 3))
-        self._update = entry_point(core.update, e, e3, e3, np.empty(0, np.int64), self.default_lag, self.default_lag,
-                                   hist, e3, self._state_arg, self._coef_arg, self._layout_arg, self._work_arg)
-        self._any_at_least = entry_point(core.any_at_least, e3, float(s.mag_saturation_uT))
+        # the arrays update makes (float64 (n,) and (n, 3), int64 (n,) lags, all C-contiguous) at
+        # its first call: picking compiles them, and made here it would compile the whole loop in
+        # every process that only makes a calibrator (gyromag compile's stages make one for its
+        # types, and compile its steps one per process to bound the memory)
+        self._update = self._any_at_least = None
         if prior is not None:
             self._start_from(prior)
 
@@ -196,6 +196,8 @@ class ProductionCalibrator:
         n = len(t)
         out = np.empty((n, 3))
         if n:
+            if self._update is None:
+                self._pick_kernels()
             M = self._unsaturated(M)
             if lag_samples is None:
                 lag = self.latency.update_arrays(t, g, M)
@@ -228,6 +230,12 @@ class ProductionCalibrator:
         """Sample k's gyro delayed by lag[k] samples (an int: every sample's), as ``update`` pairs them."""
         lag = np.ascontiguousarray(np.broadcast_to(np.asarray(lag, dtype=np.int64), (len(g),)))
         return self._pair(np.ascontiguousarray(g, dtype=np.float64), lag)[0]
+
+    def _pick_kernels(self) -> None:
+        e, e3, hist = np.empty(0), np.empty((0, 3)), np.empty((self.latency.settings.max_lag, 3))
+        self._update = entry_point(core.update, e, e3, e3, np.empty(0, np.int64), self.default_lag, self.default_lag,
+                                   hist, e3, self._state_arg, self._coef_arg, self._layout_arg, self._work_arg)
+        self._any_at_least = entry_point(core.any_at_least, e3, float(self.settings.mag_saturation_uT))
 
     def _unsaturated(self, M: np.ndarray) -> np.ndarray:
         """The field with its samples at full scale NaN (skipped like a missing sample), counted."""

@@ -45,3 +45,18 @@ def test_a_compiled_command_says_nothing():
     for command in ("process", "export", "ports"):
         warmup.ensure_compiled(command, err)
     assert err.getvalue() == ""
+
+
+def test_making_a_calibrator_compiles_nothing():
+    """gyromag compile's calib stages compile the calibrator's two steps one per process (each
+    alone under ~410 MB); making a calibrator (for its argument types) must not compile its whole
+    loop at once (598 MB, when its kernels were picked in __init__)."""
+    import subprocess
+    import sys
+
+    code = ("from gyromag.calib import make_calibrator\n"
+            "from gyromag.calib import production_core as core\n"
+            "cal = make_calibrator('ekf', 100.0)\n"
+            "print(len(core.update.signatures), len(core._coarse_step.signatures), len(core._ekf_step.signatures))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["0", "0", "0"], out

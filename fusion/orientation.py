@@ -182,6 +182,11 @@ class Settings:
     """k_mc, rate gain added per unit of consistency RMS above ``mag_consistency_free`` [eq. M3]: an
     inconsistent field (uncalibrated, disturbed, a magnet) is kept out of fast motion, as
     ``mag_rate_gain_s_sqrt_s`` = 1 did for every field (s*sqrt(s)); default 40."""
+    mag_horizontal_min: float = 0.05
+    """the field's horizontal part, as a fraction of its norm, below which it gives no heading:
+    the heading is neither set from it nor corrected by it (unitless); default 0.05 (a field
+    within 3 deg of vertical, where atan2's heading is mostly noise: at the poles, or a sensor's
+    field taken over by a magnet)."""
 
 
 class Coefficients(NamedTuple):
@@ -217,6 +222,7 @@ class Coefficients(NamedTuple):
     consistency_rate_rad_s: float
     consistency_free: float
     k_mc: float
+    mag_horizontal_min: float
 
 
 def coefficients(s: Settings) -> Coefficients:
@@ -232,7 +238,7 @@ def coefficients(s: Settings) -> Coefficients:
         rest_time_s=s.rest_time_s, rest_lp_tau_s=s.rest_lp_tau_s, sigma_r=s.rest_noise_dps * D2R,
         init_heading_sigma_rad=s.init_heading_sigma_deg * D2R, consistency_tau_s=s.mag_consistency_tau_s,
         consistency_rate_rad_s=s.mag_consistency_rate_dps * D2R, consistency_free=s.mag_consistency_free,
-        k_mc=s.mag_consistency_gain_s_sqrt_s)
+        k_mc=s.mag_consistency_gain_s_sqrt_s, mag_horizontal_min=s.mag_horizontal_min)
 
 
 #: The filter's state, one record per sensor, read from Python as ``OrientationFilter.state.<name>``.
@@ -631,7 +637,7 @@ def _heading_update(st, c, ws, m, wn, dt, delay_s):
     dip = np.arcsin(min(1.0, max(-1.0, mw[2])))
     hh = np.sqrt(mw[0] * mw[0] + mw[1] * mw[1])
     if not st.heading_set:
-        if hh > 0.05:
+        if hh > c.mag_horizontal_min:
             _set_heading(st, c, ws, mw, mn, dip)
         return 0
     if np.isnan(st.mag_norm_ref) or st.mag_rejected_s >= c.mag_recovery_s:
@@ -642,7 +648,7 @@ def _heading_update(st, c, ws, m, wn, dt, delay_s):
     dn = abs(mn / st.mag_norm_ref - 1.0)
     dd = abs(dip - st.dip_ref_rad)
     k_mw = _field_consistency(st, c, dn, wn, dt)
-    ok = dn < c.mag_reject_norm and dd < c.mag_reject_dip_rad and hh > 0.05
+    ok = dn < c.mag_reject_norm and dd < c.mag_reject_dip_rad and hh > c.mag_horizontal_min
     y = 0.0
     r_h = 1.0
     S = 1.0

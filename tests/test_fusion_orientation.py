@@ -76,6 +76,17 @@ def test_six_axis_mode_keeps_tilt():
     assert not (flags & o.FLAG_MAG).any()
 
 
+def test_a_field_too_near_vertical_gives_no_heading():
+    """mag_horizontal_min: the field of trajectory() has a dip of -60 deg (a horizontal part of
+    0.5); with the bar above that it never sets or corrects the heading, and the tilt is kept."""
+    q, acc, gyro, mag = trajectory(n=1500)
+    used = o.run(acc, gyro, mag, 1 / FS, o.Settings(mag_horizontal_min=0.45))[2]
+    assert (used & o.FLAG_MAG).any()
+    qe, _, flags = o.run(acc, gyro, mag, 1 / FS, o.Settings(mag_horizontal_min=0.55))
+    assert not (flags & o.FLAG_MAG).any()
+    assert tilt_err_deg(qe, q).max() < 1.5
+
+
 def test_disturbed_field_cannot_tilt_roll_pitch():
     """A field rotated 40 deg off (a magnet) may pull the heading, never roll/pitch. The heading
     recovers once the field is clean, with the time constant Settings.mag_noise_sqrt_s's

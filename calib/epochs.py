@@ -379,10 +379,14 @@ def evidence(win: np.ndarray, matrix, offset, dip_ref_rad: float, s: EpochSettin
     """Each window's information on the hard iron d under the calibration (matrix, offset).
     ``win``: WINDOW_DTYPE, or TRACKED_DTYPE (its pseudo-inverses are then used, not worked out)."""
     N6_pinv = win["N6_pinv"] if "N6_pinv" in win.dtype.names else np.linalg.pinv(_normal_matrix(win, s), rcond=1e-9)
-    W = np.ascontiguousarray(matrix, dtype=np.float64)
-    B = np.ascontiguousarray(np.broadcast_to(np.asarray(offset, float), (len(win), 3)))
-    I6, r6, sigma2 = _information(win["n"], win["turn_rad"], win["SR"], win["S"], win["SM"], win["SMM"], win["SRa"],
-                                  win["t0_s"], win["t1_s"], np.ascontiguousarray(N6_pinv), W, B, float(dip_ref_rad),
+    W = np.array(matrix, dtype=np.float64, order="C")
+    B = np.empty((len(win), 3))
+    B[:] = offset
+    # every array a C-contiguous writable copy, so the kernel has one type signature: a structured
+    # array's fields are strided views, but one window's are contiguous, and each layout would be
+    # compiled apart (the second one at a replay's first single new window, not in gyromag compile)
+    f = [np.array(win[k], order="C") for k in ("n", "turn_rad", "SR", "S", "SM", "SMM", "SRa", "t0_s", "t1_s")]
+    I6, r6, sigma2 = _information(*f, np.array(N6_pinv, order="C"), W, B, float(dip_ref_rad),
                                   math.radians(s.min_turn_deg), s.residual_min, s.effective_rate_hz, s.sigma_norm,
                                   math.radians(s.sigma_dip_deg))
     # eq. E3: eliminate f (Schur complement)

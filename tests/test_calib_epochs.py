@@ -125,6 +125,9 @@ def test_the_trackers_cached_evidence_gives_the_same_bits_as_working_it_all_out(
     tw = E.tracked_windows(win, EpochSettings())
     a, b = E.evidence(win, W, np.zeros(3), 0.4, EpochSettings()), E.evidence(tw[5:], W, np.zeros(3), 0.4, EpochSettings())
     assert all(np.array_equal(getattr(a, f)[5:], getattr(b, f)) for f in ("J", "b", "c", "residual"))
+    E.evidence(tw[:1], W, np.zeros(3), 0.4, EpochSettings())  # one window: contiguous fields
+    # one compiled version for any windows (a second layout would compile at a replay's first new window)
+    assert len(E._information.signatures) == 1, E._information.signatures
 
 
 def _information_numpy(win, matrix, offset, dip_ref_rad, s):
@@ -180,10 +183,10 @@ def test_the_compiled_information_is_its_numpy_form():
     s = EpochSettings()
     for W, B, dip in ((np.eye(3) / F, np.zeros(3), 0.5), (np.diag([1.0, 1.1, 0.9]) / F, np.array([3.0, -2.0, 1.0]), math.nan)):
         want = _information_numpy(win, W, B, dip, s)
-        got = E._information(win["n"], win["turn_rad"], win["SR"], win["S"], win["SM"], win["SMM"], win["SRa"],
-                             win["t0_s"], win["t1_s"], np.linalg.pinv(E._normal_matrix(win, s), rcond=1e-9), W,
-                             np.tile(B, (len(win), 1)), dip, math.radians(s.min_turn_deg), s.residual_min,
-                             s.effective_rate_hz, s.sigma_norm, math.radians(s.sigma_dip_deg))
+        f = [np.array(win[k], order="C") for k in ("n", "turn_rad", "SR", "S", "SM", "SMM", "SRa", "t0_s", "t1_s")]
+        got = E._information(*f, np.linalg.pinv(E._normal_matrix(win, s), rcond=1e-9), W, np.tile(B, (len(win), 1)),
+                             dip, math.radians(s.min_turn_deg), s.residual_min, s.effective_rate_hz, s.sigma_norm,
+                             math.radians(s.sigma_dip_deg))
         for a, b in zip(want, got):
             np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12 * np.abs(a).max())
 

@@ -271,7 +271,10 @@ TRACKED_DTYPE = np.dtype(WINDOW_DTYPE.descr + [("N6_pinv", np.float64, (6, 6))])
 
 
 def tracked_windows(win: np.ndarray, s: EpochSettings) -> np.ndarray:
-    """Windows (WINDOW_DTYPE) as TRACKED_DTYPE, with their normal matrices' pseudo-inverses."""
+    """Windows (WINDOW_DTYPE) as TRACKED_DTYPE, with their normal matrices' pseudo-inverses;
+    windows already TRACKED_DTYPE as they are."""
+    if win.dtype == TRACKED_DTYPE:
+        return win
     out = np.zeros(len(win), TRACKED_DTYPE)
     for name in WINDOW_DTYPE.names:
         out[name] = win[name]

@@ -30,7 +30,15 @@ from gyromag.acquire.events import INFO, WARN, Event
 from gyromag.acquire.samples import DEFAULT_FS_HZ, by_sensor, estimate_fs_hz
 from gyromag.calib import apply_calibration
 from gyromag.calib.latency import LatencyEstimator, LatencySettings
-from gyromag.calib.epochs import BASE, REJECTED, EpochTracker, WindowAccumulator, adjust_for_epochs, raw_field_norm_uT
+from gyromag.calib.epochs import (
+    BASE,
+    REJECTED,
+    EpochTracker,
+    WindowAccumulator,
+    adjust_for_epochs,
+    raw_field_norm_uT,
+    tracked_windows,
+)
 from gyromag.calib.result import no_correction
 from gyromag.calib.production import ProductionCalibrator, may_be_saturated, saturated
 from gyromag.calib.settings import CalibratorSettings, EpochSettings
@@ -364,6 +372,8 @@ class _Sensor:
         closed = self.windows.update(t, gyro, mag, s["acc_g"], lag)
         if len(closed):
             self.closed_windows.append(closed)
+            if self.tracker is not None:  # their pseudo-inverses worked out once, for both of the tracker's tests
+                closed = tracked_windows(closed, self.ps.epochs)
         self._raw_check(closed)
         # the first sample of this batch whose field is calibrated (len(t): none)
         calibrated_from = 0 if self.cal is None or self.cal_params is not None else len(t)

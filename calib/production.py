@@ -43,8 +43,8 @@ def saturated(mag_uT: np.ndarray, limit_uT: float) -> np.ndarray:
 
 def may_be_saturated(mag_uT: np.ndarray, limit_uT: float) -> bool:
     """False when no sample is ``saturated`` (no axis at the limit at all): the quick test for the
-    usual batch (count_nonzero costs a fraction of a row-wise max and .any() per call)."""
-    return bool(np.count_nonzero(np.abs(mag_uT) >= limit_uT))
+    usual batch (core.any_at_least, which the calibrator calls for its own)."""
+    return bool(core.any_at_least(np.ascontiguousarray(mag_uT, dtype=np.float64), float(limit_uT)))
 
 
 def pair_gyro_numpy(g: np.ndarray, lag: np.ndarray, default_lag: int, lag_in_force: int, hist: np.ndarray):

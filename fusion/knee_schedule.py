@@ -28,16 +28,17 @@ class CausalKneeSettings(knee.KneeGates):
 
     axis_min_motion_s: float = 3.0
     """the first flexion-axis fit after this much gait (either |w| > gait_dps) (s); default 3
-    (about 3 strides: public lab walks have 5-6 strides per leg inside the capture volume, and
-    the first value must come within 4 of them)."""
+    (2-3 strides at 1.0-1.4 s a stride: public lab walks have 5-6 strides per leg inside the
+    capture volume, and the first value must come within 4 of them)."""
     axis_refit_s: float = 30.0
     """later fits come at intervals that double from the first fit's time since the knee began,
     up to this (s of knee samples); default 30."""
     axis_retry_s: float = 1.0
     """a first axis fit that failed the gate is tried again this much later (s); default 1."""
     min_strides: int = 3
-    """gate: a first axis fit needs at least this many strides among its pairs (rises of the
-    shank's |w| over 100 deg/s, segment.count_strides); default 3."""
+    """gate: a first axis fit needs at least this many strides among its pairs (the shank's swing
+    peaks, segment.count_strides); default 3. On the Marpino walks (126 legs with a standing
+    pose) the first value then comes 2-4 strides into the walk."""
     max_shank_gap_s: float = 0.1
     """no knee where the shank's samples are further apart than this, or have ended (s); default 0.1
     (a lost frame or two is interpolated, a stopped or stuck shank never is)."""

@@ -132,15 +132,29 @@ def refine_axes(q1, q2, j1, j2, delta, max_turn_deg: float = 45.0):
 
 
 def count_strides(shank_gyro_dps: np.ndarray, fs_hz: float, swing_dps: float = 100.0,
-                  min_stride_s: float = 0.6) -> int:
-    """Strides among evenly spaced shank gyro samples: rises of |w| above ``swing_dps`` (the
-    shank swings at 200-500 deg/s, stands at a few), at least ``min_stride_s`` apart."""
-    w = np.linalg.norm(np.asarray(shank_gyro_dps, dtype=np.float64), axis=1)
-    up = np.flatnonzero((w[1:] > swing_dps) & (w[:-1] <= swing_dps)) + 1
-    n, last = 0, -np.inf
-    gap = min_stride_s * fs_hz
-    for i in up.tolist():
-        if i - last >= gap:
+                  min_stride_s: float = 0.6, swing_fraction: float = 0.5) -> int:
+    """Strides among evenly spaced shank gyro samples: the peaks of its rate about its main axis
+    (the swing's sagittal rate, 200-500 deg/s at mid-swing) over max(``swing_dps``,
+    ``swing_fraction`` x its 97th percentile), at least ``min_stride_s`` apart, highest first.
+
+    Not |w| over a threshold: on real walks (Marpino, HuGaDB) the heel strike's spikes and the
+    stance's roll-over take the shank's |w| over 100 deg/s again, about twice a stride. These
+    peaks give the stride period of the |w| autocorrelation within 15 % on 131 of 132 Marpino
+    legs (a hemiparetic walker's is the other), and on every HuGaDB, qmt and biomechZoo leg."""
+    g = np.asarray(shank_gyro_dps, dtype=np.float64)
+    if len(g) < 3:
+        return 0
+    x = g @ np.linalg.eigh(g.T @ g)[1][:, -1]
+    if np.percentile(x, 99) < -np.percentile(x, 1):  # the swing's sign is the larger one
+        x = -x
+    th = max(swing_dps, swing_fraction * float(np.percentile(x, 97)))
+    top = np.flatnonzero((x[1:-1] > th) & (x[1:-1] >= x[:-2]) & (x[1:-1] > x[2:])) + 1
+    # scipy.signal.find_peaks(distance=...)'s rule by hand: importing scipy.signal costs 0.25 s a run
+    gap = max(1, int(round(min_stride_s * fs_hz)))
+    free = np.ones(len(x), dtype=bool)
+    n = 0
+    for i in top[np.argsort(-x[top], kind="stable")].tolist():
+        if free[i]:
             n += 1
-            last = i
+            free[max(0, i - gap + 1):i + gap] = False
     return n

@@ -100,6 +100,29 @@ def test_no_knee_warning_on_an_ordinary_walk(name, tmp_path, capsys):
     assert re.search(r"^gyromag: knee \(thigh 1, shank 2\): written from", err, re.M), err
 
 
+def test_strides_are_the_shanks_swings_not_its_rises_over_a_threshold():
+    """The heel strikes and the stance's roll-over take the shank's |w| over 100 deg/s again, as
+    on real walks: 14 rises at least 0.6 s apart in the lab walk's 10 strides. The count is the
+    truth's knee peaks, on the whole walk and on its first seconds."""
+    from gyromag.fusion import segment
+
+    sim = scenarios.generate("walklab-park", seed=0)
+    sh = by_sensor(sim.samples)[2]
+    t, g = sh["device_time_s"], sh["gyro_dps"].astype(float)
+    w = np.linalg.norm(g, axis=1)
+    rises = t[np.flatnonzero((w[1:] > 100) & (w[:-1] <= 100)) + 1]
+    kt, kd = sim.knee["t_s"], sim.knee["knee_deg"]
+    top = np.flatnonzero((kd[1:-1] > 40) & (kd[1:-1] >= kd[:-2]) & (kd[1:-1] > kd[2:])) + 1
+    for until in (t[-1], t[0] + 14.5):
+        peaks = int(np.sum(kt[top] <= until))
+        n_rises, last = 0, -np.inf
+        for r in rises[rises <= until]:  # the old count: rises at least 0.6 s after the last one counted
+            if r - last >= 0.6:
+                n_rises, last = n_rises + 1, r
+        n = segment.count_strides(g[t <= until], 100.0)
+        assert abs(n - peaks) <= 1 and n_rises > n + 1, (n, peaks, n_rises)
+
+
 def test_the_causal_knee_starts_within_four_strides_of_a_lab_walk():
     """Live and replay: 10 s standing, then 8.5 s of walking (0.95 strides/s, one turn); the
     first value comes within 4 strides of the first step, and the rest follows the truth."""

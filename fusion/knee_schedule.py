@@ -226,6 +226,7 @@ class KneeSchedule:
         self.reopen_c = -np.inf  # the latest one reached: relative-heading fits use no older pairs
         self.moving = 0  # gait samples counted before the first fit
         self.last_rejection = ""  # why the latest first-fit attempt was not taken
+        self.rejections_said: set[str] = set()  # kinds of first-fit rejection already an event
         self.stride = max(1, int(round(fs_hz / ks.axis_pairs_hz)))
         self.pairs = _PairWindow(max(1, int(round(ks.axis_window_s * fs_hz / self.stride))), self.stride)
 
@@ -489,9 +490,7 @@ class KneeSchedule:
             limit = ks.poor_hinge_ratio if first else ks.no_hinge_ratio
             self.last_rejection = (f"relative hinge residual {ratio:.2f}, at most {limit:g}; {strides} strides, "
                                    f"{ks.min_strides} needed")
-            events.append(self._event("knee-axis-rejected", f"knee: flexion-axis fit not used ({self.last_rejection})"
-                                      + ("; no knee until one passes" if first else "; the previous one is kept"),
-                                      at, "WARN"))
+            self._rejected("hinge" if ratio > limit else "strides", first, at, events)
             return False
         old = (sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip)
         sol.j1, sol.j2 = j1, j2
@@ -500,7 +499,13 @@ class KneeSchedule:
         self._refine_axes()
         recent = max(1, int(round(2 * ks.heading_refit_s * self.fs / self.stride)))  # pairs in today's frames
         q1r, q2r = q1[-recent:], q2[-recent:]
-        self._sign_and_check(q1r, q2r, ratio, at, events)
+        span = self._sign_and_check(q1r, q2r, ratio, at, events)
+        if span is not None:  # no knee's flexion (as knee_offline refuses it): not taken
+            sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip = old
+            self.last_rejection = (f"the flexion would span {span[0]:.0f} to {span[1]:.0f} deg, outside a knee's "
+                                   f"{ks.possible_flexion_deg[0]:g} to {ks.possible_flexion_deg[1]:g}")
+            self._rejected("range", first, at, events)
+            return False
         if first:
             events.append(self._event("knee-axis", f"knee: flexion axis estimated (relative hinge residual {ratio:.2f}, "
                                       f"{resid:.0f} deg/s; {strides} strides, relative heading "
@@ -509,9 +514,21 @@ class KneeSchedule:
             self._change_event(old, q1r, q2r, ratio, strides, at, events)
         return True
 
+    def _rejected(self, kind: str, first: bool, at, events):
+        """The event for a fit not used (last_rejection says why): every later one, and a first one
+        once per kind (hinge, strides, range), not at each retry axis_retry_s apart."""
+        if first and kind in self.rejections_said:
+            return
+        if first:
+            self.rejections_said.add(kind)
+        events.append(self._event("knee-axis-rejected", f"knee: flexion-axis fit not used ({self.last_rejection})"
+                                  + ("; no knee until one passes" if first else "; the previous one is kept"), at, "WARN"))
+
     def _sign_and_check(self, q1, q2, ratio, at, events):
         """j1's sign for positive flexion on the recent pairs, and the solution's checks
-        (knee.check_solution), each failed one an event once."""
+        (knee.check_solution), each failed one an event once. Returns the flexion's (1st, 99th)
+        percentiles where they are outside possible_flexion_deg (the fit is then not taken, and
+        no check is said), else None."""
         sol = self.sol
         q_rel, q_rel0 = knee.relative_pair(q1, q2, sol.zero[0], sol.zero[1], sol.delta, sol.delta0)
         j1 = sol.j1
@@ -520,16 +537,20 @@ class KneeSchedule:
             sol.flip = None  # j1 flipped: so does the branch
             self._fit_delta()
         if not sol.zero_final:
-            return  # the range and the zero mean nothing against a provisional zero
+            return None  # the range and the zero mean nothing against a provisional zero
         f = knee.flexion_deg(*knee.relative_pair(q1, q2, sol.zero[0], sol.zero[1], sol.delta, sol.delta0), sol.j1)
         f = f[np.isfinite(f)]
         if not len(f):
-            return
+            return None
         p1, p99 = np.percentile(f, (1, 99))
+        lo, hi = self.ks.possible_flexion_deg
+        if not (lo <= p1 and p99 <= hi):
+            return float(p1), float(p99)
         for kind, w in knee.check_solution(self.ks, ratio, float(p99), float(p1)).items():
             if kind not in self.checks_said:  # one event per kind of warning, not per fit
                 self.checks_said.add(kind)
                 events.append(self._event("knee-uncertain", w, at, "WARN"))
+        return None
 
     def _refine_axes(self):
         """segment.refine_axes on the gait pairs since the latest heading re-open (one relative

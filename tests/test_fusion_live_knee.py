@@ -88,3 +88,22 @@ def _as_log(tmp_path, s):
         w.write_chunk(0, float(s["host_time_s"][i]), frames[i].tobytes())
     w.close()
     return path
+
+
+def test_a_fit_whose_flexion_no_knee_reaches_is_not_published():
+    """A solution's flexion outside possible_flexion_deg is refused live as process refuses it:
+    here the range is set below the walk's 60 deg peak, so no fit passes; the event says why,
+    once, and so does the end."""
+    from gyromag.fusion.knee_schedule import CausalKneeSettings
+    from gyromag.fusion.processor import ProcessorSettings
+
+    sim = scenarios.generate("walk-park", seed=1, duration_s=25.0)
+    st = ProcessorSettings(knee=CausalKneeSettings(possible_flexion_deg=(-60.0, 30.0)))
+    _, (t, knee_deg), _, events = process_recording(_with_host_times(sim), settings=st)
+    assert len(t) and not np.isfinite(knee_deg).any()
+    rej = [e for e in events if e.kind == "knee-axis-rejected"]
+    assert len(rej) == 1 and "outside a knee's -60 to 30" in rej[0].text, [e.text for e in rej]
+    end = [e for e in events if e.kind == "knee-none"]
+    assert len(end) == 1 and "outside a knee's" in end[0].text, [e.text for e in end]
+    _, (t, knee_deg), _, _ = process_recording(_with_host_times(sim))
+    assert np.isfinite(knee_deg).any()

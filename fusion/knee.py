@@ -173,10 +173,17 @@ def branch_cost(q1, q2, zero, delta, delta0) -> float:
     return float(np.mean(quat.angle_rad(quat.mul(qr, quat.conj(qr0))) ** 2))
 
 
-def flexion_sign(p1_deg: float, p99_deg: float) -> float:
+def flexion_sign(p1_deg: float, p99_deg: float, p50_deg: float | None = None) -> float:
     """The sign that makes a twist series with 1st/99th percentiles p1, p99 about j1 positive
-    in flexion: its 99th percentile exceeds minus its 1st (the knee flexes ~60 deg in swing and
-    hyperextends only a few)."""
+    in flexion. Against the standing pose (``p50_deg`` None): its 99th percentile exceeds minus
+    its 1st (the knee flexes ~60 deg in swing and hyperextends only a few). Against a zero that
+    is some posture in gait (no standing pose): its long tail, the swing, is positive: p99 - p50
+    >= p50 - p1, since the knee stays near extension through stance and flexes briefly in swing
+    (Vicon's knee on biomechZoo's walk: 1st percentile -1 deg, median 12-15, 99th 62-65). The
+    first rule is arbitrary there; it gave 5 of 14 HuGaDB leg-walks the other sign (a median
+    flexion of 41-43 deg, 14-20 below the peak)."""
+    if p50_deg is not None:
+        return 1.0 if p99_deg - p50_deg >= p50_deg - p1_deg else -1.0
     return 1.0 if p99_deg >= -p1_deg else -1.0
 
 

@@ -196,7 +196,7 @@ def _percentiles(hist: np.ndarray, qs) -> list[float]:
             for q in qs]
 
 
-def _branch_and_sign(paired: Spill, sol: KneeSolution, st: OfflineKneeSettings, rows: int):
+def _branch_and_sign(paired: Spill, sol: KneeSolution, st: OfflineKneeSettings, rows: int, standing: bool = True):
     """knee.decide_branch over every gait row: the relative heading's branch (delta or delta +
     180 deg) and j1's sign for positive flexion, written into ``sol``; returns (why the branch is
     uncertain or "", the flexion's 1st, 2nd and 99th percentiles over gait in deg). Hand-written
@@ -218,8 +218,8 @@ def _branch_and_sign(paired: Spill, sol: KneeSolution, st: OfflineKneeSettings, 
         return "", (np.nan, np.nan, np.nan)
     signs, span = [], []
     for h in hist:
-        p1, p99 = _percentiles(h, (1, 99))
-        signs.append(knee.flexion_sign(p1, p99))
+        p1, p50, p99 = _percentiles(h, (1, 50, 99))
+        signs.append(knee.flexion_sign(p1, p99, None if standing else p50))  # without one: the zero is a gait row
         span.append(p99 - p1)
     b, why = knee.decide_branch(span, cost, st.branch_margin_deg)
     sol.delta_rad, sol.delta0_rad = sol.delta_rad + b * np.pi, sol.delta0_rad + b * np.pi
@@ -279,7 +279,7 @@ def solve(paired: Spill, fs_hz: float, settings: OfflineKneeSettings | None = No
         j1, j2 = segment.refine_axes(g["q1"], g["q2"], j1, j2, d_g)
         centres, deltas, delta0 = _headings(paired, j1, j2, zero, st, rows)
     sol = KneeSolution(zero, j1, j2, centres, deltas, delta0, np.eye(3), np.eye(3), side=side)
-    uncertain, (p1, p2, p99) = _branch_and_sign(paired, sol, st, rows)
+    uncertain, (p1, p2, p99) = _branch_and_sign(paired, sol, st, rows, standing=stand is not None)
     if stand is None:  # the zero at the knee's extension through gait, and the angles from it
         _zero_at_extension(sol, g, p2)
         p1, p99 = p1 - p2, p99 - p2

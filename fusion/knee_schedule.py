@@ -3,7 +3,8 @@ zero, the flexion-axis and relative-heading fits on a schedule counted in knee s
 splits do not matter), and the flexion per thigh sample (fusion/knee.py has the math,
 fusion/segment.py the hinge fit). Quaternions are scalar-first (w, x, y, z), sensor-to-ENU.
 
-The schedule: the standing pose (both sensors still for ``zero_rest_s``) gives the zero; after
+The schedule: the standing pose (both sensors still for ``zero_rest_s``) gives the zero (until
+one is seen, the knee's extension through the latest gait, re-taken at each axis fit); after
 ``axis_min_motion_s`` of gait the first axis fit, published once it passes the gate (a relative
 hinge residual within ``poor_hinge_ratio``, ``min_strides`` strides), else tried again after
 ``axis_retry_s``; then refits at intervals that double from the first one up to
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from gyromag.acquire.events import Event
 
-from . import knee, segment
+from . import knee, quat, segment
 from .quat import row_norm
 
 
@@ -189,6 +190,7 @@ class _Solution:
 
     zero: tuple | None = None  # (q_thigh, q_shank) at the standing pose
     zero_final: bool = False  # the standing pose was seen (else the zero is provisional)
+    zero_gait: bool = False  # no standing pose seen yet: the zero is the knee's extension through gait
     j1: np.ndarray | None = None
     j2: np.ndarray | None = None
     delta: float = 0.0  # relative heading of the world frames (rad), knee.heading_offsets
@@ -295,7 +297,7 @@ class KneeSchedule:
             out[hold] = np.nan
         self._shank_gap_events(self.no_shank, th, tt, events)
         out[self.no_shank] = np.nan
-        if final and n and (sol.j1 is None or not sol.zero_final):
+        if final and n and (sol.j1 is None or not (sol.zero_final or sol.zero_gait)):
             self._no_knee_event((th[-1], tt[-1]), events)
         return KneeOutput(tt.copy(), out, np.isfinite(out), th.copy())
 
@@ -413,7 +415,9 @@ class KneeSchedule:
         """The standing pose found: the zero is the mean orientation of its still run.
         ``at``: (host timeline, thigh device time) of the knee sample (s)."""
         self.sol.zero = (knee.mean_quat(mark[2]), knee.mean_quat(mark[3]))
-        self.sol.zero_final = True
+        self.sol.zero_final, self.sol.zero_gait = True, False
+        if self.sol.j1 is not None:  # it replaces a zero taken from gait: the relative heading at it
+            self._fit_delta()
         self.still_q1 = self.still_q2 = np.zeros((0, 4))
         events.append(Event("knee-standing-pose", f"knee: standing pose found at {at[1]:.1f} s (thigh clock)",
                             time_s=float(at[0]), device_time_s=float(at[1]), sensor_id=self.thigh_id))
@@ -438,7 +442,9 @@ class KneeSchedule:
             if taken and not self.sol.zero_final and not self.no_zero_said:
                 self.no_zero_said = True
                 events.append(self._event("knee-no-standing-pose", "knee: no standing pose found yet (both sensors "
-                                          f"still for {self.ks.zero_rest_s:g} s): no knee until one is", at, "WARN"))
+                                          f"still for {self.ks.zero_rest_s:g} s): the zero is the knee's extension "
+                                          "through gait, as process takes it, and the angle's offset is uncertain "
+                                          "until one is", at, "WARN"))
         else:
             if kind == "settled":
                 self.reopen_c = self.reopens.pop(0)
@@ -449,11 +455,12 @@ class KneeSchedule:
 
     def _fill(self, z1, z2, delta, delta0, axes, a, b):
         """Samples a..b-1 use the state in force now; no axis (no value) while the zero is only the
-        provisional one, so no angle is published against a standing pose not seen."""
+        provisional one (the first samples'): a standing pose, or the extension through gait once
+        an axis is known, replaces it."""
         sol = self.sol
         z1[a:b], z2[a:b] = sol.zero
         delta[a:b], delta0[a:b] = sol.delta, sol.delta0
-        if sol.j1 is not None and sol.zero_final:
+        if sol.j1 is not None and (sol.zero_final or sol.zero_gait):
             axes[a:b] = sol.j1
 
     def _gait_pairs(self, count=None, since_s: float = -np.inf):
@@ -492,16 +499,18 @@ class KneeSchedule:
                                    f"{ks.min_strides} needed")
             self._rejected("hinge" if ratio > limit else "strides", first, at, events)
             return False
-        old = (sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip)
+        old = (sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip, sol.zero, sol.zero_gait)
         sol.j1, sol.j2 = j1, j2
         sol.flip = None  # new axes: choose the relative-heading branch afresh
         self._fit_delta()
         self._refine_axes()
+        if not sol.zero_final:
+            self._zero_from_gait()
         recent = max(1, int(round(2 * ks.heading_refit_s * self.fs / self.stride)))  # pairs in today's frames
         q1r, q2r = q1[-recent:], q2[-recent:]
         span = self._sign_and_check(q1r, q2r, ratio, at, events)
         if span is not None:  # no knee's flexion (as knee_offline refuses it): not taken
-            sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip = old
+            sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip, sol.zero, sol.zero_gait = old
             self.last_rejection = (f"the flexion would span {span[0]:.0f} to {span[1]:.0f} deg, outside a knee's "
                                    f"{ks.possible_flexion_deg[0]:g} to {ks.possible_flexion_deg[1]:g}")
             self._rejected("range", first, at, events)
@@ -536,7 +545,7 @@ class KneeSchedule:
         if float(np.dot(sol.j1, j1)) < 0:
             sol.flip = None  # j1 flipped: so does the branch
             self._fit_delta()
-        if not sol.zero_final:
+        if not (sol.zero_final or sol.zero_gait):
             return None  # the range and the zero mean nothing against a provisional zero
         f = knee.flexion_deg(*knee.relative_pair(q1, q2, sol.zero[0], sol.zero[1], sol.delta, sol.delta0), sol.j1)
         f = f[np.isfinite(f)]
@@ -551,6 +560,40 @@ class KneeSchedule:
                 self.checks_said.add(kind)
                 events.append(self._event("knee-uncertain", w, at, "WARN"))
         return None
+
+    def _zero_from_gait(self):
+        """No standing pose seen: the zero becomes the knee's most extended posture over the last
+        heading_refit_s of gait (knee_offline._zero_at_extension's rule: the mean relative
+        orientation where the flexion is within 2 deg of its 2nd percentile), with j1 signed by
+        knee.flexion_sign's rule for a zero in gait (the flexion's long tail is positive)."""
+        sol = self.sol
+        _, _, q1, q2 = self._gait_pairs(max(1, int(round(self.ks.heading_refit_s * self.fs / self.stride))),
+                                        since_s=self.reopen_c)
+        if len(q1) < self.ks.heading_min_pairs:
+            return
+
+        def flexion():
+            return knee.flexion_deg(*knee.relative_pair(q1, q2, sol.zero[0], sol.zero[1], sol.delta, sol.delta0),
+                                    sol.j1)
+
+        f = flexion()
+        if knee.flexion_sign(*np.percentile(f, (1, 99, 50))) < 0:
+            sol.j1, sol.flip = -sol.j1, None  # j1 flipped: so does the branch
+            self._fit_delta()
+            f = flexion()
+        p2 = np.percentile(f, 2)
+        near = np.abs(f - p2) <= 2.0
+        if not near.any():
+            near = np.argsort(np.abs(f - p2))[:10]
+        q_rel0 = knee.mean_quat(knee.relative(q1[near], quat.mul(knee.rz(np.full(len(q1[near]), sol.delta)), q2[near])))
+        # as a pair of world orientations whose relative one is q_rel0 at the relative heading in
+        # force: the thigh's at the most extended sample, where its flexion axis is horizontal (a
+        # pair (identity, q_rel0) would leave the heading at the zero undefined for an axis along
+        # the thigh sensor's z)
+        z1 = q1[int(np.argmin(np.abs(f - p2)))]
+        sol.zero = (z1, quat.mul(knee.rz(-sol.delta), quat.mul(z1, q_rel0)))
+        sol.zero_gait = True
+        self._fit_delta()  # the relative heading at the new zero pair (its branch kept)
 
     def _refine_axes(self):
         """segment.refine_axes on the gait pairs since the latest heading re-open (one relative
@@ -570,10 +613,10 @@ class KneeSchedule:
     def _change_event(self, old, q1, q2, ratio, strides, at, events):
         """An event when the new solution moves the recent knee angles by more than change_event_deg."""
         sol = self.sol
-        j1o, _, do, d0o, _ = old
+        j1o, _, do, d0o, _, zo, _ = old
         if j1o is None or not len(q1):
             return
-        before = knee.flexion_deg(*knee.relative_pair(q1, q2, sol.zero[0], sol.zero[1], do, d0o), j1o)
+        before = knee.flexion_deg(*knee.relative_pair(q1, q2, zo[0], zo[1], do, d0o), j1o)
         after = knee.flexion_deg(*knee.relative_pair(q1, q2, sol.zero[0], sol.zero[1], sol.delta, sol.delta0), sol.j1)
         change = float(np.sqrt(np.mean((after - before) ** 2)))
         if change > self.ks.change_event_deg:

@@ -1,5 +1,5 @@
 """The causal (live and replay) knee: published only when its solution can be trusted, never far
-from the truth, never against a standing pose it has not seen."""
+from the truth, with a zero from gait (and a warning) where no standing pose was seen."""
 from __future__ import annotations
 
 import numpy as np
@@ -24,13 +24,23 @@ def test_no_published_knee_is_far_from_the_truth(name, seed):
     assert any(e.kind == "knee-axis" and "strides" in e.text for e in events)
 
 
-def test_a_recording_that_starts_mid_walk_publishes_no_knee_and_says_why():
+@pytest.mark.parametrize("t0", [12.0, 12.7])
+def test_a_recording_that_starts_mid_walk_takes_its_zero_from_gait_and_says_so(t0):
+    """No standing pose: the zero is the knee's extension through gait, as process takes it, with
+    a warning; the flexion's sign comes from its long tail (the swing), whatever gait posture the
+    provisional zero was. (A real walk that starts mid-gait, biomechZoo's with Vicon: 3.7-4.1 deg
+    RMSE after removing the mean offset; here 3.2.)"""
     sim = scenarios.generate("walk-park", seed=3, duration_s=40.0)
     s = _with_host_times(sim)
-    s = s[s["device_time_s"] >= 12.0]  # the recording began 9 s into the walk: no standing pose
+    s = s[s["device_time_s"] >= t0]  # the recording began 9 s into the walk: no standing pose
     _, (t, knee_deg), _, events = process_recording(s)
-    assert len(t) and not np.isfinite(knee_deg).any()
-    assert any(e.kind == "knee-no-standing-pose" for e in events)
+    ok = np.isfinite(knee_deg)
+    assert ok[t > 20.0].mean() > 0.95
+    e = knee_deg[ok] - np.interp(t[ok], sim.knee["t_s"], sim.knee["knee_deg"])
+    assert np.std(e) < 4.0 and abs(np.mean(e)) < 5.0, (np.std(e), np.mean(e))
+    ev = [e for e in events if e.kind == "knee-no-standing-pose"]
+    assert len(ev) == 1 and ev[0].level == "WARN" and "extension through gait" in ev[0].text
+    assert not [e for e in events if e.kind == "knee-none"]
 
 
 def test_a_recording_without_gait_says_so_at_its_end():

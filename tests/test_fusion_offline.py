@@ -250,6 +250,21 @@ def test_a_recording_that_starts_mid_walk_takes_its_zero_from_the_gait(tmp_path,
     assert np.isfinite(e).mean() > 0.99 and abs(np.nanmean(e)) < 6.0 and np.nanstd(e) < 3.0, (np.nanmean(e), np.nanstd(e))
 
 
+@pytest.mark.parametrize("t0", [12.0, 12.3, 12.6, 12.7, 12.8])
+def test_without_a_standing_pose_the_sign_does_not_depend_on_where_the_recording_began(t0, tmp_path):
+    """The provisional zero is the first gait row's posture (10 s after the start). The rule for
+    a standing zero (99th percentile against minus the 1st) turned the knee over where that row
+    is well into a swing (here the cuts at 12.6-12.8 s: correlation -0.996 with the truth; 5 of
+    14 HuGaDB leg-walks, which start walking); the long tail's rule does not care."""
+    sim = scenarios.generate("walk-park", seed=3, duration_s=40.0)
+    s = sim.samples[sim.samples["device_time_s"] >= t0]
+    assert main(["process", str(_bin(tmp_path / "x.bin", s)), "--out", str(tmp_path / "o")]) == 0
+    k = _knee_csv(tmp_path / "o" / "knee.csv")
+    late = (k[:, 0] >= 25.0) & np.isfinite(k[:, 1])
+    ref = np.interp(k[late, 0], sim.knee["t_s"], sim.knee["knee_deg"])
+    assert np.corrcoef(k[late, 1], ref)[0, 1] > 0.95 and np.std(k[late, 1] - ref) < 3.0
+
+
 def _vendor_csv(path, s):
     """One sensor's samples as the vendor software writes them (docs/vendor-csv.md: Shift-JIS,
     metadata lines, seq at 100 Hz, acc with the vendor's sign)."""

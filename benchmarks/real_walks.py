@@ -9,10 +9,17 @@ to the wire format: HuGaDB, Marpino's walking dataset, ...; docs/fusion.md names
 
 Prints one row per recording, then per folder: knees / recordings, peaks outside 20-110 deg,
 recordings with a warning, and the RMSE figures where there is a reference.
+
+``--causal`` adds the causal knee (live and replay's: fusion.commands.process_recording, the
+Processor in live-sized batches) with host times given (each sample's device time: the
+recordings' clocks are synchronised): the strides walked before its first value (the shank's
+swing peaks, segment.count_strides, from the recording's start), and its RMSE after the mean
+offset against the reference and against ``process``'s knee.
 """
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import glob
 import io
@@ -25,12 +32,44 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 
-def one(path: str, thigh: int | None, shank: int | None) -> dict:
+def causal(rec, th: int, sh: int, k, row: dict, ref_of) -> None:
+    """The causal knee's figures into ``row`` (see the module docstring)."""
+    from gyromag.acquire.samples import by_sensor
+    from gyromag.fusion import segment
+    from gyromag.fusion.commands import process_recording
+
+    s = rec.samples.copy()
+    s["host_time_s"] = s["device_time_s"]
+    s = s[np.argsort(s["host_time_s"], kind="stable")]
+    with contextlib.redirect_stderr(io.StringIO()):
+        _, knee, _, events = process_recording(s, thigh_id=th, shank_id=sh)
+    t, f = knee if knee is not None else (np.zeros(0), np.zeros(0))
+    ok = np.isfinite(f)
+    row["c_warn"] = ",".join(sorted({e.kind for e in events if e.kind.startswith("knee") and e.level == "WARN"}))
+    if not ok.any():
+        row["c_first_strides"] = -1
+        return
+    shank = by_sensor(rec.samples)[sh]
+    fs = 1.0 / float(np.median(np.diff(shank["device_time_s"])))
+    before = shank["device_time_s"] <= t[ok][0]
+    row["c_first_strides"] = segment.count_strides(shank["gyro_dps"][before], fs)
+    row["c_cover"] = float(ok[t >= t[ok][0]].mean())
+    for key, ref in (("c_rmse_ref", ref_of(t[ok])), ("c_rmse_offline", np.interp(
+            t[ok], k.time_s, k.knee_flexion_deg, left=np.nan, right=np.nan) if k is not None and not k.reason else None)):
+        if ref is not None:
+            e = f[ok] - ref
+            e = e[np.isfinite(e)]
+            if len(e) > 10:
+                row[key] = float(np.std(e))
+
+
+def one(path: str, thigh: int | None, shank: int | None, with_causal: bool = False) -> dict:
     import gyromag
     from gyromag.acquire.errors import UserError
 
     row = {"file": os.path.basename(path), "knee": False, "why": "", "cover": np.nan, "peak": np.nan,
-           "low": np.nan, "rmse_offset": np.nan, "warnings": 0, "clock": ""}
+           "low": np.nan, "rmse_offset": np.nan, "warnings": 0, "clock": "", "c_first_strides": np.nan,
+           "c_cover": np.nan, "c_rmse_ref": np.nan, "c_rmse_offline": np.nan, "c_warn": ""}
     try:
         with contextlib.redirect_stderr(io.StringIO()):
             rec = gyromag.load(path)
@@ -44,21 +83,28 @@ def one(path: str, thigh: int | None, shank: int | None) -> dict:
     if res.alignment is not None:
         row["clock"] = res.alignment.method or "none"
     k = res.knee
+    truth = os.path.splitext(path)[0] + "_truth.npz"
+    z = np.load(truth) if os.path.exists(truth) else None
+
+    def ref_of(t):
+        if z is None or "knee_flexion_deg" not in z.files:
+            return None
+        return np.interp(t, z["device_time_s"], z["knee_flexion_deg"], left=np.nan, right=np.nan)
+
+    if with_causal and th is not None and sh is not None:
+        causal(rec, th, sh, k, row, ref_of)
     if k is None or k.reason:
         row["why"] = k.reason if k is not None else "fewer than two sensors"
         return row
     f = k.knee_flexion_deg
     row.update(knee=True, cover=float(np.isfinite(f).mean()), peak=float(np.nanpercentile(f, 99)),
                low=float(np.nanpercentile(f, 1)), warnings=len(k.warnings), why="; ".join(k.warnings))
-    truth = os.path.splitext(path)[0] + "_truth.npz"
-    if os.path.exists(truth):
-        z = np.load(truth)
-        if "knee_flexion_deg" in z.files:
-            ref = np.interp(k.time_s, z["device_time_s"], z["knee_flexion_deg"], left=np.nan, right=np.nan)
-            e = f - ref
-            ok = np.isfinite(e)
-            if ok.sum() > 10:
-                row["rmse_offset"] = float(np.std(e[ok]))
+    ref = ref_of(k.time_s)
+    if ref is not None:
+        e = f - ref
+        ok = np.isfinite(e)
+        if ok.sum() > 10:
+            row["rmse_offset"] = float(np.std(e[ok]))
     return row
 
 
@@ -68,6 +114,7 @@ def main(argv=None) -> int:
     ap.add_argument("--thigh", type=int, default=3)
     ap.add_argument("--shank", type=int, default=8)
     ap.add_argument("--csv", default=None)
+    ap.add_argument("--causal", action="store_true", help="also the causal knee (live, replay), host times given")
     args = ap.parse_args(argv)
     rows = []
     for d in args.dirs:
@@ -75,12 +122,16 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         part = []
         for i, f in enumerate(files):
-            r = one(f, args.thigh, args.shank)
+            r = one(f, args.thigh, args.shank, args.causal)
             r["dir"] = os.path.basename(os.path.normpath(d))
             part.append(r)
             print(f"{i + 1:4d}/{len(files)} {r['file'][:44]:44s} {'knee' if r['knee'] else 'NONE'} "
                   f"cover {r['cover'] * 100:5.1f}% peak {r['peak']:5.0f} low {r['low']:5.0f} "
                   f"rmse-offset {r['rmse_offset']:5.2f} clock {r['clock'] or 'host':6s} {r['why'][:90]}", flush=True)
+            if args.causal:
+                print(f"     causal: first value {r['c_first_strides']:3.0f} strides in, cover after it "
+                      f"{r['c_cover'] * 100:5.1f}%, rmse-offset vs reference {r['c_rmse_ref']:5.2f}, vs process "
+                      f"{r['c_rmse_offline']:5.2f}; {r['c_warn']}", flush=True)
         rows += part
         knees = [r for r in part if r["knee"]]
         out = [r for r in knees if not 20 <= r["peak"] <= 110]
@@ -91,6 +142,14 @@ def main(argv=None) -> int:
               f"{np.nanmax([r['peak'] for r in knees]) if knees else np.nan:.0f} deg"
               + (f"; RMSE after the mean offset: median {np.median(ref):.2f}, max {np.max(ref):.2f} deg "
                  f"over {len(ref)}" if ref else "") + f" ({time.perf_counter() - t0:.0f} s)")
+        if args.causal:
+            st = [int(r["c_first_strides"]) for r in part if np.isfinite(r["c_first_strides"])]
+            vs = [r["c_rmse_offline"] for r in part if np.isfinite(r["c_rmse_offline"])]
+            vr = [r["c_rmse_ref"] for r in part if np.isfinite(r["c_rmse_ref"])]
+            print(f"   causal: a value on {sum(x >= 0 for x in st)}/{len(part)}; strides before the first value "
+                  f"{dict(sorted(collections.Counter(st).items()))}" +
+                  (f"; RMSE after the mean offset vs process median {np.median(vs):.2f}, over 5 deg on {sum(x > 5 for x in vs)}"
+                   if vs else "") + (f"; vs the reference median {np.median(vr):.2f}, max {np.max(vr):.2f}" if vr else ""))
     if args.csv:
         import csv
 

@@ -191,6 +191,7 @@ class _Solution:
     zero: tuple | None = None  # (q_thigh, q_shank) at the standing pose
     zero_final: bool = False  # the standing pose was seen (else the zero is provisional)
     zero_gait: bool = False  # no standing pose seen yet: the zero is the knee's extension through gait
+    delta0_gait: float = 0.0  # ... made at this relative heading (rad), its delta0 while it holds
     j1: np.ndarray | None = None
     j2: np.ndarray | None = None
     delta: float = 0.0  # relative heading of the world frames (rad), knee.heading_offsets
@@ -357,10 +358,14 @@ class KneeSchedule:
             return None
         c = tc[:i1]
         q2 = knee.interp_compiled(sc, b["q_world_sensor"], c)  # quat.interp
-        j = np.minimum(sc.searchsorted(c), len(sc) - 1)  # searchsorted is >= 0 (np.clip's Python layer costs more)
+        # the shank's gyro interpolated to the thigh's times, as process pairs it (pairing.py): its
+        # sample at or after each one was up to a sample late, which moved the hinge fit (on
+        # biomechZoo's walk, whose two clocks tick together, a 1 ms jitter in the host times
+        # took one leg's knee from 9.1 to 4.1 deg RMSE against Vicon)
+        gb = b["gyro_dps"]
+        g2 = np.column_stack([np.interp(c, sc, gb[:, i]) for i in range(3)])
         self.no_shank = knee.unpaired_compiled(sc, b["device_time_s"], c, self.ks.max_shank_gap_s)
-        out = (a["device_time_s"][:i1], a["timeline_s"][:i1], c, a["q_world_sensor"][:i1], q2, a["gyro_dps"][:i1],
-               b["gyro_dps"][j])
+        out = (a["device_time_s"][:i1], a["timeline_s"][:i1], c, a["q_world_sensor"][:i1], q2, a["gyro_dps"][:i1], g2)
         # drop what no later knee sample needs: done thigh samples (none left: an empty list, which
         # the next run need not concatenate), shank samples before them
         self.thigh.keep_from(i1, a)
@@ -477,6 +482,8 @@ class KneeSchedule:
                                         since_s=self.reopen_c)
         if len(q1) >= self.ks.heading_min_pairs and self.ks.align_relative_heading:
             sol.delta, sol.delta0, sol.flip = knee.heading_offsets(q1, q2, sol.j1, sol.j2, sol.zero, sol.flip)
+            if sol.zero_gait:  # that zero is a relative orientation made at delta0_gait: not re-derived from
+                sol.delta0 = sol.delta0_gait  # its pair's axes, which the first fits leave 20 deg off
 
     def _fit_axis(self, at, events) -> bool:
         """An axis fit on the kept pairs: the gyro hinge fit, its thigh axis refined on the
@@ -499,7 +506,7 @@ class KneeSchedule:
                                    f"{ks.min_strides} needed")
             self._rejected("hinge" if ratio > limit else "strides", first, at, events)
             return False
-        old = (sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip, sol.zero, sol.zero_gait)
+        old = (sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip, sol.zero, sol.zero_gait, sol.delta0_gait)
         sol.j1, sol.j2 = j1, j2
         sol.flip = None  # new axes: choose the relative-heading branch afresh
         self._fit_delta()
@@ -508,9 +515,12 @@ class KneeSchedule:
             self._zero_from_gait()
         recent = max(1, int(round(2 * ks.heading_refit_s * self.fs / self.stride)))  # pairs in today's frames
         q1r, q2r = q1[-recent:], q2[-recent:]
+        if sol.zero_gait:  # checked where that zero holds: the gait it was taken from, at its heading
+            _, _, q1r, q2r = self._gait_pairs(max(1, int(round(ks.heading_refit_s * self.fs / self.stride))),
+                                              since_s=self.reopen_c)
         span = self._sign_and_check(q1r, q2r, ratio, at, events)
         if span is not None:  # no knee's flexion (as knee_offline refuses it): not taken
-            sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip, sol.zero, sol.zero_gait = old
+            sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip, sol.zero, sol.zero_gait, sol.delta0_gait = old
             self.last_rejection = (f"the flexion would span {span[0]:.0f} to {span[1]:.0f} deg, outside a knee's "
                                    f"{ks.possible_flexion_deg[0]:g} to {ks.possible_flexion_deg[1]:g}")
             self._rejected("range", first, at, events)
@@ -556,6 +566,8 @@ class KneeSchedule:
         if not (lo <= p1 and p99 <= hi):
             return float(p1), float(p99)
         for kind, w in knee.check_solution(self.ks, ratio, float(p99), float(p1)).items():
+            if kind == "zero" and sol.zero_gait:
+                continue  # a zero from gait is no straight stance, and the no-standing-pose event says so
             if kind not in self.checks_said:  # one event per kind of warning, not per fit
                 self.checks_said.add(kind)
                 events.append(self._event("knee-uncertain", w, at, "WARN"))
@@ -565,35 +577,31 @@ class KneeSchedule:
         """No standing pose seen: the zero becomes the knee's most extended posture over the last
         heading_refit_s of gait (knee_offline._zero_at_extension's rule: the mean relative
         orientation where the flexion is within 2 deg of its 2nd percentile), with j1 signed by
-        knee.flexion_sign's rule for a zero in gait (the flexion's long tail is positive)."""
+        knee.flexion_sign's rule for a zero in gait (the flexion's long tail is positive). The
+        flexion here is the twist about j1 from the window's first relative orientation, at the
+        relative heading in force: no zero pair, whose relative heading the first fits leave
+        tens of degrees off, enters it."""
         sol = self.sol
         _, _, q1, q2 = self._gait_pairs(max(1, int(round(self.ks.heading_refit_s * self.fs / self.stride))),
                                         since_s=self.reopen_c)
         if len(q1) < self.ks.heading_min_pairs:
             return
-
-        def flexion():
-            return knee.flexion_deg(*knee.relative_pair(q1, q2, sol.zero[0], sol.zero[1], sol.delta, sol.delta0),
-                                    sol.j1)
-
-        f = flexion()
+        q_rel = knee.relative(q1, quat.mul(knee.rz(np.full(len(q1), sol.delta)), q2))
+        f = knee.flexion_deg(q_rel, q_rel[0], sol.j1)
         if knee.flexion_sign(*np.percentile(f, (1, 99, 50))) < 0:
-            sol.j1, sol.flip = -sol.j1, None  # j1 flipped: so does the branch
-            self._fit_delta()
-            f = flexion()
+            # j1 and the branch flip together: the relative heading stays (knee.heading_offsets)
+            sol.j1, sol.flip, f = -sol.j1, (None if sol.flip is None else not sol.flip), -f
         p2 = np.percentile(f, 2)
         near = np.abs(f - p2) <= 2.0
         if not near.any():
             near = np.argsort(np.abs(f - p2))[:10]
-        q_rel0 = knee.mean_quat(knee.relative(q1[near], quat.mul(knee.rz(np.full(len(q1[near]), sol.delta)), q2[near])))
+        q_rel0 = knee.mean_quat(q_rel[near])
         # as a pair of world orientations whose relative one is q_rel0 at the relative heading in
-        # force: the thigh's at the most extended sample, where its flexion axis is horizontal (a
-        # pair (identity, q_rel0) would leave the heading at the zero undefined for an axis along
-        # the thigh sensor's z)
+        # force (the thigh's at the most extended sample), held at that heading (delta0_gait)
         z1 = q1[int(np.argmin(np.abs(f - p2)))]
         sol.zero = (z1, quat.mul(knee.rz(-sol.delta), quat.mul(z1, q_rel0)))
         sol.zero_gait = True
-        self._fit_delta()  # the relative heading at the new zero pair (its branch kept)
+        sol.delta0 = sol.delta0_gait = sol.delta
 
     def _refine_axes(self):
         """segment.refine_axes on the gait pairs since the latest heading re-open (one relative
@@ -613,7 +621,7 @@ class KneeSchedule:
     def _change_event(self, old, q1, q2, ratio, strides, at, events):
         """An event when the new solution moves the recent knee angles by more than change_event_deg."""
         sol = self.sol
-        j1o, _, do, d0o, _, zo, _ = old
+        j1o, _, do, d0o, _, zo, _, _ = old
         if j1o is None or not len(q1):
             return
         before = knee.flexion_deg(*knee.relative_pair(q1, q2, zo[0], zo[1], do, d0o), j1o)

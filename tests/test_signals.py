@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 GYROMAG = str(Path(sys.executable).with_name("gyromag"))
 
 
@@ -60,3 +62,26 @@ def test_sigterm_on_replay_is_ctrl_c_and_leaves_no_half_written_rrd(tmp_path):
     assert p.returncode == 130, err
     assert "Traceback" not in err
     assert list(d.iterdir()) == []
+
+
+def test_a_signal_inside_numbas_compiler_lock_waits_until_it_is_free():
+    """A kernel's first call compiles it or loads it through LLVM, which calls back into Python
+    by ctypes under numba's compiler lock: a KeyboardInterrupt raised there is ignored and LLVM
+    crashes (a SIGTERM on replay gave exit -11). Inside the lock the signal is held; it is
+    raised once the lock is free."""
+    from numba.core.compiler_lock import global_compiler_lock
+
+    from gyromag.viz.boundary import sigterm_as_sigint
+
+    with sigterm_as_sigint():
+        with global_compiler_lock:
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(20):
+                time.sleep(0.01)  # bytecodes run: the handler has been called, and raised nothing
+        with pytest.raises(KeyboardInterrupt):
+            for _ in range(200):
+                time.sleep(0.01)
+    with sigterm_as_sigint():
+        with pytest.raises(KeyboardInterrupt):  # outside the lock: at once
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)

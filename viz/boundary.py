@@ -43,23 +43,53 @@ def save_traceback(exc: BaseException) -> str | None:
         return None
 
 
+def _numba_lock():
+    """numba's global compiler lock, if numba is loaded (else None)."""
+    m = sys.modules.get("numba.core.compiler_lock")
+    return m.global_compiler_lock if m is not None else None
+
+
+_resending = threading.Event()
+
+
 def _interrupt(signum, frame):
-    raise KeyboardInterrupt
+    """Ctrl-C and SIGTERM: KeyboardInterrupt, except inside numba's compiler lock (a kernel's
+    first call in a process, which compiles it or loads it from the cache through LLVM). LLVM
+    calls back into Python there by ctypes, which ignores an exception raised in the callback,
+    and LLVM goes on with a broken buffer: a segfault (exit -11, seen on a SIGTERM during a
+    replay). There the signal is sent again once the lock is free."""
+    lock = _numba_lock()
+    if lock is None or not lock.is_locked():  # is_locked: held by this (the main) thread
+        raise KeyboardInterrupt
+    if _resending.is_set():
+        return
+
+    def resend():  # the lock is free once this thread can take it
+        while not lock._lock.acquire(timeout=0.05):
+            pass
+        lock._lock.release()
+        _resending.clear()
+        os.kill(os.getpid(), signum)
+
+    _resending.set()
+    threading.Thread(target=resend, name="gyromag-signal", daemon=True).start()
 
 
 class sigterm_as_sigint:
     """SIGTERM (kill, a service manager, timeout) raises KeyboardInterrupt as Ctrl-C does, so every
-    command's Ctrl-C path (files closed, links removed, .rrd finalised) also runs on SIGTERM."""
+    command's Ctrl-C path (files closed, links removed, .rrd finalised) also runs on SIGTERM; both
+    wait while numba compiles or loads a kernel (_interrupt)."""
 
     def __enter__(self):
-        self._old = None
+        self._old = {}
         if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGTERM, _interrupt)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, _interrupt)
         return self
 
     def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGTERM, self._old)
+        for sig, h in self._old.items():
+            signal.signal(sig, h)
         return False
 
 

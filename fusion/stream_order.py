@@ -42,6 +42,13 @@ class StreamOrderSettings:
     clocks (two recordings concatenated, a buffered transport) fails it."""
     max_drift_ppm: float = 1000.0
     """a line steeper than this is no clock (ppm); default 1000 (crystals: tens of ppm)."""
+    min_shared: float = 0.9
+    """where at least this share of B's bracketed frames carry the device time of A's frame next
+    to it in the stream (unitless; default 0.9), the two sensors stamp the same instants: one
+    clock (synchronised sensors, one logger), and the offset is 0 where the brackets admit it.
+    The brackets alone put it half a frame off (the middle of [-period, 0]): 5 ms on
+    biomechZoo's synchronised walk, which took the knee's RMSE against Vicon from 4.27 / 3.78
+    to 4.96 / 4.47 deg. Independent clocks, which drift, stamp the same microsecond rarely."""
 
 
 class OrderBrackets:
@@ -54,7 +61,8 @@ class OrderBrackets:
         self.max_pending = int(max_pending)
         self.last_s: dict[int, float] = {}  # sensor -> device time of its last frame so far
         self.pending: dict[tuple, list] = {}  # (a, b) -> [(t_b, t_a_prev) arrays] waiting for A's next frame
-        self.windows: dict[tuple, dict] = {}  # (a, b) -> {window: [n, sum of mids, max lo, min hi, sum widths]}
+        self.windows: dict[tuple, dict] = {}  # (a, b) -> {window: [n, sum of mids, max lo, min hi, sum widths,
+        #                                                          frames whose time is its neighbour's]}
         self.span_s: dict[int, list] = {}  # sensor -> [first, last] device time
 
     def add(self, sensor_id: np.ndarray, device_time_s: np.ndarray) -> None:
@@ -122,13 +130,14 @@ class OrderBrackets:
         np.maximum.at(mx, inv, lo)
         mn = np.full(len(uw), np.inf)
         np.minimum.at(mn, inv, hi)
+        same = np.bincount(inv, (np.abs(lo) < 1e-6) | (np.abs(hi) < 1e-6))  # B's time is a neighbour's of A
         for i, wi in enumerate(uw.tolist()):
             r = win.get(wi)
             if r is None:
-                win[wi] = [int(n[i]), float(mid[i]), float(mx[i]), float(mn[i]), float(width[i])]
+                win[wi] = [int(n[i]), float(mid[i]), float(mx[i]), float(mn[i]), float(width[i]), float(same[i])]
             else:
                 r[0] += int(n[i]); r[1] += float(mid[i]); r[2] = max(r[2], float(mx[i]))
-                r[3] = min(r[3], float(mn[i])); r[4] += float(width[i])
+                r[3] = min(r[3], float(mn[i])); r[4] += float(width[i]); r[5] += float(same[i])
 
 
 @dataclass
@@ -140,8 +149,13 @@ class OrderLine(ClockLine):
     windows: int = 0
     consistent: float = 0.0
     """share of the windows whose brackets the line passes through."""
+    shared: bool = False
+    """the two sensors stamp the same instants (StreamOrderSettings.min_shared): offset 0, no drift."""
 
     def describe(self) -> str:
+        if self.shared:
+            return (f"from the frames' order in the stream: the two sensors stamp the same instants, one clock "
+                    f"({self.windows} windows, {self.consistent * 100:.0f} % consistent)")
         return (f"from the frames' order in the stream (one frame of either within {self.width_s * 1e3:.0f} ms; "
                 f"{self.windows} windows, {self.consistent * 100:.0f} % consistent)")
 
@@ -156,7 +170,7 @@ def order_line(br: OrderBrackets | None, a: int, b: int, settings: StreamOrderSe
     if len(rows) < st.min_windows:
         return OrderLine(reason="the two sensors' frames do not interleave in one stream")
     v = np.array([rows[w] for w in sorted(rows)], dtype=np.float64)
-    n, mid_sum, max_lo, min_hi, width_sum = v.T
+    n, mid_sum, max_lo, min_hi, width_sum, same = v.T
     cross = max_lo <= min_hi
     est = np.where(cross, 0.5 * (max_lo + min_hi), mid_sum / n)
     t_b = (np.array(sorted(rows), dtype=np.float64) + 0.5) * br.window_s
@@ -188,5 +202,9 @@ def order_line(br: OrderBrackets | None, a: int, b: int, settings: StreamOrderSe
         slope, intercept = float(p[0]), float(p[1])
     if abs(slope) * float(np.ptp(t_a)) < 0.25 * width:
         slope, intercept = 0.0, float(np.median(est[inside] if inside.any() else est))
+    shared = float(same.sum()) >= st.min_shared * float(n.sum()) and float(np.mean(
+        (max_lo <= 1e-6) & (min_hi >= -1e-6))) >= st.min_consistent  # 0 inside the brackets
+    if shared:
+        slope, intercept = 0.0, 0.0
     return OrderLine(offset_s=float(intercept), drift_ppm=float(slope) * 1e6, t_ref_s=t_ref, width_s=width,
-                     windows=len(rows), consistent=consistent)
+                     windows=len(rows), consistent=consistent, shared=shared)

@@ -65,6 +65,20 @@ def test_the_frames_order_brackets_the_offset_chunk_by_chunk(walk):
     assert not a.found and "do not interleave" in a.reason
 
 
+def test_sensors_that_stamp_the_same_instants_share_one_clock(walk, tmp_path, capsys):
+    """Synchronised sensors (one logger, or clocks synced before the walk) stamp the same
+    instants: the brackets alone put the offset half a frame off, the shared stamps say 0. Two
+    clocks that differ (the walk fixture's 0.37 s and 40 ppm) are not taken for one."""
+    sim = scenarios.generate("walk-park", seed=5, duration_s=40.0, clock_offset_s=0.0, clock_drift_ppm=0.0)
+    a = order_line(scan([sim.samples]).order, 1, 2)
+    assert a.found and a.shared and a.offset_s == 0.0 and a.drift_ppm == 0.0, a
+    b = order_line(scan([walk.samples]).order, 1, 2)
+    assert b.found and not b.shared and abs(b.offset_at_s(20.0) - 0.37) < 0.011, b
+    assert main(["process", str(_bin(tmp_path / "x.bin", sim.samples)), "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    assert "the two sensors stamp the same instants, one clock" in err and "offset +0.0000 s" in err, err
+
+
 def test_the_frames_order_of_two_recordings_one_after_the_other_is_refused(walk):
     """A stream whose order does not follow one pair of clocks: the second half's shank frames
     sit 5 s later in the stream than their clock says."""

@@ -260,7 +260,9 @@ def solve(paired: Spill, fs_hz: float, settings: OfflineKneeSettings | None = No
         t0 = float(paired.read(0, 1)["t_s"][0])
         late = g["t_s"] >= t0 + st.moving_start_settle_s
         g = g[late] if np.count_nonzero(late) >= st.min_late_rows else g
-    fit = segment.fit_hinge_axes(g["g1_dps"], g["g2_dps"], max_samples=len(g))
+    up = (stand["a1_g"].mean(axis=0), stand["a2_g"].mean(axis=0)) if stand is not None else \
+        (g["a1_g"].mean(axis=0), g["a2_g"].mean(axis=0))  # each segment's long axis (segment.fit_hinge_axes)
+    fit = segment.fit_hinge_axes(g["g1_dps"], g["g2_dps"], max_samples=len(g), up1=up[0], up2=up[1])
     if fit is None:
         out.reason = "too few gait samples for the flexion axis: no knee"
         return out
@@ -297,8 +299,6 @@ def solve(paired: Spill, fs_hz: float, settings: OfflineKneeSettings | None = No
                       "knee's; are both sensors on one leg, above and below the knee? no knee")
         return out
     j2c = _aligned_shank_axis(sol.zero, sol.j1, j2, sol.delta0_rad)
-    up = (stand["a1_g"].mean(axis=0), stand["a2_g"].mean(axis=0)) if stand is not None else \
-        (g["a1_g"].mean(axis=0), g["a2_g"].mean(axis=0))
     sol.c1, sol.c2 = knee.segment_axes(sol.j1, up[0]), knee.segment_axes(j2c, up[1])
     _, add0, rot0 = knee.jcs_angles_deg(sol.zero[0][None], sol.zero[1][None], np.array([sol.delta0_rad]), sol.c1,
                                         sol.c2, side)

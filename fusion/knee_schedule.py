@@ -492,7 +492,8 @@ class KneeSchedule:
         moves the angle by more than ``change_event_deg`` is an event. Returns whether it was taken."""
         sol, ks = self.sol, self.ks
         g1, g2, q1, q2 = self.pairs.last()
-        r = segment.fit_hinge_axes(g1, g2, sol.j1, sol.j2, min_rate_dps=ks.gait_dps)
+        up1, up2 = self._long_axes(q1, q2)
+        r = segment.fit_hinge_axes(g1, g2, sol.j1, sol.j2, min_rate_dps=ks.gait_dps, up1=up1, up2=up2)
         if r is None:
             self.last_rejection = "too few gait pairs"
             return False
@@ -542,6 +543,15 @@ class KneeSchedule:
             self.rejections_said.add(kind)
         events.append(self._event("knee-axis-rejected", f"knee: flexion-axis fit not used ({self.last_rejection})"
                                   + ("; no knee until one passes" if first else "; the previous one is kept"), at, "WARN"))
+
+    def _long_axes(self, q1, q2):
+        """Each segment's long axis in its sensor's frame, for the hinge fit's prior
+        (segment.fit_hinge_axes): the world's up seen from the sensor at the standing pose, or
+        its mean over the kept pairs until one is seen (as process takes the accelerometer's)."""
+        z = np.array([0.0, 0.0, 1.0])
+        if self.sol.zero_final:
+            q1, q2 = self.sol.zero[0][None], self.sol.zero[1][None]
+        return tuple(quat.rotate(quat.conj(q), np.broadcast_to(z, (len(q), 3))).mean(axis=0) for q in (q1, q2))
 
     def _sign_and_check(self, q1, q2, ratio, at, events):
         """j1's sign for positive flexion on the recent pairs, and the solution's checks

@@ -39,12 +39,22 @@ def hinge_jacobian(p: np.ndarray, w1: np.ndarray, w2: np.ndarray) -> np.ndarray:
 
 
 def fit_hinge_axes(gyro1_dps: np.ndarray, gyro2_dps: np.ndarray, j1_init=None, j2_init=None,
-                   max_samples: int = 3000, min_rate_dps: float = 30.0):
+                   max_samples: int = 3000, min_rate_dps: float = 30.0, up1=None, up2=None,
+                   tilt_dps: float = 30.0):
     """Seel 2014 hinge axes (j1 in sensor 1's frame, j2 in sensor 2's) from paired gyro samples.
 
     Uses the samples where either rate exceeds ``min_rate_dps`` (at most ``max_samples``, evenly
     spaced, so the cost is bounded). Returns (j1, j2, rms_residual_dps) or None when too few samples.
-    """
+
+    ``up1``, ``up2``: each segment's long axis in its sensor's frame (its "up" standing, or over
+    gait), or None. Given, the knee's axis is held across them: the fit starts from the dominant
+    rotation axis made perpendicular to it, and an axis along it costs as much as ``tilt_dps``
+    more hinge residual RMS (deg/s; sin of the tilt from perpendicular times it; default 30: a
+    20 deg tilt costs 10 deg/s, under a fifth of a real knee's residual). Seel's residual is flat
+    enough that a thigh which turns much about its own long axis (a loose strap) pulls j1 onto
+    it: on Marpino's walks j1 came 24-33 deg from the thigh's long axis on 10 trials of one
+    walker, whose other trials had it at 72-78, and their knees peaked at 31-47 deg against 59-73.
+    The shank's axis was 69-90 deg from its long axis on every real walk."""
     w1, w2 = _gait(gyro1_dps, gyro2_dps, min_rate_dps)
     if len(w1) < 50:
         return None
@@ -57,16 +67,44 @@ def fit_hinge_axes(gyro1_dps: np.ndarray, gyro2_dps: np.ndarray, j1_init=None, j
         _, _, vt = np.linalg.svd(w - 0.0, full_matrices=False)
         return vt[0]
 
-    j1_0 = dominant(w1) if j1_init is None else np.asarray(j1_init, float)
-    j2_0 = dominant(w2) if j2_init is None else np.asarray(j2_init, float)
+    ups = [None if u is None else np.asarray(u, float) / np.linalg.norm(u) for u in (up1, up2)]
+
+    def across(j, u):  # j made perpendicular to u (kept as it is if it lies along u)
+        if u is None:
+            return j
+        v = j - (j @ u) * u
+        return v / np.linalg.norm(v) if np.linalg.norm(v) > 1e-6 else j
+
+    j1_0 = across(dominant(w1), ups[0]) if j1_init is None else np.asarray(j1_init, float)
+    j2_0 = across(dominant(w2), ups[1]) if j2_init is None else np.asarray(j2_init, float)
     p0 = np.r_[_angles(j1_0), _angles(j2_0)]
     from scipy.optimize import (
         least_squares,  # imported on first use: 0.3 s that live start-up and process need not wait for
     )
 
-    sol = least_squares(hinge_residual, p0, jac=hinge_jacobian, args=(w1, w2), method="lm", max_nfev=200)
+    if ups[0] is None and ups[1] is None:
+        sol = least_squares(hinge_residual, p0, jac=hinge_jacobian, args=(w1, w2), method="lm", max_nfev=200)
+        e = sol.fun
+    else:
+        k = np.radians(tilt_dps) * np.sqrt(len(w1))  # n (k d / sqrt n)^2 = n (tilt d)^2 on the summed squares
+        us = [np.zeros(3) if u is None else u for u in ups]
+
+        def residual(p):
+            return np.r_[hinge_residual(p, w1, w2), k * (us[0] @ _unit(p[0], p[1])), k * (us[1] @ _unit(p[2], p[3]))]
+
+        def jacobian(p):
+            rows = []
+            for u, th, ph, c in ((us[0], p[0], p[1], 0), (us[1], p[2], p[3], 2)):
+                r = np.zeros(4)
+                r[c] = k * (u @ np.array([-np.sin(th) * np.cos(ph), -np.sin(th) * np.sin(ph), np.cos(th)]))
+                r[c + 1] = k * (u @ np.array([-np.cos(th) * np.sin(ph), np.cos(th) * np.cos(ph), 0.0]))
+                rows.append(r)
+            return np.vstack([hinge_jacobian(p, w1, w2), rows])
+
+        sol = least_squares(residual, p0, jac=jacobian, method="lm", max_nfev=200)
+        e = sol.fun[:-2]
     j1, j2 = _unit(sol.x[0], sol.x[1]), _unit(sol.x[2], sol.x[3])
-    return j1, j2, float(np.degrees(np.sqrt(np.mean(sol.fun ** 2))))
+    return j1, j2, float(np.degrees(np.sqrt(np.mean(e ** 2))))
 
 
 def _gait(gyro1_dps, gyro2_dps, min_rate_dps: float):

@@ -265,6 +265,24 @@ def test_without_a_standing_pose_the_sign_does_not_depend_on_where_the_recording
     assert np.corrcoef(k[late, 1], ref)[0, 1] > 0.95 and np.std(k[late, 1] - ref) < 3.0
 
 
+def test_a_thigh_that_turns_about_its_long_axis_keeps_the_knees_axis_across_it(tmp_path):
+    """Twice the default soft tissue: the thigh's rate is then mostly about its own long axis
+    (its main rotation axis 11 deg from it, as on 10 of one Marpino walker's trials) and Seel's
+    fit alone pulled j1 toward it (10.4 deg RMSE here). The prior that the knee's axis lies
+    across each segment's long axis (segment.fit_hinge_axes' up1/up2) keeps it."""
+    import dataclasses
+
+    from gyromag.acquire.sim.trajectory import WalkSettings
+
+    sim = scenarios.generate("walk-park", seed=2, duration_s=60.0,
+                             walk=dataclasses.replace(WalkSettings(), soft_tissue=2.0))
+    assert main(["process", str(_bin(tmp_path / "x.bin", sim.samples)), "--out", str(tmp_path / "o")]) == 0
+    k = _knee_csv(tmp_path / "o" / "knee.csv")
+    m = (k[:, 0] > 8.0) & np.isfinite(k[:, 1])
+    e = k[m, 1] - np.interp(k[m, 0], sim.knee["t_s"], sim.knee["knee_deg"])
+    assert np.sqrt(np.mean(e ** 2)) < 3.0, np.sqrt(np.mean(e ** 2))
+
+
 def _vendor_csv(path, s):
     """One sensor's samples as the vendor software writes them (docs/vendor-csv.md: Shift-JIS,
     metadata lines, seq at 100 Hz, acc with the vendor's sign)."""

@@ -38,8 +38,8 @@ class CausalKneeSettings(knee.KneeGates):
     """a first axis fit that failed the gate is tried again this much later (s); default 1."""
     min_strides: int = 3
     """gate: a first axis fit needs at least this many strides among its pairs (the shank's swing
-    peaks, segment.count_strides); default 3. On the Marpino walks (126 legs with a standing
-    pose) the first value then comes 2-4 strides into the walk."""
+    peaks, segment.count_strides); default 3. On Marpino's walks (standing starts) the first
+    value then comes 3 strides in on 131 of 132 legs (benchmarks/real_walks.py --causal)."""
     max_shank_gap_s: float = 0.1
     """no knee where the shank's samples are further apart than this, or have ended (s); default 0.1
     (a lost frame or two is interpolated, a stopped or stuck shank never is)."""

@@ -173,6 +173,14 @@ def branch_cost(q1, q2, zero, delta, delta0) -> float:
     return float(np.mean(quat.angle_rad(quat.mul(qr, quat.conj(qr0))) ** 2))
 
 
+def extension_rows(flexion_deg: np.ndarray, p2_deg: float) -> np.ndarray:
+    """The rows at the knee's extension through gait, whose mean relative orientation is the zero
+    where there is no standing pose: flexion within 2 deg of its 2nd percentile ``p2_deg``, else
+    the 10 nearest it (a boolean mask, or indices)."""
+    near = np.abs(flexion_deg - p2_deg) <= 2.0
+    return near if near.any() else np.argsort(np.abs(flexion_deg - p2_deg))[:10]
+
+
 def flexion_sign(p1_deg: float, p99_deg: float, p50_deg: float | None = None) -> float:
     """The sign that makes a twist series with 1st/99th percentiles p1, p99 about j1 positive
     in flexion. Against the standing pose (``p50_deg`` None): its 99th percentile exceeds minus

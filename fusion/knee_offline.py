@@ -315,9 +315,7 @@ def _zero_at_extension(sol: KneeSolution, g: np.ndarray, p2_deg: float) -> None:
     percentile ``p2_deg`` (written as a zero pair (identity, q_rel0), delta0 0)."""
     flex, _, _ = sol.angles(_inside(g))
     d = sol.delta(g["t_s"])
-    near = np.abs(flex - p2_deg) <= 2.0
-    if not near.any():
-        near = np.argsort(np.abs(flex - p2_deg))[:10]
+    near = knee.extension_rows(flex, p2_deg)
     q_rel = knee.relative(g["q1"][near], quat.mul(knee.rz(d[near]), g["q2"][near]))
     sol.zero = (np.array([1.0, 0.0, 0.0, 0.0]), knee.mean_quat(q_rel))
     sol.delta0_rad = 0.0

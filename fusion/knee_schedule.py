@@ -14,7 +14,7 @@ hinge residual within ``poor_hinge_ratio``, ``min_strides`` strides), else tried
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 from gyromag.acquire.events import Event
@@ -197,6 +197,11 @@ class _Solution:
     delta: float = 0.0  # relative heading of the world frames (rad), knee.heading_offsets
     delta0: float = 0.0  # ... at the standing pose
     flip: bool | None = None  # its 180-deg branch for the current axes (None: not chosen yet)
+
+    def set_from(self, other: "_Solution") -> None:
+        """Every field as ``other``'s (a solution not taken puts the one before back)."""
+        for f in fields(self):
+            setattr(self, f.name, getattr(other, f.name))
 
 
 class KneeSchedule:
@@ -468,6 +473,12 @@ class KneeSchedule:
         if sol.j1 is not None and (sol.zero_final or sol.zero_gait):
             axes[a:b] = sol.j1
 
+    def _heading_pairs(self):
+        """The gait pairs of the last heading_refit_s since the latest heading re-open: the relative
+        heading is fitted on them, and a zero from gait is taken and checked on them."""
+        return self._gait_pairs(max(1, int(round(self.ks.heading_refit_s * self.fs / self.stride))),
+                                since_s=self.reopen_c)
+
     def _gait_pairs(self, count=None, since_s: float = -np.inf):
         """The kept pairs (``_PairWindow.last``) where either |w| exceeds gait_dps."""
         g1, g2, q1, q2 = self.pairs.last(count, since_s)
@@ -478,8 +489,7 @@ class KneeSchedule:
         """Relative heading from the last heading_refit_s of gait pairs, none from before the latest
         heading re-open."""
         sol = self.sol
-        _, _, q1, q2 = self._gait_pairs(max(1, int(round(self.ks.heading_refit_s * self.fs / self.stride))),
-                                        since_s=self.reopen_c)
+        _, _, q1, q2 = self._heading_pairs()
         if len(q1) >= self.ks.heading_min_pairs and self.ks.align_relative_heading:
             sol.delta, sol.delta0, sol.flip = knee.heading_offsets(q1, q2, sol.j1, sol.j2, sol.zero, sol.flip)
             if sol.zero_gait:  # that zero is a relative orientation made at delta0_gait: not re-derived from
@@ -507,7 +517,7 @@ class KneeSchedule:
                                    f"{ks.min_strides} needed")
             self._rejected("hinge" if ratio > limit else "strides", first, at, events)
             return False
-        old = (sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip, sol.zero, sol.zero_gait, sol.delta0_gait)
+        old = replace(sol)
         sol.j1, sol.j2 = j1, j2
         sol.flip = None  # new axes: choose the relative-heading branch afresh
         self._fit_delta()
@@ -517,11 +527,10 @@ class KneeSchedule:
         recent = max(1, int(round(2 * ks.heading_refit_s * self.fs / self.stride)))  # pairs in today's frames
         q1r, q2r = q1[-recent:], q2[-recent:]
         if sol.zero_gait:  # checked where that zero holds: the gait it was taken from, at its heading
-            _, _, q1r, q2r = self._gait_pairs(max(1, int(round(ks.heading_refit_s * self.fs / self.stride))),
-                                              since_s=self.reopen_c)
+            _, _, q1r, q2r = self._heading_pairs()
         span = self._sign_and_check(q1r, q2r, ratio, at, events)
         if span is not None:  # no knee's flexion (as knee_offline refuses it): not taken
-            sol.j1, sol.j2, sol.delta, sol.delta0, sol.flip, sol.zero, sol.zero_gait, sol.delta0_gait = old
+            sol.set_from(old)
             self.last_rejection = (f"the flexion would span {span[0]:.0f} to {span[1]:.0f} deg, outside a knee's "
                                    f"{ks.possible_flexion_deg[0]:g} to {ks.possible_flexion_deg[1]:g}")
             self._rejected("range", first, at, events)
@@ -592,8 +601,7 @@ class KneeSchedule:
         relative heading in force: no zero pair, whose relative heading the first fits leave
         tens of degrees off, enters it."""
         sol = self.sol
-        _, _, q1, q2 = self._gait_pairs(max(1, int(round(self.ks.heading_refit_s * self.fs / self.stride))),
-                                        since_s=self.reopen_c)
+        _, _, q1, q2 = self._heading_pairs()
         if len(q1) < self.ks.heading_min_pairs:
             return
         q_rel = knee.relative(q1, quat.mul(knee.rz(np.full(len(q1), sol.delta)), q2))
@@ -602,10 +610,7 @@ class KneeSchedule:
             # j1 and the branch flip together: the relative heading stays (knee.heading_offsets)
             sol.j1, sol.flip, f = -sol.j1, (None if sol.flip is None else not sol.flip), -f
         p2 = np.percentile(f, 2)
-        near = np.abs(f - p2) <= 2.0
-        if not near.any():
-            near = np.argsort(np.abs(f - p2))[:10]
-        q_rel0 = knee.mean_quat(q_rel[near])
+        q_rel0 = knee.mean_quat(q_rel[knee.extension_rows(f, p2)])
         # as a pair of world orientations whose relative one is q_rel0 at the relative heading in
         # force (the thigh's at the most extended sample), held at that heading (delta0_gait)
         z1 = q1[int(np.argmin(np.abs(f - p2)))]
@@ -631,10 +636,9 @@ class KneeSchedule:
     def _change_event(self, old, q1, q2, ratio, strides, at, events):
         """An event when the new solution moves the recent knee angles by more than change_event_deg."""
         sol = self.sol
-        j1o, _, do, d0o, _, zo, _, _ = old
-        if j1o is None or not len(q1):
+        if old.j1 is None or not len(q1):
             return
-        before = knee.flexion_deg(*knee.relative_pair(q1, q2, zo[0], zo[1], do, d0o), j1o)
+        before = knee.flexion_deg(*knee.relative_pair(q1, q2, old.zero[0], old.zero[1], old.delta, old.delta0), old.j1)
         after = knee.flexion_deg(*knee.relative_pair(q1, q2, sol.zero[0], sol.zero[1], sol.delta, sol.delta0), sol.j1)
         change = float(np.sqrt(np.mean((after - before) ** 2)))
         if change > self.ks.change_event_deg:

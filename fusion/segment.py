@@ -26,14 +26,19 @@ def hinge_residual(p: np.ndarray, w1: np.ndarray, w2: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.cross(w1, _unit(p[0], p[1])), axis=1) - np.linalg.norm(np.cross(w2, _unit(p[2], p[3])), axis=1)
 
 
+def _unit_partials(theta, phi):
+    """d _unit / d theta and d _unit / d phi."""
+    return (np.array([-np.sin(theta) * np.cos(phi), -np.sin(theta) * np.sin(phi), np.cos(theta)]),
+            np.array([-np.cos(theta) * np.sin(phi), np.cos(theta) * np.cos(phi), 0.0]))
+
+
 def hinge_jacobian(p: np.ndarray, w1: np.ndarray, w2: np.ndarray) -> np.ndarray:
     """d e / d p, (n, 4): d|w x j|/dj = ((w x j) x w) / |w x j| times dj/d(theta, phi) (Seel 2014, eq. 3)."""
     cols = []
     for w, th, ph, sign in ((w1, p[0], p[1], 1.0), (w2, p[2], p[3], -1.0)):
         u = np.cross(w, _unit(th, ph))
         g = np.cross(u, w) / np.maximum(np.linalg.norm(u, axis=1), 1e-12)[:, None]
-        dth = np.array([-np.sin(th) * np.cos(ph), -np.sin(th) * np.sin(ph), np.cos(th)])
-        dph = np.array([-np.cos(th) * np.sin(ph), np.cos(th) * np.cos(ph), 0.0])
+        dth, dph = _unit_partials(th, ph)
         cols += [sign * (g @ dth), sign * (g @ dph)]
     return np.stack(cols, axis=1)
 
@@ -93,12 +98,10 @@ def fit_hinge_axes(gyro1_dps: np.ndarray, gyro2_dps: np.ndarray, j1_init=None, j
             return np.r_[hinge_residual(p, w1, w2), k * (us[0] @ _unit(p[0], p[1])), k * (us[1] @ _unit(p[2], p[3]))]
 
         def jacobian(p):
-            rows = []
-            for u, th, ph, c in ((us[0], p[0], p[1], 0), (us[1], p[2], p[3], 2)):
-                r = np.zeros(4)
-                r[c] = k * (u @ np.array([-np.sin(th) * np.cos(ph), -np.sin(th) * np.sin(ph), np.cos(th)]))
-                r[c + 1] = k * (u @ np.array([-np.cos(th) * np.sin(ph), np.cos(th) * np.cos(ph), 0.0]))
-                rows.append(r)
+            rows = np.zeros((2, 4))
+            for r, (u, c) in enumerate(((us[0], 0), (us[1], 2))):
+                dth, dph = _unit_partials(p[c], p[c + 1])
+                rows[r, c], rows[r, c + 1] = k * (u @ dth), k * (u @ dph)
             return np.vstack([hinge_jacobian(p, w1, w2), rows])
 
         sol = least_squares(residual, p0, jac=jacobian, method="lm", max_nfev=200)

@@ -32,6 +32,14 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 
+def rmse_after_offset(f: np.ndarray, ref: np.ndarray) -> float:
+    """RMSE of ``f`` against ``ref`` after removing the mean offset, where both are finite (NaN
+    with 10 such samples or fewer)."""
+    e = f - ref
+    e = e[np.isfinite(e)]
+    return float(np.std(e)) if len(e) > 10 else float("nan")
+
+
 def causal(rec, th: int, sh: int, k, row: dict, ref_of) -> None:
     """The causal knee's figures into ``row`` (see the module docstring)."""
     from gyromag.acquire.samples import by_sensor
@@ -57,10 +65,7 @@ def causal(rec, th: int, sh: int, k, row: dict, ref_of) -> None:
     for key, ref in (("c_rmse_ref", ref_of(t[ok])), ("c_rmse_offline", np.interp(
             t[ok], k.time_s, k.knee_flexion_deg, left=np.nan, right=np.nan) if k is not None and not k.reason else None)):
         if ref is not None:
-            e = f[ok] - ref
-            e = e[np.isfinite(e)]
-            if len(e) > 10:
-                row[key] = float(np.std(e))
+            row[key] = rmse_after_offset(f[ok], ref)
 
 
 def one(path: str, thigh: int | None, shank: int | None, with_causal: bool = False) -> dict:
@@ -101,10 +106,7 @@ def one(path: str, thigh: int | None, shank: int | None, with_causal: bool = Fal
                low=float(np.nanpercentile(f, 1)), warnings=len(k.warnings), why="; ".join(k.warnings))
     ref = ref_of(k.time_s)
     if ref is not None:
-        e = f - ref
-        ok = np.isfinite(e)
-        if ok.sum() > 10:
-            row["rmse_offset"] = float(np.std(e[ok]))
+        row["rmse_offset"] = rmse_after_offset(f, ref)
     return row
 
 

@@ -545,13 +545,17 @@ class KneeSchedule:
 
     def _rejected(self, kind: str, first: bool, at, events):
         """The event for a fit not used (last_rejection says why): every later one, and a first one
-        once per kind (hinge, strides, range), not at each retry axis_retry_s apart."""
+        once per kind (hinge, strides, range), not at each retry axis_retry_s apart. A first fit
+        with too few strides alone is INFO: the schedule waits for more gait, as on most real
+        walks (the first try after axis_min_motion_s found too few strides on 93 of 154 real
+        legs), and nothing is wrong with the data."""
         if first and kind in self.rejections_said:
             return
         if first:
             self.rejections_said.add(kind)
         events.append(self._event("knee-axis-rejected", f"knee: flexion-axis fit not used ({self.last_rejection})"
-                                  + ("; no knee until one passes" if first else "; the previous one is kept"), at, "WARN"))
+                                  + ("; no knee until one passes" if first else "; the previous one is kept"), at,
+                                  "INFO" if first and kind == "strides" else "WARN"))
 
     def _long_axes(self, q1, q2):
         """Each segment's long axis in its sensor's frame, for the hinge fit's prior

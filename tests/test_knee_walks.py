@@ -139,6 +139,23 @@ def test_the_causal_knee_starts_within_four_strides_of_a_lab_walk():
     assert not [e for e in events if e.kind in ("knee-uncertain", "knee-axis-rejected")]
 
 
+def test_waiting_for_a_third_stride_is_no_warning():
+    """A slower walker (0.8 strides/s) has 2 strides at the first fit's 3 s of gait: that fit
+    waits for more gait, an INFO event, and the knee follows with no warning (on real walks the
+    first try found too few strides on 93 of 154 legs, and each printed a warning)."""
+    import dataclasses
+
+    from gyromag.acquire.sim import trajectory
+    from gyromag.fusion.commands import process_recording
+
+    sim = scenarios.generate("walklab-park", seed=1, walk=dataclasses.replace(trajectory.WALKLAB, cadence_hz=0.8))
+    _, (t, flex), _, events = process_recording(_with_true_host_times(sim))
+    rejected = [e for e in events if e.kind == "knee-axis-rejected"]
+    assert len(rejected) == 1 and "2 strides, 3 needed" in rejected[0].text and rejected[0].level == "INFO", rejected
+    assert np.isfinite(flex).any()
+    assert not [e for e in events if e.kind.startswith("knee") and e.level == "WARN"]
+
+
 def test_the_knee_checks_say_what_is_implausible():
     """knee.check_solution's warnings, each against its KneeGates threshold (set on real walks)."""
     from gyromag.fusion.knee import KneeGates, check_solution, decide_branch

@@ -40,6 +40,32 @@ def test_a_changed_source_is_compiled_again(tmp_path, monkeypatch):
     assert warmup.missing(["k"]) == ["k"]
 
 
+def test_two_checkouts_of_the_same_sources_keep_their_own_stamps(tmp_path, monkeypatch):
+    """Two clones of one commit share the kernel cache folder (it is named by the sources'
+    digest), but numba caches each source path's kernels apart: each checkout's stamp is its own,
+    so neither takes the other's kernels for compiled, nor recompiles after the other did (two
+    clones' test runs at once printed "compiling" in one-line error tests)."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(warmup, "GROUPS", {"k": (("kernel.py",), ("acquire",), 3)})
+    monkeypatch.setattr(warmup, "COMMAND_GROUPS", {"process": ("k",)})
+    ran = []
+    monkeypatch.setattr(warmup, "_run_stage", lambda stage, work: ran.append(stage))
+    roots = []
+    for name, t_ns in (("a", 1), ("b", 2)):  # the same file, cloned at another time
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "kernel.py").write_text("x = 1\n")
+        os.utime(tmp_path / name / "kernel.py", ns=(t_ns, t_ns))
+        roots.append(str(tmp_path / name))
+    for root in roots:
+        monkeypatch.setattr(warmup, "_ROOT", root)
+        assert warmup.missing(["k"]) == ["k"]  # b's kernels are not a's
+        warmup.ensure_compiled("process", io.StringIO())
+    for root in roots:
+        monkeypatch.setattr(warmup, "_ROOT", root)
+        assert warmup.missing(["k"]) == []  # a's stamp outlived b's compile
+    assert ran == ["acquire", "acquire"]
+
+
 def test_a_compiled_command_says_nothing():
     err = io.StringIO()  # tests/conftest.py compiled them before the first test
     for command in ("process", "export", "ports"):

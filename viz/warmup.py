@@ -81,10 +81,18 @@ def _stamps() -> dict:
         return {}
 
 
+def _key(group: str) -> str:
+    """A group's stamp in this checkout: numba caches each source path's kernels apart (under the
+    cache folder, by the file's path), so two checkouts of the same sources share the folder but
+    not their compiled kernels, and one stamp per group made each say the other's were compiled
+    or, their files' times differing, compile again at every command that followed the other's."""
+    return f"{group} {_ROOT}"
+
+
 def missing(groups) -> list[str]:
     """The groups among ``groups`` whose kernels are not compiled for the sources as they are now."""
     have = _stamps()
-    return [g for g in groups if have.get(g) != fingerprint(g)]
+    return [g for g in groups if have.get(_key(g)) != fingerprint(g)]
 
 
 def estimate_s(groups) -> float:
@@ -138,7 +146,7 @@ def _run_stage(stage: str, work: str) -> str | None:
 def _stamp(group: str) -> None:
     path = stamp_path()
     have = _stamps()
-    have[group] = fingerprint(group)
+    have[_key(group)] = fingerprint(group)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = f"{path}.{os.getpid()}.partial"
     with open(tmp, "w") as f:

@@ -4,12 +4,17 @@ The flexion axis is found in each sensor's own frame from gyro data during gait,
 constraint of Seel, Raisch, Schauer 2014 ("IMU-based joint angle measurement for gait analysis",
 Sensors 14:6891), eq. 1-3: for a hinge, the two angular rates differ only along the axis, so
 e_i = |w1_i x j1| - |w2_i x j2| = 0 for all samples i; j1, j2 are unit vectors in spherical
-coordinates, solved by scipy.optimize.least_squares. The sign of each axis is undetermined by
-the constraint; knee.py fixes it (documented there). Quaternions are scalar-first (w, x, y, z).
+coordinates, solved by Levenberg-Marquardt (fusion/lm.py) on normal equations that numba-compiled
+loops sum in one pass (``_hinge_normal``, ``_refine_normal``; hinge_residual and hinge_jacobian
+are their numpy references). The sign of each axis is undetermined by the constraint; knee.py
+fixes it (documented there). Quaternions are scalar-first (w, x, y, z).
 """
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
+
+from .lm import LMSettings, levenberg_marquardt
 
 
 def _unit(theta, phi):
@@ -41,6 +46,98 @@ def hinge_jacobian(p: np.ndarray, w1: np.ndarray, w2: np.ndarray) -> np.ndarray:
         dth, dph = _unit_partials(th, ph)
         cols += [sign * (g @ dth), sign * (g @ dph)]
     return np.stack(cols, axis=1)
+
+
+@njit(cache=True, nogil=True)
+def _unit_and_partials(th, ph, j, dth, dph):  # pragma: no cover - compiled
+    """_unit and _unit_partials into j, dth, dph."""
+    ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
+    j[0], j[1], j[2] = ct * cp, ct * sp, st
+    dth[0], dth[1], dth[2] = -st * cp, -st * sp, ct
+    dph[0], dph[1], dph[2] = -ct * sp, ct * cp, 0.0
+
+
+@njit(cache=True, nogil=True)
+def _accumulate(A, g, row, r):  # pragma: no cover - compiled
+    """A += row row^T, g += row r (one residual's share of J^T J and J^T f)."""
+    m = row.shape[0]
+    for a in range(m):
+        g[a] += row[a] * r
+        for b in range(m):
+            A[a, b] += row[a] * row[b]
+
+
+@njit(cache=True, nogil=True)
+def _hinge_normal(w1, w2, u1, u2, k, p, A, g):  # pragma: no cover - compiled
+    """The normal equations of the hinge fit into A (J^T J) and g (J^T e); returns 1/2 |e|^2.
+    e: hinge_residual's rows (their Jacobian: hinge_jacobian), then k (u1 . j1) and k (u2 . j2)."""
+    j, dth, dph = np.empty((2, 3)), np.empty((2, 3)), np.empty((2, 3))
+    _unit_and_partials(p[0], p[1], j[0], dth[0], dph[0])
+    _unit_and_partials(p[2], p[3], j[1], dth[1], dph[1])
+    A[:] = 0.0
+    g[:] = 0.0
+    row = np.empty(4)
+    F = 0.0
+    for i in range(w1.shape[0]):
+        e = 0.0
+        for s in range(2):
+            w = w1[i] if s == 0 else w2[i]
+            sign = 1.0 if s == 0 else -1.0
+            ux = w[1] * j[s, 2] - w[2] * j[s, 1]  # u = w x j
+            uy = w[2] * j[s, 0] - w[0] * j[s, 2]
+            uz = w[0] * j[s, 1] - w[1] * j[s, 0]
+            n = np.sqrt(ux * ux + uy * uy + uz * uz)
+            e += sign * n
+            inv = 1.0 / max(n, 1e-12)
+            gx, gy, gz = (uy * w[2] - uz * w[1]) * inv, (uz * w[0] - ux * w[2]) * inv, (ux * w[1] - uy * w[0]) * inv
+            row[2 * s] = sign * (gx * dth[s, 0] + gy * dth[s, 1] + gz * dth[s, 2])
+            row[2 * s + 1] = sign * (gx * dph[s, 0] + gy * dph[s, 1] + gz * dph[s, 2])
+        _accumulate(A, g, row, e)
+        F += e * e
+    for s in range(2):  # the long axes' prior rows
+        u = u1 if s == 0 else u2
+        row[:] = 0.0
+        row[2 * s] = k * (u[0] * dth[s, 0] + u[1] * dth[s, 1] + u[2] * dth[s, 2])
+        row[2 * s + 1] = k * (u[0] * dph[s, 0] + u[1] * dph[s, 1] + u[2] * dph[s, 2])
+        r = k * (u[0] * j[s, 0] + u[1] * j[s, 1] + u[2] * j[s, 2])
+        _accumulate(A, g, row, r)
+        F += r * r
+    return 0.5 * F
+
+
+@njit(cache=True, nogil=True)
+def _refine_normal(R1, R2, cd, sd, p, A, g):  # pragma: no cover - compiled
+    """refine_axes' normal equations into A (J^T J) and g (J^T r); returns 1/2 |r|^2, with
+    r_i = R1_i j1 - Rz(delta_i + c) R2_i j2 (3 rows a sample; cd, sd: cos and sin of delta_i)."""
+    j, dth, dph = np.empty((2, 3)), np.empty((2, 3)), np.empty((2, 3))
+    _unit_and_partials(p[0], p[1], j[0], dth[0], dph[0])
+    _unit_and_partials(p[2], p[3], j[1], dth[1], dph[1])
+    cc, sc = np.cos(p[4]), np.sin(p[4])
+    A[:] = 0.0
+    g[:] = 0.0
+    a1, a2, b = np.empty(3), np.empty((3, 3)), np.empty(3)  # a2: R2 j2, R2 dth2, R2 dph2
+    J = np.empty((3, 5))
+    F = 0.0
+    for i in range(R1.shape[0]):
+        C, S = cd[i] * cc - sd[i] * sc, sd[i] * cc + cd[i] * sc  # cos, sin of delta_i + c
+        for r in range(3):
+            a1[r] = R1[i, r, 0] * j[0, 0] + R1[i, r, 1] * j[0, 1] + R1[i, r, 2] * j[0, 2]
+            J[r, 0] = R1[i, r, 0] * dth[0, 0] + R1[i, r, 1] * dth[0, 1] + R1[i, r, 2] * dth[0, 2]
+            J[r, 1] = R1[i, r, 0] * dph[0, 0] + R1[i, r, 1] * dph[0, 1] + R1[i, r, 2] * dph[0, 2]
+            a2[0, r] = R2[i, r, 0] * j[1, 0] + R2[i, r, 1] * j[1, 1] + R2[i, r, 2] * j[1, 2]
+            a2[1, r] = R2[i, r, 0] * dth[1, 0] + R2[i, r, 1] * dth[1, 1] + R2[i, r, 2] * dth[1, 2]
+            a2[2, r] = R2[i, r, 0] * dph[1, 0] + R2[i, r, 1] * dph[1, 1] + R2[i, r, 2] * dph[1, 2]
+        b[0], b[1], b[2] = C * a2[0, 0] - S * a2[0, 1], S * a2[0, 0] + C * a2[0, 1], a2[0, 2]
+        for c in range(2):  # d r / d(theta2, phi2) = -Rz R2 d j2
+            J[0, 2 + c] = -(C * a2[1 + c, 0] - S * a2[1 + c, 1])
+            J[1, 2 + c] = -(S * a2[1 + c, 0] + C * a2[1 + c, 1])
+            J[2, 2 + c] = -a2[1 + c, 2]
+        J[0, 4], J[1, 4], J[2, 4] = S * a2[0, 0] + C * a2[0, 1], -(C * a2[0, 0] - S * a2[0, 1]), 0.0  # -dRz/dc R2 j2
+        for r in range(3):
+            e = a1[r] - b[r]
+            _accumulate(A, g, J[r], e)
+            F += e * e
+    return 0.5 * F
 
 
 def fit_hinge_axes(gyro1_dps: np.ndarray, gyro2_dps: np.ndarray, j1_init=None, j2_init=None,
@@ -83,39 +180,47 @@ def fit_hinge_axes(gyro1_dps: np.ndarray, gyro2_dps: np.ndarray, j1_init=None, j
     j1_0 = across(dominant(w1), ups[0]) if j1_init is None else np.asarray(j1_init, float)
     j2_0 = across(dominant(w2), ups[1]) if j2_init is None else np.asarray(j2_init, float)
     p0 = np.r_[_angles(j1_0), _angles(j2_0)]
-    from scipy.optimize import (
-        least_squares,  # imported on first use: 0.3 s that live start-up and process need not wait for
-    )
+    # each prior row: k (u . j), k = tilt_dps in rad/s times sqrt(n), so that n (k d / sqrt n)^2 =
+    # n (tilt d)^2 on the summed squares; no long axis: no row (u = 0)
+    k = np.radians(tilt_dps) * np.sqrt(len(w1))
+    u1, u2 = (np.zeros(3) if u is None else u for u in ups)
+    w1, w2 = np.ascontiguousarray(w1), np.ascontiguousarray(w2)
+    A, g = np.empty((4, 4)), np.empty(4)
 
-    if ups[0] is None and ups[1] is None:
-        sol = least_squares(hinge_residual, p0, jac=hinge_jacobian, args=(w1, w2), method="lm", max_nfev=200)
-        e = sol.fun
-    else:
-        k = np.radians(tilt_dps) * np.sqrt(len(w1))  # n (k d / sqrt n)^2 = n (tilt d)^2 on the summed squares
-        us = [np.zeros(3) if u is None else u for u in ups]
+    def normal(p):
+        return _hinge_normal(w1, w2, u1, u2, k, p, A, g), A.copy(), g.copy()
 
-        def residual(p):
-            return np.r_[hinge_residual(p, w1, w2), k * (us[0] @ _unit(p[0], p[1])), k * (us[1] @ _unit(p[2], p[3]))]
-
-        def jacobian(p):
-            rows = np.zeros((2, 4))
-            for r, (u, c) in enumerate(((us[0], 0), (us[1], 2))):
-                dth, dph = _unit_partials(p[c], p[c + 1])
-                rows[r, c], rows[r, c + 1] = k * (u @ dth), k * (u @ dph)
-            return np.vstack([hinge_jacobian(p, w1, w2), rows])
-
-        sol = least_squares(residual, p0, jac=jacobian, method="lm", max_nfev=200)
-        e = sol.fun[:-2]
-    j1, j2 = _unit(sol.x[0], sol.x[1]), _unit(sol.x[2], sol.x[3])
+    x, _ = levenberg_marquardt(normal, p0, LMSettings(max_iter=200))
+    e = hinge_residual(x, w1, w2)
+    j1, j2 = _unit(x[0], x[1]), _unit(x[2], x[3])
     return j1, j2, float(np.degrees(np.sqrt(np.mean(e ** 2))))
 
 
 def _gait(gyro1_dps, gyro2_dps, min_rate_dps: float):
-    w1 = np.radians(np.asarray(gyro1_dps, dtype=np.float64))
-    w2 = np.radians(np.asarray(gyro2_dps, dtype=np.float64))
-    ok = np.isfinite(w1).all(1) & np.isfinite(w2).all(1)
-    ok &= np.maximum(np.linalg.norm(w1, axis=1), np.linalg.norm(w2, axis=1)) > np.radians(min_rate_dps)
-    return w1[ok], w2[ok]
+    """The paired rates (rad/s) where both are finite and either exceeds ``min_rate_dps``."""
+    g1 = np.ascontiguousarray(gyro1_dps, dtype=np.float64)
+    g2 = np.ascontiguousarray(gyro2_dps, dtype=np.float64)
+    return _gait_rows(g1, g2, float(np.radians(min_rate_dps)))
+
+
+@njit(cache=True, nogil=True)
+def _gait_rows(g1, g2, min_rate_rad):  # pragma: no cover - compiled
+    """_gait as one loop (numpy's radians, isfinite, norms and gathers of ~10 k pairs cost ~0.7 ms
+    a knee refit; the same products and sums, the same bits: tests/test_fusion_segment.py)."""
+    n = g1.shape[0]
+    w1, w2 = np.empty((n, 3)), np.empty((n, 3))
+    k = 0
+    for i in range(n):
+        finite = True
+        for c in range(3):
+            w1[k, c] = g1[i, c] * (np.pi / 180.0)
+            w2[k, c] = g2[i, c] * (np.pi / 180.0)
+            finite = finite and np.isfinite(w1[k, c]) and np.isfinite(w2[k, c])
+        n1 = np.sqrt(w1[k, 0] * w1[k, 0] + w1[k, 1] * w1[k, 1] + w1[k, 2] * w1[k, 2])
+        n2 = np.sqrt(w2[k, 0] * w2[k, 0] + w2[k, 1] * w2[k, 1] + w2[k, 2] * w2[k, 2])
+        if finite and max(n1, n2) > min_rate_rad:
+            k += 1
+    return w1[:k], w2[:k]
 
 
 def relative_hinge_residual(gyro1_dps, gyro2_dps, j1, j2, min_rate_dps: float = 30.0) -> float:
@@ -145,26 +250,20 @@ def refine_axes(q1, q2, j1, j2, delta, max_turn_deg: float = 45.0):
     heading that drifts (no magnetometer, one not yet calibrated) can pull the fit onto them.
     q1/q2 paired thigh and shank orientations over gait; j2 signed so that Rz(delta) R2 j2 is
     along R1 j1. Returns (j1, j2), signed as given."""
-    from scipy.optimize import least_squares
-
     from . import quat
 
-    # quat.rotate's matrices made once, not at each of the ~36 evaluations of a fit; its einsum (the
-    # same sums), and one cos and sin for a relative heading that is one number (0.50 s -> 0.27 s
-    # for the 24 fits of a 10 min replay, the same bits)
+    # the matrices made once, and the heading's cos and sin (one pair when it is one number)
     d = np.asarray(delta, dtype=np.float64)
-    d = d if d.ndim == 0 else np.broadcast_to(d, (len(q1),))
+    d = np.ascontiguousarray(np.broadcast_to(d, (len(q1),)))
     R1, R2 = quat.to_matrix(q1), quat.to_matrix(q2)
+    cd, sd = np.cos(d), np.sin(d)
+    A, g = np.empty((5, 5)), np.empty(5)
 
-    def residual(p):
-        a1 = np.einsum("nij,j->ni", R1, _unit(p[0], p[1]))
-        a2 = np.einsum("nij,j->ni", R2, _unit(p[2], p[3]))
-        c, s_ = np.cos(d + p[4]), np.sin(d + p[4])
-        b = np.stack([c * a2[:, 0] - s_ * a2[:, 1], s_ * a2[:, 0] + c * a2[:, 1], a2[:, 2]], axis=1)
-        return (a1 - b).ravel()
+    def normal(p):
+        return _refine_normal(R1, R2, cd, sd, p, A, g), A.copy(), g.copy()
 
-    sol = least_squares(residual, np.r_[_angles(j1), _angles(j2), 0.0], method="lm", max_nfev=800)
-    n1, n2 = _unit(sol.x[0], sol.x[1]), _unit(sol.x[2], sol.x[3])
+    x, _ = levenberg_marquardt(normal, np.r_[_angles(j1), _angles(j2), 0.0], LMSettings(max_iter=800))
+    n1, n2 = _unit(x[0], x[1]), _unit(x[2], x[3])
     n1, n2 = (n1 if float(np.dot(n1, j1)) >= 0 else -n1), (n2 if float(np.dot(n2, j2)) >= 0 else -n2)
     cos_max = np.cos(np.radians(max_turn_deg))
     if float(np.dot(n1, j1)) < cos_max * np.linalg.norm(j1) or float(np.dot(n2, j2)) < cos_max * np.linalg.norm(j2):

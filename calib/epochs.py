@@ -227,7 +227,15 @@ def _field_sums(win: np.ndarray, matrix: np.ndarray, offset: np.ndarray):
 
 def window_dips_rad(win: np.ndarray, matrix, offset) -> np.ndarray:
     """(K,) the dip of each window's mean calibrated field (rad; positive: the field points down);
-    NaN where the window has no gravity."""
+    NaN where the window has no gravity. ``offset`` (3,)."""
+    B = np.empty((len(win), 3))
+    B[:] = offset
+    f = [np.array(win[k], dtype=np.float64, order="C") for k in ("n", "S", "SR", "SRa")]  # one layout (evidence's note)
+    return _window_dips(*f, np.array(matrix, dtype=np.float64, order="C"), B)
+
+
+def window_dips_reference(win: np.ndarray, matrix, offset) -> np.ndarray:
+    """window_dips_rad as numpy array expressions (its reference, tests/test_calib_epochs.py)."""
     n, SRu, _, _ = _field_sums(win, matrix, offset)
     f = SRu / n[:, None]
     g = win["SRa"]
@@ -236,6 +244,38 @@ def window_dips_rad(win: np.ndarray, matrix, offset) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         s = -np.einsum("wi,wi->w", f, g) / (fn * gn)
     return np.where((gn > 0) & (fn > 0), np.arcsin(np.clip(s, -1.0, 1.0)), np.nan)
+
+
+@njit(cache=True, nogil=True)
+def _sum_Ru_to(SRu, WB, W, B, S, SR):  # pragma: no cover - compiled
+    """SRu <- sum R_i u_i of one window, u_i = W (M_i - B), from its raw sums S and SR (WB: W B)."""
+    for i in range(3):
+        WB[i] = W[i, 0] * B[0] + W[i, 1] * B[1] + W[i, 2] * B[2]
+    for p in range(3):
+        acc = 0.0
+        for j in range(3):
+            for k in range(3):
+                acc += W[j, k] * S[p, j, k]
+        SRu[p] = acc - (SR[p, 0] * WB[0] + SR[p, 1] * WB[1] + SR[p, 2] * WB[2])
+
+
+@njit(cache=True, nogil=True)
+def _window_dips(n, S, SR, SRa, W, B):  # pragma: no cover - compiled
+    """window_dips_reference as one loop over the windows (the same sums in another order: equal
+    to ~1e-15 rad): numpy's was ~80 us of each raw-field check, after every window."""
+    K = n.shape[0]
+    out = np.empty(K)
+    SRu, WB = np.zeros(3), np.zeros(3)
+    for w in range(K):
+        _sum_Ru_to(SRu, WB, W, B[w], S[w], SR[w])
+        f0, f1, f2 = SRu[0] / n[w], SRu[1] / n[w], SRu[2] / n[w]
+        g0, g1, g2 = SRa[w, 0], SRa[w, 1], SRa[w, 2]
+        gn, fn = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2), np.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+        if gn > 0 and fn > 0:
+            out[w] = np.arcsin(min(max(-(f0 * g0 + f1 * g1 + f2 * g2) / (fn * gn), -1.0), 1.0))
+        else:
+            out[w] = np.nan
+    return out
 
 
 def dip_reference_rad(win: np.ndarray, matrix, offset, s: EpochSettings) -> float:
@@ -297,14 +337,7 @@ def _information(n, turn_rad, SR, S, SM, SMM, SRa, t0_s, t1_s, N6_pinv, W, B, di
     for w in range(K):
         nw = float(n[w])
         # field sums of u_i = W (M_i - B) from the raw sums (_field_sums)
-        for i in range(3):
-            WB[i] = W[i, 0] * B[w, 0] + W[i, 1] * B[w, 1] + W[i, 2] * B[w, 2]
-        for p in range(3):
-            acc = 0.0
-            for j in range(3):
-                for k in range(3):
-                    acc += W[j, k] * S[w, p, j, k]
-            SRu[p] = acc - (SR[w, p, 0] * WB[0] + SR[w, p, 1] * WB[1] + SR[w, p, 2] * WB[2])
+        _sum_Ru_to(SRu, WB, W, B[w], S[w], SR[w])
         for i in range(3):
             Su[i] = ((SM[w, 0] - nw * B[w, 0]) * W[i, 0] + (SM[w, 1] - nw * B[w, 1]) * W[i, 1]
                      + (SM[w, 2] - nw * B[w, 2]) * W[i, 2])
@@ -392,19 +425,56 @@ def evidence(win: np.ndarray, matrix, offset, dip_ref_rad: float, s: EpochSettin
     I6, r6, sigma2 = _information(*f, np.array(N6_pinv, order="C"), W, B, float(dip_ref_rad),
                                   math.radians(s.min_turn_deg), s.residual_min, s.effective_rate_hz, s.sigma_norm,
                                   math.radians(s.sigma_dip_deg))
-    # eq. E3: eliminate f (Schur complement)
+    Jf, bf, c = _eliminate_floored(I6, r6, float(s.window_floor))
+    return WindowEvidence(win["t0_s"].copy(), win["t1_s"].copy(), Jf, bf, c, np.sqrt(sigma2), np.degrees(win["turn_rad"]))
+
+
+def eliminate(I6: np.ndarray, r6: np.ndarray):
+    """eq. E3: f eliminated from each window's (I6, r6) (the Schur complement): (J, b) on d."""
     Iff, Ifd, Idd = I6[:, :3, :3], I6[:, :3, 3:], I6[:, 3:, 3:]
     Iffi = np.linalg.inv(Iff)
     J = Idd - np.einsum("wji,wjk,wkl->wil", Ifd, Iffi, Ifd)
     b = r6[:, 3:] - np.einsum("wji,wjk,wk->wi", Ifd, Iffi, r6[:, :3])
-    J = 0.5 * (J + np.swapaxes(J, 1, 2))
-    Jf, bf, c = _floored(J, b, s.window_floor)
-    return WindowEvidence(win["t0_s"].copy(), win["t1_s"].copy(), Jf, bf, c, np.sqrt(sigma2), np.degrees(win["turn_rad"]))
+    return 0.5 * (J + np.swapaxes(J, 1, 2)), b
 
 
-def _floored(J: np.ndarray, b: np.ndarray, floor: float):
+@njit(cache=True, nogil=True)
+def _eliminate_floored(I6, r6, floor):  # pragma: no cover - compiled
+    """floored(*eliminate(I6, r6), floor) as one loop over the windows (the same sums, in another
+    order: equal to ~1e-13, tests/test_calib_epochs.py): as numpy it was 15 calls on arrays of
+    a few windows, whose dispatch cost ~0.05 ms of each window's 0.1 ms."""
+    K = I6.shape[0]
+    Jf, bf, c = np.zeros((K, 3, 3)), np.zeros((K, 3)), np.zeros(K)
+    T, J, b = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+    for w in range(K):
+        Iffi = np.linalg.inv(np.ascontiguousarray(I6[w, :3, :3]))
+        for i in range(3):  # T = Ifd' Iff^-1 (by hand: numba's @ calls BLAS, whose overhead dominates at 3x3)
+            for j in range(3):
+                T[i, j] = I6[w, 0, 3 + i] * Iffi[0, j] + I6[w, 1, 3 + i] * Iffi[1, j] + I6[w, 2, 3 + i] * Iffi[2, j]
+        for i in range(3):  # J = Idd - T Ifd, b = r_d - T r_f
+            b[i] = r6[w, 3 + i] - (T[i, 0] * r6[w, 0] + T[i, 1] * r6[w, 1] + T[i, 2] * r6[w, 2])
+            for j in range(3):
+                J[i, j] = I6[w, 3 + i, 3 + j] - (T[i, 0] * I6[w, 0, 3 + j] + T[i, 1] * I6[w, 1, 3 + j]
+                                                 + T[i, 2] * I6[w, 2, 3 + j])
+        J = 0.5 * (J + J.T)
+        lam, U = np.linalg.eigh(J)
+        top = max(lam[2], 1e-300)
+        ub = U.T @ b
+        for k in range(3):
+            if lam[k] > 1e-3 * top:
+                shrink = 1.0 / (1.0 + floor * floor * lam[k])
+                for i in range(3):
+                    bf[w, i] += U[i, k] * ub[k] * shrink
+                    for j in range(3):
+                        Jf[w, i, j] += U[i, k] * (lam[k] * shrink) * U[j, k]
+                c[w] += ub[k] * ub[k] * shrink / lam[k]
+    return Jf, bf, c
+
+
+def floored(J: np.ndarray, b: np.ndarray, floor: float):
     """The information with the window's covariance floored: C = J^+ + floor^2 I in the directions J
-    sees (the others carry none); returns (J', b', b' J^+ (I + floor^2 J)^-1 b)."""
+    sees (the others carry none); returns (J', b', b' J^+ (I + floor^2 J)^-1 b). With
+    ``eliminate``, the numpy reference of ``_eliminate_floored``."""
     lam, U = np.linalg.eigh(J)
     lam = np.where(lam > 1e-3 * np.maximum(lam[:, -1:], 1e-300), lam, 0.0)
     shrink = np.where(lam > 0, 1.0 / (1.0 + floor ** 2 * lam), 0.0)
@@ -527,6 +597,21 @@ def _seen_part(change: np.ndarray, cov_uT: np.ndarray, sigma_max_uT: float) -> n
     return U[:, seen] @ (U[:, seen].T @ change)
 
 
+@njit(cache=True, nogil=True)
+def _suffix_sums(x, a0, a1):  # pragma: no cover - compiled
+    """[x[a:].sum(axis=0) for a in a0..a1-1] stacked, each summed from x[a] on as numpy's axis-0
+    sum adds them (the same bits: tests/test_epochs.py); a loop of those sums cost ~0.15 ms a
+    window, as many numpy calls as starts."""
+    K = x.shape[0]
+    out = np.empty((a1 - a0,) + x.shape[1:])
+    for a in range(a0, a1):
+        acc = x[a].copy()
+        for r in range(a + 1, K):
+            acc += x[r]
+        out[a - a0] = acc
+    return out
+
+
 def _change_since(ev: WindowEvidence, A: np.ndarray, s: EpochSettings):
     """The causal test [eq. E4]: over the starts a of the last track_windows windows, a change since
     a (``_solve`` over a..K-1, in uT: A d, A cov A') whose chi-square exceeds detect_chi2 and whose
@@ -539,8 +624,8 @@ def _change_since(ev: WindowEvidence, A: np.ndarray, s: EpochSettings):
     a0, a1 = max(0, K - s.track_windows), K - s.detect_windows_min + 1
     if a1 <= a0:
         return None
-    covs = np.linalg.inv(np.stack([ev.J[a:K].sum(axis=0) for a in range(a0, a1)]) + np.eye(3) / s.prior_change ** 2)
-    bs = np.stack([ev.b[a:K].sum(axis=0) for a in range(a0, a1)])
+    covs = np.linalg.inv(_suffix_sums(np.ascontiguousarray(ev.J), a0, a1) + np.eye(3) / s.prior_change ** 2)
+    bs = _suffix_sums(np.ascontiguousarray(ev.b), a0, a1)
     chs = (A @ (covs @ bs[:, :, None]))[:, :, 0]
     cus = A @ covs @ A.T
     nis = (chs[:, None, :] @ np.linalg.solve(cus, chs[:, :, None]))[:, 0, 0]
@@ -765,18 +850,19 @@ def apply_epochs(t_s: np.ndarray, mag_uT: np.ndarray, matrix, offset, epochs: li
 RAW_BASE, CALIBRATION_BASE = "raw", "calibration"
 
 
-def median_window_chi2(win: np.ndarray, matrix, offset, s: EpochSettings) -> float:
+def median_window_chi2(win: np.ndarray, matrix, offset, s: EpochSettings, cache: EvidenceCache | None = None) -> float:
     """The ``raw_quantile`` quantile over the windows that turned (``min_turn_deg``) of each one's
     chi-square about no hard-iron change [eq. E3]: how consistent the field is under (matrix,
     offset) when seen from several directions, robust to epochs that hold most of the motion (a
     magnet attached for half of it). NaN with fewer than ``raw_windows_min`` such windows: a
-    sensor at rest shows one direction, which any hard iron fits."""
+    sensor at rest shows one direction, which any hard iron fits. ``cache``: for a sliding run
+    of windows asked again and again (EpochTracker.raw_consistent)."""
     win = win[win["n"] >= s.min_window_samples]
     dip = dip_reference_rad(win, matrix, offset, s) if len(win) else math.nan
     win = win[win["turn_rad"] >= math.radians(s.min_turn_deg)]
     if len(win) < s.raw_windows_min:
         return math.nan
-    ev = evidence(win, matrix, offset, dip, s)
+    ev = evidence(win, matrix, offset, dip, s) if cache is None else cache.evidence(win, matrix, offset, dip, s)
     return float(np.quantile(ev.c, s.raw_quantile))
 
 
@@ -789,13 +875,13 @@ def raw_field_norm_uT(win: np.ndarray) -> float:
     return float(np.median(rms)) if len(rms) else math.nan
 
 
-def raw_is_calibrated(win: np.ndarray, s: EpochSettings) -> bool:
+def raw_is_calibrated(win: np.ndarray, s: EpochSettings, cache: EvidenceCache | None = None) -> bool:
     """The raw field is already calibrated: its median window chi-square about no change, over the
     windows that turned, at most ``raw_chi2_max`` (a vendor-calibrated magnetometer)."""
     F = raw_field_norm_uT(win[win["n"] >= s.min_window_samples])
     if not F > 0:
         return False
-    raw = median_window_chi2(win, np.eye(3) / F, np.zeros(3), s)
+    raw = median_window_chi2(win, np.eye(3) / F, np.zeros(3), s, cache)
     return bool(math.isfinite(raw) and raw <= s.raw_chi2_max)
 
 
@@ -814,6 +900,37 @@ def choose_base(win: np.ndarray, calibration, s: EpochSettings | None = None) ->
 
 
 # ---- causal: live and replay ---------------------------------------------------------------------------
+class EvidenceCache:
+    """``evidence`` of a sliding run of windows (each call's: the last one's, less some at its
+    start, more at its end), worked out only for the windows new since the last call under the
+    same calibration and dip: each window's evidence is its own, so these are the same bits. The
+    raw field's check asks it after every window of ~raw_windows windows, under a field norm and
+    dip (medians) that stay the same on ~3 in 4 of them."""
+
+    def __init__(self):
+        self._key = None
+        self._ev = None
+
+    def evidence(self, win: np.ndarray, matrix, offset, dip_ref_rad: float, s: EpochSettings) -> WindowEvidence:
+        key = (np.asarray(matrix, dtype=np.float64).tobytes(), np.asarray(offset, dtype=np.float64).tobytes(),
+               dip_ref_rad)  # s: the owner's, the same at every call
+        t1, old = win["t1_s"], None
+        if self._key == key:
+            old = self._ev
+            i0 = int(np.searchsorted(old.t1_s, t1[0])) if len(t1) else len(old.t1_s)
+            m = len(old.t1_s) - i0
+            if m > len(t1) or not np.array_equal(old.t1_s[i0:], t1[:m]):
+                old = None
+        if old is None:
+            ev = evidence(win, matrix, offset, dip_ref_rad, s)
+        else:
+            new = evidence(win[m:], matrix, offset, dip_ref_rad, s)
+            ev = WindowEvidence(*(np.concatenate([getattr(old, f.name)[i0:], getattr(new, f.name)])
+                                  for f in fields(WindowEvidence)))
+        self._key, self._ev = key, ev
+        return ev
+
+
 class EpochTracker:
     """The epochs of one sensor found causally, window by window (live, replay; ``find_epochs`` is
     the offline twin). ``see_raw(windows)`` and ``add(windows)`` after each batch, each window
@@ -843,7 +960,8 @@ class EpochTracker:
         self.dip_ref_rad = math.nan
         self.epochs: list[Epoch] = []  # every epoch so far, the one in force last
         self._start_of_change = None  # window index (in _win) where the change in force began
-        self._ev_cache = None  # (calibration key, WindowEvidence of the windows then kept): _evidence
+        self._ev_cache = EvidenceCache()  # _evidence's
+        self._raw_cache = EvidenceCache()  # raw_consistent's
 
     @property
     def epoch(self) -> Epoch | None:
@@ -863,7 +981,7 @@ class EpochTracker:
         out when asked: every batch's windows change it, and it is read far less often (~1 ms a
         time, half of the tracker's cost in a replay)."""
         if self._raw_stale:
-            self._raw_consistent = raw_is_calibrated(self._raw, self.s)
+            self._raw_consistent = raw_is_calibrated(self._raw, self.s, self._raw_cache)
             self._raw_stale = False
         return self._raw_consistent
 
@@ -892,26 +1010,9 @@ class EpochTracker:
         return out
 
     def _evidence(self, change_uT: np.ndarray) -> WindowEvidence:
-        """``evidence`` of the windows kept under the epoch's calibration, worked out for the windows
-        new since the last call under the same one (each window's evidence is its own: the same
-        bits; the tracker asks this of ~track_windows windows each time one closes)."""
-        offset = self.offset + change_uT
-        key = (self.matrix.tobytes(), offset.tobytes(), self.dip_ref_rad)
-        t1, old = self._win["t1_s"], None
-        if self._ev_cache is not None and self._ev_cache[0] == key:
-            old = self._ev_cache[1]
-            i0 = int(np.searchsorted(old.t1_s, t1[0])) if len(t1) else len(old.t1_s)
-            m = len(old.t1_s) - i0
-            if m > len(t1) or not np.array_equal(old.t1_s[i0:], t1[:m]):
-                old = None
-        if old is None:
-            ev = evidence(self._win, self.matrix, offset, self.dip_ref_rad, self.s)
-        else:
-            new = evidence(self._win[m:], self.matrix, offset, self.dip_ref_rad, self.s)
-            ev = WindowEvidence(*(np.concatenate([getattr(old, f.name)[i0:], getattr(new, f.name)])
-                                  for f in fields(WindowEvidence)))
-        self._ev_cache = (key, ev)
-        return ev
+        """``evidence`` of the windows kept under the epoch's calibration (the tracker asks this of
+        ~track_windows windows each time one closes)."""
+        return self._ev_cache.evidence(self._win, self.matrix, self.offset + change_uT, self.dip_ref_rad, self.s)
 
     def _decide(self, t: float) -> Epoch | None:
         s, cur = self.s, self.epoch

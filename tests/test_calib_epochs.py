@@ -240,3 +240,48 @@ def test_settings_document_every_threshold():
     for f in dataclasses.fields(EpochSettings):
         i = src.index(f"    {f.name}:")
         assert "Default" in src[max(0, src.rfind("#:", 0, i) - 400):i], f.name
+
+
+def test_the_compiled_suffix_sums_are_numpys_axis0_sums_bit_for_bit():
+    rng = np.random.default_rng(4)
+    for K in (2, 5, 30):
+        x3 = rng.normal(size=(K, 3, 3)) * 10.0 ** rng.normal(size=(K, 1, 1))
+        x2 = rng.normal(size=(K, 3)) * 1e3
+        for x in (x3, x2):
+            ref = np.stack([x[a:].sum(axis=0) for a in range(0, K - 1)])
+            assert E._suffix_sums(x, 0, K - 1).tobytes() == ref.tobytes()
+
+
+def test_the_compiled_elimination_and_floor_are_the_numpy_forms():
+    rng = np.random.default_rng(5)
+    for K in (1, 4, 30):
+        M = rng.normal(size=(K, 6, 6))
+        I6 = M @ np.swapaxes(M, 1, 2)
+        I6[: K // 2, 3:, 3:] *= 1e-5  # windows that see d in fewer directions
+        r6 = rng.normal(size=(K, 6))
+        for got, ref in zip(E._eliminate_floored(I6, r6, 0.7), E.floored(*E.eliminate(I6, r6), 0.7)):
+            np.testing.assert_allclose(got, ref, rtol=1e-8, atol=1e-12 * np.abs(ref).max())
+
+
+def test_the_compiled_window_dips_are_the_numpy_forms():
+    sim, acc = _walk(60.0)
+    win = _windows(sim, acc)
+    win["SRa"][3] = 0.0  # a window without gravity: NaN
+    W, B = np.diag([0.02, 0.025, 0.018]), np.array([5.0, -3.0, 8.0])
+    got, ref = E.window_dips_rad(win, W, B), E.window_dips_reference(win, W, B)
+    assert np.isnan(got[3]) and np.array_equal(np.isnan(got), np.isnan(ref))
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
+
+
+def test_the_raw_checks_cached_evidence_gives_the_same_answers_as_working_it_all_out():
+    """EpochTracker.raw_consistent after every window, with the evidence cache and without."""
+    sim, acc = _walk(90.0, magnet=None)
+    win = E.tracked_windows(_windows(sim, acc), EpochSettings())
+    s = EpochSettings()
+    cached = E.EvidenceCache()
+    for k in range(1, len(win) + 1):
+        run = win[max(0, k - s.raw_windows):k]
+        a = E.median_window_chi2(run, np.eye(3) / 50.0, np.zeros(3), s, cached)
+        b = E.median_window_chi2(run, np.eye(3) / 50.0, np.zeros(3), s)
+        assert a == b or (np.isnan(a) and np.isnan(b))
+    assert cached._ev is not None and len(cached._ev.c) > 5

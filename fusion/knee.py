@@ -29,9 +29,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from gyromag.acquire.jitmath import (
-    qmul as _qmul,  # the one per-sample Hamilton product (numba register_jitable)
-)
+# the per-sample rotation matrix and Hamilton product (numba register_jitable)
+from gyromag.acquire.jitmath import qmat_to as _qmat_to
+from gyromag.acquire.jitmath import qmul as _qmul
 from numba import njit
 
 from . import quat
@@ -80,11 +80,34 @@ def swing_deg(q_rel, q_rel0, j1) -> np.ndarray:
     return np.degrees(quat.angle_rad(quat.mul(d, quat.conj(tw))))
 
 
-def _hangle(q1, q2, j1, j2):
-    """Complex sum of (R1 j1)_h * conj((R2 j2)_h): its angle is delta."""
+def hangle_reference(q1, q2, j1, j2):
+    """Complex sum of (R1 j1)_h * conj((R2 j2)_h): its angle is delta (numpy: _hangle's reference)."""
     a1 = quat.rotate(q1, np.broadcast_to(j1, (len(q1), 3)))
     a2 = quat.rotate(q2, np.broadcast_to(j2, (len(q2), 3)))
     return ((a1[:, 0] + 1j * a1[:, 1]) * np.conj(a2[:, 0] + 1j * a2[:, 1])).sum()
+
+
+def _hangle(q1, q2, j1, j2) -> complex:
+    """hangle_reference, compiled (its sums in another order: equal to ~1e-15 relative): numpy's
+    matrices and complex products were ~0.15 ms of each of a replay's ~300 relative-heading fits."""
+    re, im = _hangle_loop(_f64(q1), _f64(q2), _f64(j1), _f64(j2))
+    return complex(re, im)
+
+
+@njit(cache=True, nogil=True)
+def _hangle_loop(q1, q2, j1, j2):  # pragma: no cover - compiled
+    R1, R2 = np.empty((3, 3)), np.empty((3, 3))
+    re = im = 0.0
+    for i in range(q1.shape[0]):
+        _qmat_to(R1, q1[i])
+        _qmat_to(R2, q2[i])
+        ax = R1[0, 0] * j1[0] + R1[0, 1] * j1[1] + R1[0, 2] * j1[2]
+        ay = R1[1, 0] * j1[0] + R1[1, 1] * j1[1] + R1[1, 2] * j1[2]
+        bx = R2[0, 0] * j2[0] + R2[0, 1] * j2[1] + R2[0, 2] * j2[2]
+        by = R2[1, 0] * j2[0] + R2[1, 1] * j2[1] + R2[1, 2] * j2[2]
+        re += ax * bx + ay * by  # (ax + i ay) (bx - i by)
+        im += ay * bx - ax * by
+    return re, im
 
 
 def _wrap(a):

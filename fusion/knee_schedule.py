@@ -173,8 +173,12 @@ class _PairWindow:
     def last(self, count: int | None = None, since_s: float = -np.inf):
         """The newest ``count`` rows (default all) in time order, none from before ``since_s``
         (common time), as (g1, g2, q1, q2)."""
-        c = min(self.n, len(self.buf)) if count is None else min(count, self.n, len(self.buf))
-        r = self.buf[(self.n - c + np.arange(c)) % len(self.buf)]
+        cap = len(self.buf)
+        c = min(self.n, cap) if count is None else min(count, self.n, cap)
+        i = (self.n - c) % cap  # the oldest wanted row's slot: up to the end, then from the start
+        # a copy either way (a view of the ring would change under its holders, a zero among them);
+        # two slices, not index arrays modulo the capacity: the same rows at half the cost
+        r = self.buf[i:i + c].copy() if i + c <= cap else np.concatenate((self.buf[i:], self.buf[:i + c - cap]))
         if since_s > -np.inf:
             r = r[r[:, 14] >= since_s]
         return r[:, 0:3], r[:, 3:6], r[:, 6:10], r[:, 10:14]

@@ -139,6 +139,13 @@ def test_pair_window_keeps_every_stride_th_pair_whatever_the_batches():
         # none from before a given time (a heading re-open): the kept rows at or after it
         since = np.hstack(w.last(100, since_s=t[::3][-400:][-30]))
         np.testing.assert_array_equal(since, expect[-30:])
+        # copies, whether the rows wrap round the ring or not: what a caller holds (a zero taken
+        # from gait is one of these rows) does not change when later pairs overwrite the ring
+        for count in (None, 7):
+            held = w.last(count)
+            before = np.hstack(held).copy()
+            w.add(*(rows[:400, a:b] * 0 + 9.0 for a, b in ((0, 3), (3, 6), (6, 10), (10, 14))), t[:400])
+            np.testing.assert_array_equal(np.hstack(held), before)
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -207,3 +214,14 @@ def test_a_sensor_that_never_tells_its_rate_is_processed_at_the_default_by_finis
     out = p.finish()
     assert p.sensors[1].fs == p.settings.fs_hz
     np.testing.assert_array_equal(out.sensors[1].device_time_s, one["device_time_s"])
+
+
+def test_the_compiled_relative_heading_sum_is_numpys_to_rounding():
+    from gyromag.fusion import knee
+
+    rng = np.random.default_rng(8)
+    for n in (1, 7, 3000):
+        q1, q2 = quat.normalise(rng.normal(size=(n, 4))), quat.normalise(rng.normal(size=(n, 4)))
+        j1, j2 = rng.normal(size=3), rng.normal(size=3)
+        ref = knee.hangle_reference(q1, q2, j1, j2)
+        assert abs(knee._hangle(q1, q2, j1, j2) - ref) <= 1e-13 * max(1.0, abs(ref)) * np.sqrt(n)

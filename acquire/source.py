@@ -7,6 +7,10 @@ stream through it). ``importers.load`` is this stream concatenated, then sorted 
         ...
     src.meta, src.counters, src.n_samples # complete once an iteration has finished
 
+An input whose samples take at most ``REREAD_BYTES`` is decoded once: a second iteration (a
+replay's scan, then the replay) hands out copies of the first one's tables (the same rows);
+longer inputs are read again, so memory stays bounded by the chunk and that much.
+
 Reading, per kind:
 
 - session log: its records read block by block (acquire.sessionlog.iter_session_log: the same
@@ -48,6 +52,10 @@ from .samples import SAMPLE_DTYPE
 
 KINDS = ("session-log", "bin", "vendor-csv", "samples-csv")
 CHUNK_ROWS = 1 << 16
+#: the samples of a first iteration are kept for the next up to this many bytes (64 MiB: 0.6 M
+#: samples, a 50 min session of two sensors at 100 Hz; a 10 min one's second decode was 5 % of
+#: its replay)
+REREAD_BYTES = 64 << 20
 """Default rows per chunk (2^16 rows = 7.3 MB; 33 s of 2 sensors at 1 kHz): a few copies of a chunk are
 alive at a time in a consumer (decoded, merged, batched), so this sets the memory above the baseline."""
 
@@ -137,6 +145,7 @@ class Source:
         self.counters: dict = {}
         self.input_metas: list[RecordingMeta] = []  #: per input, after an iteration
         self.meta = self._merged([_first_look(p, k) for p, k in zip(self.paths, self.kinds)])
+        self._kept: tuple | None = None  # (chunk_rows, [(input, table, ports)]) of a finished iteration
 
     def samples(self, chunk_rows: int | None = None) -> Iterator[np.ndarray]:
         """SAMPLE_DTYPE tables of about ``chunk_rows`` rows (default CHUNK_ROWS; the last may be
@@ -157,6 +166,11 @@ class Source:
         """``samples()`` as (input index, table, port of each row or None); ``on_chunk``: called with
         each session-log data record (port, host_time_s, bytes) as it is read."""
         chunk_rows = CHUNK_ROWS if chunk_rows is None else int(chunk_rows)
+        if on_chunk is None and self._kept is not None and self._kept[0] == chunk_rows:
+            for i, table, ports in self._kept[1]:  # copies: a consumer may write into its tables
+                yield i, table.copy(), None if ports is None else ports.copy()
+            return
+        keep, kept_bytes = ([] if on_chunk is None else None), 0
         multi = len(self.paths) > 1
         metas, counters, owner, n, n_csv = [], [], {}, 0, 0
         for i, (path, kind) in enumerate(zip(self.paths, self.kinds)):
@@ -171,6 +185,12 @@ class Source:
                 if multi:
                     _check_owner(owner, table, path)
                 n += len(table)
+                if keep is not None:
+                    kept_bytes += table.nbytes
+                    if kept_bytes <= REREAD_BYTES:
+                        keep.append((i, table.copy(), None if ports is None else ports.copy()))
+                    else:
+                        keep = None
                 yield i, table, ports
             metas.append(out["meta"])
             counters.append(out["counters"])
@@ -178,6 +198,8 @@ class Source:
         self.meta = self._merged(metas)
         self.counters = _sum_counters(counters)
         self.n_samples = n
+        if keep is not None:
+            self._kept = (chunk_rows, keep)
 
     def _merged(self, metas: list[RecordingMeta]) -> RecordingMeta:
         """One input's meta, or several merged as importers.load_many does."""

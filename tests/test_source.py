@@ -202,3 +202,37 @@ def test_export_streams_the_bytes_of_the_whole_table(tmp_path, monkeypatch, capf
     capfd.readouterr()
     assert main(["export", str(p), "--out", "-"]) == 0
     assert capfd.readouterr().out.encode() == whole.read_bytes()
+
+
+def test_a_second_reading_hands_out_the_firsts_samples_and_a_long_input_is_read_again(tmp_path, monkeypatch):
+    """A replay reads its input twice (a scan, then the replay): the second time from the first's
+    tables while they fit in REREAD_BYTES, as copies (a consumer may write into its tables); a
+    longer input, or a reading left unfinished, is read from the file again."""
+    import gyromag.acquire.source as source
+
+    p = tmp_path / "s.log"
+    _two_port_log(p)
+    src = open_input(p)
+    first = [t.copy() for t in src.samples(500)]
+    p.write_bytes(b"")  # the file is gone: a second reading can only be the kept one
+    for t in src.samples(500):
+        t["gyro_dps"] = 0.0  # a consumer that writes into its tables
+    again = list(src.samples(500))
+    assert [t.tobytes() for t in again] == [t.tobytes() for t in first]
+    assert src.n_samples == sum(map(len, first))
+    # over the limit: nothing kept, the file read again
+    p.unlink()
+    _two_port_log(p)
+    monkeypatch.setattr(source, "REREAD_BYTES", first[0].nbytes)
+    src = open_input(p)
+    assert sum(map(len, src.samples(500))) == src.n_samples
+    p.write_bytes(b"")
+    with pytest.raises(UserError):
+        list(src.samples(500))
+    # an unfinished reading keeps nothing either
+    monkeypatch.setattr(source, "REREAD_BYTES", 64 << 20)
+    p.unlink()
+    _two_port_log(p)
+    src = open_input(p)
+    next(iter(src.samples(500)))
+    assert src._kept is None

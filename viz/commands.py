@@ -133,10 +133,9 @@ def _replay_clocks(loaded, ids, thigh_id=None, shank_id=None, clocks=None):
 def warm_up(calibration, sensor_ids, fs_hz=None) -> None:
     """Run one throwaway second of still samples through a fresh Processor before going live, so
     numba's first-call compilation does not land in the first live batches (a latency spike).
-    scipy.optimize (the knee's axis fit) is imported here too: imported at the first fit, it
-    stalled the processing thread mid-session (0.3-0.6 s)."""
+    (The knee's axis fits need no scipy.optimize, whose import at the first fit stalled the
+    processing thread mid-session by 0.3-0.6 s: fusion/lm.py.)"""
     import numpy as np
-    import scipy.optimize  # noqa: F401
     from gyromag.acquire.samples import empty
 
     ids = sorted(int(s) for s in sensor_ids)
@@ -510,7 +509,8 @@ def run_replay(path, choice, speed: float | None, calibration=None, out=None, se
     """The replay behind ``gyromag replay``; returns the ReplaySummary (its lines go to ``out``,
     default the current sys.stdout); ``clocks``: fusion.clocks.ClockWord (the user's word on the
     clocks; None: nothing said). Session logs stream (acquire/source.py: one pass to learn
-    the sensors, the span and the events, then the replay itself), memory bounded by the chunk."""
+    the sensors, the span and the events, then the replay itself), memory bounded by the chunk
+    (and by acquire.source.REREAD_BYTES of the first pass's samples, kept for the second)."""
     out = out or sys.stdout
 
     from gyromag.acquire.outputs import OutputSet

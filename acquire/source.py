@@ -9,7 +9,7 @@ stream through it). ``importers.load`` is this stream concatenated, then sorted 
 
 An input whose samples take at most ``REREAD_BYTES`` is decoded once: a second iteration (a
 replay's scan, then the replay) hands out copies of the first one's tables (the same rows);
-longer inputs are read again, so memory stays bounded by the chunk and that much.
+longer inputs (by their files' sizes) are read again, their memory bounded by the chunk.
 
 Reading, per kind:
 
@@ -52,9 +52,10 @@ from .samples import SAMPLE_DTYPE
 
 KINDS = ("session-log", "bin", "vendor-csv", "samples-csv")
 CHUNK_ROWS = 1 << 16
-#: the samples of a first iteration are kept for the next up to this many bytes (64 MiB: 0.6 M
-#: samples, a 50 min session of two sensors at 100 Hz; a 10 min one's second decode was 5 % of
-#: its replay)
+#: the samples of a first iteration are kept for the next up to this many bytes, for inputs whose
+#: size says they fit (a frame of SAMPLE_FRAME_BYTES becomes a row of SAMPLE_DTYPE): 64 MiB, a
+#: session log of up to ~18 MB, 30 min of two sensors at 100 Hz (a 10 min one's second decode was
+#: 5 % of its replay); a longer one is not kept at all (its peak memory stays as it was)
 REREAD_BYTES = 64 << 20
 """Default rows per chunk (2^16 rows = 7.3 MB; 33 s of 2 sensors at 1 kHz): a few copies of a chunk are
 alive at a time in a consumer (decoded, merged, batched), so this sets the memory above the baseline."""
@@ -170,7 +171,7 @@ class Source:
             for i, table, ports in self._kept[1]:  # copies: a consumer may write into its tables
                 yield i, table.copy(), None if ports is None else ports.copy()
             return
-        keep, kept_bytes = ([] if on_chunk is None else None), 0
+        keep, kept_bytes = ([] if on_chunk is None and self._may_keep() else None), 0
         multi = len(self.paths) > 1
         metas, counters, owner, n, n_csv = [], [], {}, 0, 0
         for i, (path, kind) in enumerate(zip(self.paths, self.kinds)):
@@ -200,6 +201,17 @@ class Source:
         self.n_samples = n
         if keep is not None:
             self._kept = (chunk_rows, keep)
+
+    def _may_keep(self) -> bool:
+        """Whether the inputs' samples fit in REREAD_BYTES, by their files' sizes (a text row is
+        longer than a frame: for CSVs this overestimates)."""
+        from .wire import SAMPLE_FRAME_BYTES
+
+        try:
+            size = sum(os.path.getsize(p) for p in self.paths)
+        except OSError:
+            return False
+        return size * SAMPLE_DTYPE.itemsize / SAMPLE_FRAME_BYTES <= REREAD_BYTES
 
     def _merged(self, metas: list[RecordingMeta]) -> RecordingMeta:
         """One input's meta, or several merged as importers.load_many does."""

@@ -225,7 +225,7 @@ def test_a_second_reading_hands_out_the_firsts_samples_and_a_long_input_is_read_
     _two_port_log(p)
     monkeypatch.setattr(source, "REREAD_BYTES", first[0].nbytes)
     src = open_input(p)
-    assert sum(map(len, src.samples(500))) == src.n_samples
+    assert sum(map(len, src.samples(500))) == src.n_samples and src._kept is None
     p.write_bytes(b"")
     with pytest.raises(UserError):
         list(src.samples(500))

@@ -863,7 +863,24 @@ def median_window_chi2(win: np.ndarray, matrix, offset, s: EpochSettings, cache:
     if len(win) < s.raw_windows_min:
         return math.nan
     ev = evidence(win, matrix, offset, dip, s) if cache is None else cache.evidence(win, matrix, offset, dip, s)
-    return float(np.quantile(ev.c, s.raw_quantile))
+    return _quantile(ev.c, s.raw_quantile)
+
+
+def _quantile(x: np.ndarray, q: float) -> float:
+    """np.quantile(x, q) of a 1-D float array (its default, linear method, written out: its order
+    statistics, index and interpolation, the same bits; tests/test_calib_epochs.py) without its
+    Python layer, ~40 us of each raw-field check after every window."""
+    n = len(x)
+    if n == 0 or np.isnan(x).any():
+        return float(np.quantile(x, q)) if n else math.nan
+    v = (n - 1) * q
+    lo = n - 1 if v >= n - 1 else (0 if v < 0 else int(math.floor(v)))
+    hi = min(lo + 1, n - 1) if 0 <= v < n - 1 else lo
+    t = v - (-1 if v >= n - 1 else lo)  # numpy's gamma (its clipped index is -1 above the range)
+    p = np.partition(x, (lo, hi))
+    a, b = float(p[lo]), float(p[hi])
+    d = b - a
+    return b - d * (1 - t) if t >= 0.5 else a + d * t
 
 
 def raw_field_norm_uT(win: np.ndarray) -> float:

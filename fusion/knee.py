@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 # the per-sample rotation matrix and Hamilton product (numba register_jitable)
 from gyromag.acquire.jitmath import qmat_to as _qmat_to
-from gyromag.acquire.jitmath import qmul as _qmul
+from gyromag.acquire.jitmath import qmul_to as _qmul_to
 from numba import njit
 
 from . import quat
@@ -360,18 +360,40 @@ def _interp(sc, sq, c, left, q2_out):  # pragma: no cover - compiled
 @njit(cache=True, nogil=True)
 def _flexion(q1, q2, z1, z2, delta, delta0, axes, out):  # pragma: no cover - compiled
     conj = np.array([1.0, -1.0, -1.0, -1.0])
+    rz, rz0, c, a, r, r0, e = np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty(4)
+    last_d = last_d0 = np.nan  # rz and r0 are worked out again only when their inputs change (the
+    last_z = np.full(8, np.nan)  # state changes at a few events a session): the same products
     for i in range(q1.shape[0]):
         if np.isnan(axes[i, 0]):
             out[i] = np.nan
             continue
         # relative_pair: q_rel = conj(q1) (Rz(delta) q2), q_rel0 likewise at the standing pose
-        h, h0 = 0.5 * delta[i], 0.5 * delta0[i]
-        r = _qmul(q1[i] * conj, _qmul(np.array([np.cos(h), 0.0, 0.0, np.sin(h)]), q2[i]))
-        r0 = _qmul(z1[i] * conj, _qmul(np.array([np.cos(h0), 0.0, 0.0, np.sin(h0)]), z2[i]))
+        if not delta[i] == last_d:
+            h = 0.5 * delta[i]
+            rz[0], rz[1], rz[2], rz[3] = np.cos(h), 0.0, 0.0, np.sin(h)
+            last_d = delta[i]
+        for k in range(4):
+            c[k] = q1[i, k] * conj[k]
+        _qmul_to(a, rz, q2[i])
+        _qmul_to(r, c, a)
+        same = delta0[i] == last_d0
+        for k in range(4):
+            same = same and z1[i, k] == last_z[k] and z2[i, k] == last_z[4 + k]
+        if not same:
+            h0 = 0.5 * delta0[i]
+            rz0[0], rz0[1], rz0[2], rz0[3] = np.cos(h0), 0.0, 0.0, np.sin(h0)
+            for k in range(4):
+                c[k] = z1[i, k] * conj[k]
+                last_z[k], last_z[4 + k] = z1[i, k], z2[i, k]
+            _qmul_to(a, rz0, z2[i])
+            _qmul_to(r0, c, a)
+            last_d0 = delta0[i]
         # flexion_deg: the twist about j1 of q_rel conj(q_rel0)
-        e = _qmul(r, r0 * conj)
-        a = 2.0 * np.arctan2(e[1] * axes[i, 0] + e[2] * axes[i, 1] + e[3] * axes[i, 2], e[0])
-        out[i] = np.degrees((a + np.pi) % (2 * np.pi) - np.pi)
+        for k in range(4):
+            c[k] = r0[k] * conj[k]
+        _qmul_to(e, r, c)
+        ang = 2.0 * np.arctan2(e[1] * axes[i, 0] + e[2] * axes[i, 1] + e[3] * axes[i, 2], e[0])
+        out[i] = np.degrees((ang + np.pi) % (2 * np.pi) - np.pi)
 
 
 @njit(cache=True, nogil=True)

@@ -242,6 +242,17 @@ def test_settings_document_every_threshold():
         assert "Default" in src[max(0, src.rfind("#:", 0, i) - 400):i], f.name
 
 
+def test_the_quantile_written_out_is_numpys_bit_for_bit():
+    rng = np.random.default_rng(6)
+    for k in range(3000):
+        x = rng.normal(size=int(rng.integers(1, 40))) * 10.0 ** rng.normal()
+        if k % 5 == 0:
+            x = np.round(x, 1)  # ties
+        for q in (0.0, 0.1, 0.25, 0.5, 0.9, 1.0, float(rng.random())):
+            assert E._quantile(x, q) == float(np.quantile(x, q))
+    assert np.isnan(E._quantile(np.array([1.0, np.nan, 2.0]), 0.25))
+
+
 def test_the_compiled_suffix_sums_are_numpys_axis0_sums_bit_for_bit():
     rng = np.random.default_rng(4)
     for K in (2, 5, 30):

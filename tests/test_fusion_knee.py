@@ -181,6 +181,19 @@ def test_compiled_knee_series_matches_the_numpy_composition(seed):
         want[known] = knee.flexion_deg(q_rel[known], q_rel0[known], axes[known])
     assert np.array_equal(np.isnan(got), ~known)
     np.testing.assert_allclose(got[known], want[known], rtol=0, atol=1e-9)
+    # the state as the schedule gives it, constant between events (the kernel reuses what has not
+    # changed): the zero, the relative headings and the axis in a few stretches
+    cut = np.sort(rng.integers(0, n, 3))
+    pieces = np.searchsorted(cut, np.arange(n), side="right")
+    zq1, zq2 = quat.normalise(rng.normal(size=(4, 4))), quat.normalise(rng.normal(size=(4, 4)))
+    d, d0 = rng.uniform(-np.pi, np.pi, 4), rng.uniform(-np.pi, np.pi, 4)
+    z1, z2, delta, delta0 = zq1[pieces], zq2[pieces], d[pieces], d0[pieces]
+    delta0[pieces == 2] = d0[1]  # a heading refit that leaves the zero's heading
+    got = knee.flexion_compiled(q1, q2, z1, z2, delta, delta0, axes)
+    q_rel, q_rel0 = knee.relative_pair(q1, want_q2, z1, z2, delta, delta0)
+    if known.any():
+        want[known] = knee.flexion_deg(q_rel[known], q_rel0[known], axes[known])
+    np.testing.assert_allclose(got[known], want[known], rtol=0, atol=1e-9)
     # unpaired_compiled = unpaired, exactly: shank device times with gaps either side of the limit
     sd = np.cumsum(rng.choice([0.01, 0.05, 0.3], m))
     for max_gap_s in (0.04, 0.1, 1.0):

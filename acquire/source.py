@@ -52,13 +52,13 @@ from .samples import SAMPLE_DTYPE
 
 KINDS = ("session-log", "bin", "vendor-csv", "samples-csv")
 CHUNK_ROWS = 1 << 16
-#: the samples of a first iteration are kept for the next up to this many bytes, for inputs whose
-#: size says they fit (a frame of SAMPLE_FRAME_BYTES becomes a row of SAMPLE_DTYPE): 64 MiB, a
-#: session log of up to ~18 MB, 30 min of two sensors at 100 Hz (a 10 min one's second decode was
-#: 5 % of its replay); a longer one is not kept at all (its peak memory stays as it was)
-REREAD_BYTES = 64 << 20
 """Default rows per chunk (2^16 rows = 7.3 MB; 33 s of 2 sensors at 1 kHz): a few copies of a chunk are
 alive at a time in a consumer (decoded, merged, batched), so this sets the memory above the baseline."""
+REREAD_BYTES = 64 << 20
+"""The samples of a first iteration are kept for the next up to this many bytes, for inputs whose
+size says they fit (a frame of SAMPLE_FRAME_BYTES becomes a row of SAMPLE_DTYPE): 64 MiB, a
+session log of up to ~18 MB, 30 min of two sensors at 100 Hz (a 10 min one's second decode was
+5 % of its replay); a longer one is not kept at all (its peak memory stays as it was)."""
 
 
 @dataclass

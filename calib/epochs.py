@@ -600,7 +600,7 @@ def _seen_part(change: np.ndarray, cov_uT: np.ndarray, sigma_max_uT: float) -> n
 @njit(cache=True, nogil=True)
 def _suffix_sums(x, a0, a1):  # pragma: no cover - compiled
     """[x[a:].sum(axis=0) for a in a0..a1-1] stacked, each summed from x[a] on as numpy's axis-0
-    sum adds them (the same bits: tests/test_epochs.py); a loop of those sums cost ~0.15 ms a
+    sum adds them (the same bits: tests/test_calib_epochs.py); a loop of those sums cost ~0.15 ms a
     window, as many numpy calls as starts."""
     K = x.shape[0]
     out = np.empty((a1 - a0,) + x.shape[1:])
@@ -870,15 +870,16 @@ def _quantile(x: np.ndarray, q: float) -> float:
     """np.quantile(x, q) of a 1-D float array (its default, linear method, written out: its order
     statistics, index and interpolation, the same bits; tests/test_calib_epochs.py) without its
     Python layer, ~40 us of each raw-field check after every window."""
-    n = len(x)
+    n = len(x)  # q in 0..1, as np.quantile requires
     if n == 0 or np.isnan(x).any():
-        return float(np.quantile(x, q)) if n else math.nan
+        return math.nan
     v = (n - 1) * q
-    lo = n - 1 if v >= n - 1 else (0 if v < 0 else int(math.floor(v)))
-    hi = min(lo + 1, n - 1) if 0 <= v < n - 1 else lo
-    t = v - (-1 if v >= n - 1 else lo)  # numpy's gamma (its clipped index is -1 above the range)
-    p = np.partition(x, (lo, hi))
-    a, b = float(p[lo]), float(p[hi])
+    if v >= n - 1:
+        return float(np.max(x))
+    lo = int(math.floor(v))
+    t = v - lo
+    p = np.partition(x, (lo, lo + 1))
+    a, b = float(p[lo]), float(p[lo + 1])
     d = b - a
     return b - d * (1 - t) if t >= 0.5 else a + d * t
 

@@ -360,9 +360,11 @@ def _interp(sc, sq, c, left, q2_out):  # pragma: no cover - compiled
 @njit(cache=True, nogil=True)
 def _flexion(q1, q2, z1, z2, delta, delta0, axes, out):  # pragma: no cover - compiled
     conj = np.array([1.0, -1.0, -1.0, -1.0])
+    # Rz(delta) and the zero's relative orientation r0 are worked out again only when their inputs
+    # change (the state changes at a few events a session): the same products, fewer of them
     rz, rz0, c, a, r, r0, e = np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty(4)
-    last_d = last_d0 = np.nan  # rz and r0 are worked out again only when their inputs change (the
-    last_z = np.full(8, np.nan)  # state changes at a few events a session): the same products
+    last_d = last_d0 = np.nan
+    last_z = np.full(8, np.nan)  # the zero's (z1, z2) that r0 was made of
     for i in range(q1.shape[0]):
         if np.isnan(axes[i, 0]):
             out[i] = np.nan

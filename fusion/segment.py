@@ -206,7 +206,7 @@ def _gait(gyro1_dps, gyro2_dps, min_rate_dps: float):
 @njit(cache=True, nogil=True)
 def _gait_rows(g1, g2, min_rate_rad):  # pragma: no cover - compiled
     """_gait as one loop (numpy's radians, isfinite, norms and gathers of ~10 k pairs cost ~0.7 ms
-    a knee refit; the same products and sums, the same bits: tests/test_fusion_segment.py)."""
+    a knee refit; the same products and sums, the same bits: tests/test_fusion_lm.py)."""
     n = g1.shape[0]
     w1, w2 = np.empty((n, 3)), np.empty((n, 3))
     k = 0

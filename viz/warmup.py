@@ -35,8 +35,8 @@ GROUPS = {
     "calib": (("calib/coarse.py", "calib/coverage.py", "calib/ekf_forms.py", "calib/epochs.py", "calib/latency.py",
                "calib/production.py", "calib/production_core.py", "calib/production_state.py", "calib/settings.py"),
               ("calib-coarse", "calib-ekf", "calib"), 40),
-    "fusion": (("fusion/clock.py", "fusion/knee.py", "fusion/orientation.py", "fusion/segment.py"), ("fusion-ekf", "fusion"),
-               25),
+    "fusion": (("fusion/clock.py", "fusion/knee.py", "fusion/orientation.py", "fusion/segment.py"),
+               ("fusion-ekf", "fusion"), 25),
 }
 
 #: The groups each command's kernels are in (a command not named here runs none).
